@@ -1,0 +1,90 @@
+"""Stage 1: train the VQ-VAE scene tokenizer on single occupancy frames.
+
+Loss = ``ce_weight`` x voxel cross-entropy + ``lovasz_weight`` x Lovasz-softmax
++ ``vq_weight`` x codebook/commitment (:func:`~worldmodel.train.losses.tokenizer_loss`).
+Validation reconstructs every val frame through the quantized latent and reports
+reconstruction mIoU / IoU (OccWorld protocol, free excluded from the mean) and
+the share of the codebook the split uses.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from worldmodel.train.config import TokenizerStageConfig
+from worldmodel.train.distributed import DistContext
+from worldmodel.train.losses import tokenizer_loss
+from worldmodel.train.metrics import IoUCounts
+
+STAGE_NAME = "tokenizer"
+
+
+class TokenizerObjective(nn.Module):
+    """``forward(occ (B, X, Y, Z) int64) -> (loss, parts)`` around a ``SceneTokenizer``."""
+
+    def __init__(self, tokenizer: nn.Module, stage: TokenizerStageConfig) -> None:
+        super().__init__()
+        self.tokenizer = tokenizer
+        self.stage = stage
+
+    def forward(self, occ: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        out = self.tokenizer(occ)
+        loss, parts = tokenizer_loss(
+            out.logits, occ.long(), out.vq_loss,
+            ce_weight=self.stage.ce_weight, lovasz_weight=self.stage.lovasz_weight,
+            vq_weight=self.stage.vq_weight, lovasz_max_voxels=self.stage.lovasz_max_voxels,
+        )
+        parts["perplexity"] = out.perplexity.detach()
+        parts["usage"] = out.usage.detach()
+        return loss, parts
+
+
+def shard(dataset: Dataset, ctx: DistContext, max_samples: int = 0) -> Dataset:
+    """This rank's share of the first ``max_samples`` (0 = all) items, no padding or repeats."""
+    n = len(dataset) if max_samples <= 0 else min(max_samples, len(dataset))
+    return Subset(dataset, list(range(ctx.rank, n, ctx.world_size)))
+
+
+@torch.no_grad()
+def evaluate_tokenizer(
+    tokenizer: nn.Module,
+    dataset: Dataset,
+    ctx: DistContext,
+    max_samples: int = 0,
+    batch_size: int = 1,
+) -> dict[str, float]:
+    """Reconstruction quality on ``dataset`` (items (X, Y, Z) int64), summed over ranks.
+
+    Returns ``recon_miou`` and ``recon_iou`` in [0, 1], ``codebook_usage`` (share of
+    codes used anywhere in the split), ``codebook_perplexity`` (of the split's code
+    histogram) and ``val_frames``.
+    """
+    was_training = tokenizer.training
+    tokenizer.eval()
+    config = tokenizer.config
+    counts = IoUCounts(config.num_classes)
+    hist = torch.zeros(config.codebook_size, dtype=torch.float64)
+    n_frames = torch.zeros(1, dtype=torch.float64)
+    loader = DataLoader(shard(dataset, ctx, max_samples), batch_size=batch_size)
+    for occ in loader:
+        occ = occ.to(ctx.device)
+        indices, codes = tokenizer.encode(occ)
+        pred = tokenizer.decode(codes).argmax(dim=1)  # (B, X, Y, Z)
+        counts.add(pred, occ)
+        hist += torch.bincount(indices.flatten().cpu(), minlength=config.codebook_size).double()
+        n_frames += occ.shape[0]
+    counts.reduce(ctx)
+    ctx.all_reduce_sum_(hist)
+    ctx.all_reduce_sum_(n_frames)
+    tokenizer.train(was_training)
+    probs = hist / hist.sum().clamp_min(1.0)
+    perplexity = torch.exp(-(probs * probs.clamp_min(1e-12).log()).sum())
+    return {
+        "recon_miou": counts.miou(),
+        "recon_iou": counts.iou(),
+        "codebook_usage": float((hist > 0).double().mean()),
+        "codebook_perplexity": float(perplexity),
+        "val_frames": float(n_frames.item()),
+    }
