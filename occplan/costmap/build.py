@@ -1,0 +1,259 @@
+"""From K occupancy frames, each in its own ego frame, to cost maps in the planning frame.
+
+Pipeline (all vectorised over the K frames):
+
+1. **Column masks** (:func:`bev_masks`), in each frame's own ego frame: a column is
+   *obstacle* if a voxel of an obstacle class has its centre in the height band
+   [z_min, z_max], *drivable* if a voxel of a drivable class does. The fast path
+   reads 8 voxel layers as one uint64 and tests all 8 class ids at once with
+   SWAR byte arithmetic (no table look-up per voxel); :func:`bev_masks_reference`
+   is the plain numpy formulation it is tested against.
+2. **Warp** (:func:`warp_bev`): nearest-neighbour inverse mapping. Each output cell
+   centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
+   (x, y, yaw only) and takes the column it falls in; the affine index map is
+   evaluated in 16-bit fixed point. Cells that fall outside frame k's grid are free
+   and drivable: unknown is not penalised (the ego path stays near each frame's own
+   origin, well inside its grid). Nearest-neighbour resampling can shift a
+   boundary by up to half a cell diagonal (0.28 m at 0.4 m) and, under rotation,
+   drop or duplicate single cells of one-cell-thin structures; the MPC's clearance
+   margin should cover this.
+3. **Fields** (:mod:`occplan.costmap.distance`): the obstacle SDF and the off-road
+   distance of every map in one uint8 pass, then their gradients.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from occplan.constants import GRID_SHAPE, KEYFRAME_DT, NUM_CLASSES
+from occplan.costmap.config import CostMapConfig
+from occplan.costmap.distance import grid_gradient, signed_distance
+from occplan.costmap.maps import CostMaps, _as_array
+from occplan.errors import ConfigError, DataError
+
+RIGID_TOL = 1e-4  # tolerance on R^T R = I, det R = 1 and the last row (0, 0, 0, 1) of a pose
+MAX_POSE_TRANSLATION = 1000.0  # [m] |x|, |y| of T_plan_ego_k; a 3 s horizon moves < 100 m
+_FIXED_BITS = 16  # fractional bits of the fixed-point warp index
+_LAYERS_PER_WORD = 8  # uint8 voxel layers read as one uint64
+_ONES = np.uint64(0x0101010101010101)
+_HIGH = np.uint64(0x8080808080808080)
+_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+_OBSTACLE_BIT = np.uint8(1)  # BEV code bits used while warping
+_DRIVABLE_BIT = np.uint8(2)
+
+
+def build_costmaps(
+    occ: np.ndarray,
+    poses: np.ndarray,
+    config: CostMapConfig,
+    times: np.ndarray | None = None,
+) -> CostMaps:
+    """Cost maps in the planning frame from K occupancy frames.
+
+    Args:
+        occ: (K, X, Y, Z) uint8 class ids 0..17; frame k in its own ego frame, on the
+            grid of ``config.source_grid_min`` / ``source_voxel_size`` (Occ3D).
+        poses: (K, 4, 4) float64 rigid transforms ``T_plan_ego_k`` (ego frame of step k
+            -> planning frame): the learned plan's poses for a forecast, GT poses for
+            the oracle. Only x, y and yaw are used.
+        config: class grouping, height band, output grid, time rule, SDF clip.
+        times: (K,) [s] time of each frame after the current one, strictly
+            increasing; default 0.5 s * (1 .. K).
+
+    Returns:
+        :class:`CostMaps` with obstacle / drivable masks, SDF, off-road distance and
+        gradients (module docstring for the steps).
+    """
+    occ = _validate_occ(occ)
+    k = occ.shape[0]
+    poses = _validate_poses(poses, k)
+    if times is None:
+        times = KEYFRAME_DT * np.arange(1, k + 1)
+    times = _as_array(times, "build_costmaps: times", np.float64, shape=(k,))
+    code_src = bev_codes(occ, config)
+    obstacle, drivable = warp_bev(code_src, poses, config)
+    fields = signed_distance(np.concatenate([obstacle, drivable]), config.resolution,
+                             config.sdf_clip)  # fmt: skip
+    grads = grid_gradient(fields, config.resolution)
+    return CostMaps(
+        times=times, obstacle=obstacle, drivable=drivable, sdf=fields[:k], grad=grads[:k],
+        origin=config.origin, resolution=config.resolution, time_rule=config.time_rule,
+        sdf_clip=config.sdf_clip, offroad_dist=fields[k:], offroad_grad=grads[k:],
+    )  # fmt: skip
+
+
+# --- 1. column masks ----------------------------------------------------------------
+
+
+def bev_masks(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle and drivable column masks (K, X, Y) bool of occupancy (K, X, Y, Z) uint8
+    (each frame in its own ego frame; module docstring)."""
+    code = bev_codes(_validate_occ(occ), config)
+    return (code & _OBSTACLE_BIT).astype(bool), (code & _DRIVABLE_BIT).astype(bool)
+
+
+def bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
+    """(K, X, Y) uint8: bit 0 obstacle column, bit 1 drivable column (SWAR fast path
+    where Z is a multiple of 8, else :func:`bev_masks_reference`)."""
+    z_lo, z_hi = height_band(occ.shape[-1], config)
+    if occ.shape[-1] % _LAYERS_PER_WORD:
+        obstacle, drivable = bev_masks_reference(occ, config)
+        return obstacle.view(np.uint8) | (drivable.view(np.uint8) << 1)
+    words = np.ascontiguousarray(occ).view(np.uint64)  # (K, X, Y, Z / 8)
+    w_lo, w_hi = z_lo // _LAYERS_PER_WORD, (z_hi - 1) // _LAYERS_PER_WORD + 1
+    obstacle = None
+    drivable = None
+    for w in range(w_lo, w_hi):
+        fill = np.full(_LAYERS_PER_WORD, 0xFF, dtype=np.uint8)  # 255 is in no class set
+        fill[max(z_lo - w * 8, 0) : z_hi - w * 8] = 0
+        x = words[..., w] | fill.view(np.uint64)[0]  # layers outside the band -> 255
+        obstacle = _or(obstacle, _any_byte_in(x, config.obstacle_classes))
+        drivable = _or(drivable, _any_byte_in(x, config.drivable_classes))
+    code = (obstacle != 0).view(np.uint8)
+    code |= (drivable != 0).view(np.uint8) << 1
+    return code
+
+
+def bev_masks_reference(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Plain numpy formulation of :func:`bev_masks` (class look-up table per voxel)."""
+    z_lo, z_hi = height_band(occ.shape[-1], config)
+    band = occ[..., z_lo:z_hi]
+    obstacle = np.isin(band, config.obstacle_classes).any(axis=-1)
+    drivable = np.isin(band, config.drivable_classes).any(axis=-1)
+    return obstacle, drivable
+
+
+def height_band(nz: int, config: CostMapConfig) -> tuple[int, int]:
+    """[lo, hi) of the voxel layers whose centres lie in [z_min, z_max] (ego frame)."""
+    centers = config.source_grid_min[2] + config.source_voxel_size * (np.arange(nz) + 0.5)
+    sel = np.flatnonzero((centers >= config.z_min - 1e-9) & (centers <= config.z_max + 1e-9))
+    if sel.size == 0:
+        raise ConfigError(
+            f"CostMapConfig: height band [{config.z_min}, {config.z_max}] m holds no voxel "
+            f"centre of the {nz}-layer source grid"
+        )
+    return int(sel[0]), int(sel[-1]) + 1
+
+
+def _or(acc, x):
+    return x if acc is None else acc | x
+
+
+def _class_runs(classes: tuple[int, ...]) -> list[tuple[int, int]]:
+    """Sorted class ids as maximal runs of consecutive ids [(first, last), ...]."""
+    runs: list[tuple[int, int]] = []
+    for c in sorted(classes):
+        if runs and c == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], c)
+        else:
+            runs.append((c, c))
+    return runs
+
+
+def _any_byte_in(x: np.ndarray, classes: tuple[int, ...]) -> np.ndarray:
+    """Per uint64 word of x (...,): non-zero iff some byte's value is in ``classes``
+    (ids 0..127; bytes of 255 never match). Bit-twiddling 'hasless' / 'hasbetween':
+    exact for the any-byte question, whatever the borrows do to the other bytes."""
+    out = np.zeros(x.shape, dtype=np.uint64)
+    if not classes:
+        return out
+    not_x = ~x
+    low7 = None
+    for first, last in _class_runs(classes):
+        if first == 0:  # some byte < last + 1
+            hit = x - _ONES * np.uint64(last + 1)
+            hit &= not_x
+        else:  # some byte with first - 1 < byte < last + 1
+            if low7 is None:
+                low7 = x & _LOW7
+            hit = _ONES * np.uint64(127 + last + 1) - low7
+            hit &= not_x
+            hit &= low7 + _ONES * np.uint64(127 - (first - 1))
+        out |= hit
+    out &= _HIGH
+    return out
+
+
+# --- 2. warp ------------------------------------------------------------------------
+
+
+def warp_bev(
+    code_src: np.ndarray, poses: np.ndarray, config: CostMapConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour inverse warp of BEV codes (K, X, Y) uint8 (bit 0 obstacle,
+    bit 1 drivable; frame k in its ego frame) onto the planning-frame output grid:
+    obstacle and drivable masks (K, H, W) bool (module docstring)."""
+    k, nx, ny = code_src.shape
+    h, w = config.shape
+    scale = float(1 << _FIXED_BITS) / config.source_voxel_size
+    x = config.x_range[0] + config.resolution * (np.arange(h) + 0.5)  # (H,) planning frame
+    y = config.y_range[0] + config.resolution * (np.arange(w) + 0.5)  # (W,)
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])[:, None]  # (K, 1)
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx = x[None, :] - poses[:, 0, 3][:, None]  # (K, H)
+    dy = y[None, :] - poses[:, 1, 3][:, None]  # (K, W)
+    # p_ego_k = R_k^T (p_plan - t_k): source index = (p_ego_k - grid_min) / voxel, the
+    # sum of a term in i and a term in j, each rounded to fixed point.
+    u_i = np.rint((c * dx - config.source_grid_min[0]) * scale).astype(np.int32)  # (K, H)
+    u_j = np.rint(s * dy * scale).astype(np.int32)  # (K, W)
+    v_i = np.rint((-s * dx - config.source_grid_min[1]) * scale).astype(np.int32)
+    v_j = np.rint(c * dy * scale).astype(np.int32)
+    ix = u_i[:, :, None] + u_j[:, None, :]  # (K, H, W) fixed point
+    ix >>= _FIXED_BITS  # arithmetic shift = floor
+    iy = v_i[:, :, None] + v_j[:, None, :]
+    iy >>= _FIXED_BITS
+    valid = ix.view(np.uint32) < nx  # negative indices wrap to huge unsigned values
+    valid &= iy.view(np.uint32) < ny
+    ix *= ny
+    ix += iy
+    ix += (np.arange(k, dtype=np.int32) * (nx * ny))[:, None, None]
+    sentinel = k * nx * ny  # one extra cell: outside the source grid
+    np.copyto(ix, sentinel, where=~valid)
+    table = np.empty(sentinel + 1, dtype=np.uint8)
+    table[:sentinel] = code_src.reshape(-1)
+    table[sentinel] = _DRIVABLE_BIT  # unknown: free and drivable
+    code = np.take(table, ix)
+    obstacle = (code & _OBSTACLE_BIT).view(bool)
+    drivable = (code >> 1).view(bool)
+    return obstacle, drivable
+
+
+# --- validation ---------------------------------------------------------------------
+
+
+def _validate_occ(occ) -> np.ndarray:
+    if not isinstance(occ, np.ndarray):
+        raise DataError(f"build_costmaps: occ must be a numpy array, got {type(occ).__name__}")
+    if occ.dtype != np.uint8:
+        raise DataError(f"build_costmaps: occ dtype {occ.dtype}, expected uint8 class ids")
+    if occ.ndim != 4 or min(occ.shape) == 0:
+        raise DataError(
+            f"build_costmaps: occ shape {occ.shape}, expected (K, X, Y, Z) with K >= 1, e.g. "
+            f"(6, {GRID_SHAPE[0]}, {GRID_SHAPE[1]}, {GRID_SHAPE[2]})"
+        )
+    top = int(occ.max())
+    if top >= NUM_CLASSES:
+        raise DataError(f"build_costmaps: occ holds class id {top}, expected 0..{NUM_CLASSES - 1}")
+    return occ
+
+
+def _validate_poses(poses, k: int) -> np.ndarray:
+    poses = _as_array(poses, "build_costmaps: poses", np.float64, shape=(k, 4, 4))
+    rot = poses[:, :3, :3]
+    ortho = np.abs(np.einsum("kji,kjl->kil", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(rot)
+    last = np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    bad = np.flatnonzero((ortho > RIGID_TOL) | (np.abs(det - 1) > RIGID_TOL) | (last > RIGID_TOL))
+    if bad.size:
+        raise DataError(
+            f"build_costmaps: poses[{bad.tolist()}] are not rigid transforms T_plan_ego_k "
+            f"(need R^T R = I, det R = 1, last row 0 0 0 1 within {RIGID_TOL})"
+        )
+    far = np.flatnonzero(np.abs(poses[:, :2, 3]).max(axis=1) > MAX_POSE_TRANSLATION)
+    if far.size:
+        raise DataError(
+            f"build_costmaps: poses[{far.tolist()}] translate by more than "
+            f"{MAX_POSE_TRANSLATION} m: expected T_plan_ego_k within one planning horizon "
+            "(global poses passed by mistake?)"
+        )
+    return poses

@@ -1,0 +1,146 @@
+"""Signed distance fields on BEV grids, and their gradients.
+
+Convention (shared by every cost-map field): for a region R given as a mask of
+cells, the signed distance of a cell is ``resolution * (d - 0.5)`` outside R and
+``-resolution * (d - 0.5)`` inside, where ``d`` is the exact Euclidean distance
+[cells] between the cell's centre and the nearest cell centre on the other side
+(in R for a cell outside, outside R for a cell inside). The half-cell shift puts
+the zero level of the bilinear interpolant on the boundary between an R cell and
+a non-R cell: exact for grid-aligned edges, within half a cell otherwise. Values
+saturate at +-clip. Cells beyond the grid border belong to neither side.
+
+The fast path (:func:`signed_distance`) computes the distance only up to the clip
+radius, with uint8 arithmetic vectorised over all maps at once:
+
+1. along axis 1 (y), the 1D distance to the nearest target cell, capped at
+   ``r + 1`` cells, by doubling (shifts 1, 2, 4, ...: log2(r) passes);
+2. along axis 0 (x), ``d2(i) = min_{|di| <= r} g(i + di)^2 + di^2`` (2r passes);
+3. one table look-up turns (squared distance, side) into the clipped metres.
+
+It equals scipy's exact EDT wherever the distance is within the clip radius
+(tests check this). :func:`signed_distance_reference` is the independent scipy
+computation, also used when the clip radius exceeds what uint8 can hold.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+MAX_FAST_RADIUS = 10  # [cells] (r + 1)^2 + r^2 <= 255 and (r + 1)^2 < 128 keep uint8 exact
+_INSIDE_BIT = np.uint8(128)  # code bit marking a cell inside the region
+_CHUNK_MAPS = 8  # maps per block: keeps the uint8 working set in cache
+
+
+def clip_radius(resolution: float, clip: float) -> int:
+    """Cells of exact distance needed so that every farther cell saturates at ``clip`` [m]."""
+    return max(1, math.ceil(clip / resolution + 0.5))
+
+
+def signed_distance(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
+    """Signed distance [m] to the True region of masks (..., H, W) bool, > 0 outside.
+
+    Module docstring for the convention; saturates at +-clip [m]. A map with no
+    True cell is +clip everywhere, one with no False cell -clip. Returns float32
+    of the mask's shape.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    r = clip_radius(resolution, clip)
+    if r > MAX_FAST_RADIUS or mask.ndim < 2:
+        return signed_distance_reference(mask, resolution, clip)
+    maps = np.ascontiguousarray(mask.reshape((-1,) + mask.shape[-2:]))  # (N, H, W)
+    n = maps.shape[0]
+    targets = np.empty((2 * n,) + maps.shape[1:], dtype=bool)
+    targets[:n] = maps  # distance to the region, for cells outside it
+    np.logical_not(maps, out=targets[n:])  # distance to the outside, for cells inside
+    d2 = capped_squared_distance(targets, r)
+    code = d2[:n]
+    code |= d2[n:]  # one of the two is 0 in every cell
+    code |= maps.view(np.uint8) * _INSIDE_BIT
+    return np.take(_code_table(resolution, clip, r), code).reshape(mask.shape)
+
+
+def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
+    """The same field as :func:`signed_distance` from scipy's exact EDT (slow, for tests
+    and clip radii beyond the fast path)."""
+    from scipy import ndimage
+
+    mask = np.asarray(mask, dtype=bool)
+    flat = mask.reshape((-1,) + mask.shape[-2:])
+    out = np.empty(flat.shape, dtype=np.float64)
+    for n, m in enumerate(flat):
+        if not m.any():
+            out[n] = clip
+        elif m.all():
+            out[n] = -clip
+        else:
+            d_out = ndimage.distance_transform_edt(~m)
+            d_in = ndimage.distance_transform_edt(m)
+            out[n] = np.where(m, -resolution * (d_in - 0.5), resolution * (d_out - 0.5))
+    return np.clip(out, -clip, clip).astype(np.float32).reshape(mask.shape)
+
+
+def capped_squared_distance(targets: np.ndarray, r: int) -> np.ndarray:
+    """Squared Euclidean distance [cells^2] from each cell centre to the nearest True
+    cell of its map, for maps (N, H, W) bool; exact where <= r^2, otherwise some value
+    in (r^2, (r + 1)^2]. Returns uint8 (N, H, W). Needs 1 <= r <= MAX_FAST_RADIUS."""
+    if not 1 <= r <= MAX_FAST_RADIUS:
+        raise ValueError(f"capped_squared_distance: r = {r} outside 1..{MAX_FAST_RADIUS}")
+    n = targets.shape[0]
+    cap = np.uint8(r + 1)
+    out = np.empty(targets.shape, dtype=np.uint8)
+    shifted = np.empty((min(_CHUNK_MAPS, n),) + targets.shape[1:], dtype=np.uint8)
+    squared = np.empty_like(shifted)
+    for c0 in range(0, n, _CHUNK_MAPS):
+        g = out[c0 : c0 + _CHUNK_MAPS]  # (n_c, H, W)
+        m = g.shape[0]
+        a, g2 = shifted[:m], squared[:m]
+        # 1. 1D distance along axis 2 (y), capped at r + 1, by doubling.
+        np.multiply(~targets[c0 : c0 + m], cap, out=g, dtype=np.uint8, casting="unsafe")
+        s = 1
+        while s <= r:
+            np.add(g, np.uint8(s), out=a)
+            np.minimum(g[..., s:], a[..., :-s], out=g[..., s:])
+            np.minimum(g[..., :-s], a[..., s:], out=g[..., :-s])
+            s *= 2
+        # 2. min over offsets along axis 1 (x) of g^2 + di^2.
+        np.multiply(g, g, out=g2)
+        g[...] = g2
+        for di in range(1, r + 1):
+            np.add(g2, np.uint8(di * di), out=a)
+            np.minimum(g[:, di:], a[:, :-di], out=g[:, di:])
+            np.minimum(g[:, :-di], a[:, di:], out=g[:, :-di])
+    return out
+
+
+def _code_table(resolution: float, clip: float, r: int) -> np.ndarray:
+    """(256,) float32: code = squared distance [cells^2] | 128 if inside -> signed metres."""
+    d2 = np.arange(256) & 127
+    dist = np.clip(resolution * (np.sqrt(d2) - 0.5), 0.0, clip)
+    dist[d2 > r * r] = clip  # beyond the exact radius: saturated by construction of r
+    inside = np.arange(256) >= 128
+    return np.where(inside, -dist, dist).astype(np.float32)
+
+
+def grid_gradient(field: np.ndarray, resolution: float) -> np.ndarray:
+    """d field / d(x, y) of grids (..., H, W) on cells of ``resolution`` [m]: central
+    differences inside, one-sided at the border (as ``np.gradient``). H, W >= 2.
+    Returns (..., H, W, 2) float32, [field unit / m]."""
+    f = np.asarray(field, dtype=np.float32)
+    if f.ndim < 2 or f.shape[-1] < 2 or f.shape[-2] < 2:
+        raise ValueError(f"grid_gradient: need (..., H, W) with H, W >= 2, got {f.shape}")
+    out = np.empty(f.shape + (2,), dtype=np.float32)
+    gx, gy = out[..., 0], out[..., 1]
+    np.subtract(f[..., 2:, :], f[..., :-2, :], out=gx[..., 1:-1, :])
+    np.subtract(f[..., 1, :], f[..., 0, :], out=gx[..., 0, :])
+    np.subtract(f[..., -1, :], f[..., -2, :], out=gx[..., -1, :])
+    np.subtract(f[..., :, 2:], f[..., :, :-2], out=gy[..., :, 1:-1])
+    np.subtract(f[..., :, 1], f[..., :, 0], out=gy[..., :, 0])
+    np.subtract(f[..., :, -1], f[..., :, -2], out=gy[..., :, -1])
+    out *= np.float32(0.5 / resolution)
+    out[..., 0, :, 0] *= 2  # one-sided differences span one cell, not two
+    out[..., -1, :, 0] *= 2
+    out[..., :, 0, 1] *= 2
+    out[..., :, -1, 1] *= 2
+    return out
