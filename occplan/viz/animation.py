@@ -39,7 +39,12 @@ from occplan.viz.figures import class_legend_handles, new_figure
 from occplan.viz.views import SampleView, TrajectoryView
 
 GIF_DPI = 72
-GIF_PANEL_IN = 5.0  # [in] side of one panel
+GIF_PANEL_IN = 4.6  # [in] side of one (square) panel
+GIF_LEFT_IN = 0.75  # [in] room for the y-axis label
+GIF_GAP_IN = 0.85  # [in] between panels
+GIF_LEGEND_IN = 1.9  # [in] legend column
+GIF_BOTTOM_IN = 0.55  # [in] room for the x-axis label
+GIF_TOP_IN = 0.65  # [in] titles
 MAX_FPS = 30
 
 
@@ -138,7 +143,15 @@ def render_gif(view: SampleView, out_path: str | os.PathLike, fps: int = 2,
     elif window_mode is not None:
         raise DataError(f"render_gif: window must be 'auto' or None, got {window_mode!r}")
 
-    fig = new_figure(GIF_PANEL_IN * len(panels) + 2.0, GIF_PANEL_IN + 0.4)
+    # Fixed layout [in] (every frame must have the same size): square panels of
+    # GIF_PANEL_IN, margins for labels, a column for the legend on the right.
+    n = len(panels)
+    width = GIF_LEFT_IN + n * GIF_PANEL_IN + (n - 1) * GIF_GAP_IN + GIF_LEGEND_IN
+    height = GIF_BOTTOM_IN + GIF_PANEL_IN + GIF_TOP_IN
+    rects = [((GIF_LEFT_IN + p * (GIF_PANEL_IN + GIF_GAP_IN)) / width, GIF_BOTTOM_IN / height,
+              GIF_PANEL_IN / width, GIF_PANEL_IN / height) for p in range(n)]
+    legend_x = (GIF_LEFT_IN + n * GIF_PANEL_IN + (n - 1) * GIF_GAP_IN + 0.15) / width
+    fig = new_figure(width, height)
     writer = PillowWriter(fps=int(fps))
     with atomic_path(out_path) as tmp:
         gif_tmp = tmp.with_name(tmp.name + ".gif")  # Pillow picks the format by suffix
@@ -150,7 +163,7 @@ def render_gif(view: SampleView, out_path: str | os.PathLike, fps: int = 2,
                 warp_yaw = float(np.arctan2(warp[1, 0], warp[0, 0]))  # [rad]
                 bevs, lines = [], []
                 for p, (name, seq) in enumerate(panels):
-                    ax = fig.add_subplot(1, len(panels), p + 1)
+                    ax = fig.add_axes(rects[p])
                     bev = current_bev if seq is None else bev_semantics(seq[k])
                     bevs.append(bev)
                     draw_occupancy(ax, bev)
@@ -170,11 +183,9 @@ def render_gif(view: SampleView, out_path: str | os.PathLike, fps: int = 2,
                                    if panels[0][1] is None else [])
                 visible = [bev_in_window(b, window) for b in bevs]
                 fig.legend(handles=handles + class_legend_handles(*visible), loc="center left",
-                           bbox_to_anchor=(1.0 - 1.9 / fig.get_figwidth(), 0.5), fontsize=7,
-                           frameon=False)
+                           bbox_to_anchor=(legend_x, 0.5), fontsize=7, frameon=False)
                 fig.suptitle(f"{view.title or 'sample ' + view.token}: "
                              f"t = {(k + 1) * KEYFRAME_DT:g} s", fontsize=10)
-                fig.tight_layout(rect=(0.0, 0.0, 1.0 - 2.0 / fig.get_figwidth(), 0.96))
                 writer.grab_frame()
             writer.finish()
             os.replace(gif_tmp, tmp)

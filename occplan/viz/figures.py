@@ -71,6 +71,25 @@ def class_legend_handles(*bevs: np.ndarray) -> list[Patch]:
                   label=CLASS_NAMES[c]) for c in present]
 
 
+def legend_beside(fig: Figure, handles: list, right_of: Sequence, fontsize: float = 8) -> None:
+    """Lay ``fig`` out tightly, then put a legend just right of the ``right_of`` axes.
+
+    Equal-aspect BEV axes shrink inside their layout box, so the legend is
+    placed from the drawn extent of those axes (labels and colour bars
+    included), not from the figure edge; ``bbox_inches="tight"`` then crops
+    the unused width.
+    """
+    fig.tight_layout()
+    renderer = fig.canvas.get_renderer()
+    right = 0.0
+    for ax in right_of:
+        ax.apply_aspect()
+        bbox = ax.get_tightbbox(renderer)
+        right = max(right, fig.transFigure.inverted().transform((bbox.x1, bbox.y1))[0])
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(right + 0.005, 0.5),
+               fontsize=fontsize, frameon=False)
+
+
 def _step_of(step: int, num_steps: int) -> int:
     if not isinstance(step, (int, np.integer)) or not 0 <= int(step) < num_steps:
         raise DataError(f"step: expected an int in 0..{num_steps - 1}, got {step!r}")
@@ -107,7 +126,8 @@ def render_sample(view: SampleView, out_path: str | os.PathLike, step: int = 5,
     step = _step_of(step, max(horizon, 6))
     bev = bev_semantics(view.current_occ)
     panels = 2 if view.costmaps is not None else 1
-    fig = new_figure(PANEL_SIZE_IN * panels + 2.4, PANEL_SIZE_IN + 0.5)
+    # The legend goes beside the axes; bbox_inches="tight" widens the saved image for it.
+    fig = new_figure(PANEL_SIZE_IN * panels + (1.0 if panels > 1 else 0.0), PANEL_SIZE_IN + 0.5)
     axes = [fig.add_subplot(1, panels, i + 1) for i in range(panels)]
     extent = draw_occupancy(axes[0], bev)
     if window == "auto":
@@ -138,16 +158,14 @@ def render_sample(view: SampleView, out_path: str | os.PathLike, step: int = 5,
         image = draw_costmap(axes[1], view.costmaps, k)
         map_time = float(np.asarray(view.costmaps.times)[k])
         setup_bev_axes(axes[1], extent, f"cost map: SDF at t = {map_time:g} s, "
-                       f"footprints at step {step + 1}")
+                       f"footprints at {t_s:g} s")
         draw_all(axes[1], lambda traj: [step] if step < traj.num_steps else [])
-        bar = fig.colorbar(image, ax=axes[1], fraction=0.04, pad=0.02)
+        bar = fig.colorbar(image, ax=axes[1], fraction=0.04, pad=0.02, shrink=0.85)
         bar.set_label("signed distance to obstacles [m]")
     handles = lines + [Patch(facecolor="#333333", label="ego now")]
     handles += class_legend_handles(bev_in_window(bev, extent))
-    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.995, 0.5),
-               fontsize=8, frameon=False)
     fig.suptitle(view.title or f"sample {view.token}", fontsize=11)
-    fig.tight_layout()
+    legend_beside(fig, handles, [bar.ax if view.costmaps is not None else axes[-1]])
     return save_figure(fig, out_path)
 
 
@@ -193,7 +211,7 @@ def render_forecast_strip(forecast_occ: np.ndarray, gt_occ: np.ndarray,
     cols = len(steps)
     size = 3.2
     fig = new_figure(size * cols + 2.0, 2 * size + 0.6)
-    bevs = []
+    bevs, right_axes = [], []
     for col, (t, k) in enumerate(steps):
         for row, (name, seq) in enumerate((("forecast", forecast_occ), ("GT", gt_occ))):
             ax = fig.add_subplot(2, cols, row * cols + col + 1)
@@ -210,11 +228,11 @@ def render_forecast_strip(forecast_occ: np.ndarray, gt_occ: np.ndarray,
                 ax.set_ylabel("")
             if row == 0:
                 ax.set_xlabel("")
-    fig.legend(handles=class_legend_handles(*bevs), loc="center left",
-               bbox_to_anchor=(0.995, 0.5), fontsize=8, frameon=False)
+            if col == cols - 1:
+                right_axes.append(ax)
     fig.suptitle("occupancy forecast vs ground truth (each frame in its own ego frame)",
                  fontsize=11)
-    fig.tight_layout()
+    legend_beside(fig, class_legend_handles(*bevs), right_axes)
     return save_figure(fig, out_path)
 
 
