@@ -24,6 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
     from occplan.data import cli as data_cli
 
     data_cli.register(sub)
+    from worldmodel.train import cli as train_cli
+
+    train_cli.register(sub)
     return parser
 
 
