@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from worldmodel.train.run import RunArgs, check_paths, train_tokenizer, train_worldmodel
-
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="model config (configs/worldmodel/*.yaml)")
@@ -38,7 +36,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _args(ns: argparse.Namespace) -> RunArgs:
+def _args(ns: argparse.Namespace):
+    # imported here so that `occplan --help` does not load torch and the model code
+    from worldmodel.train.run import RunArgs, check_paths
+
     args = RunArgs(
         model_config=ns.config, train_config=ns.train_config, data_root=ns.data_root,
         infos=ns.infos, out=ns.out, val_data_root=ns.val_data_root, val_infos=ns.val_infos,
@@ -55,11 +56,15 @@ def _print(metrics: dict[str, float]) -> None:
 
 
 def _run_tokenizer(ns: argparse.Namespace) -> int:
+    from worldmodel.train.run import train_tokenizer
+
     _print(train_tokenizer(_args(ns)))
     return 0
 
 
 def _run_worldmodel(ns: argparse.Namespace) -> int:
+    from worldmodel.train.run import train_worldmodel
+
     _print(train_worldmodel(_args(ns)))
     return 0
 
