@@ -1,0 +1,368 @@
+"""OSQP back end: sequential convex programming (SQP) with a trust region.
+
+Each iteration linearises, around the current iterate (a dynamically
+consistent roll-out of the current controls), the bicycle dynamics (LTV:
+``x_{k+1} = A_k x_k + B_k u_k + c_k``), the SDF clearance of every disc, the
+off-road distance and the lateral acceleration, and solves one QP:
+
+variables ``z = [x_0..x_N (5 each), u_0..u_{N-1} (2 each), s (N*D), b (N*D),
+e (N*D), l (N)]`` with s the L1 clearance slack, b the soft-clearance
+excess, e the off-road excess and l the lateral-acceleration excess; rows:
+
+* dynamics (5N, equalities);
+* one identity row per variable: start state fixed, trust region on x, y, yaw
+  intersected with the hard speed / steering bounds (and what is reachable from
+  the start), control bounds, excess variables >= 0;
+* clearance ``sdf_lin + s >= radius + safety_margin`` and
+  ``sdf_lin + b >= radius + clearance_buffer`` (N*D each);
+* off-road ``e - offroad_lin >= 0`` (N*D);
+* lateral ``|lat_lin| - l <= max_lateral_accel`` (2N).
+
+The cost is quadratic with constant Hessian (it depends only on the config),
+so P is set once; the sparsity of A is fixed at setup and only its values
+(``update(Ax=...)``), q, l and u change. The QP's controls are saturated and
+rolled out through the model; the step is accepted if the true cost
+(:func:`controllers.problem.evaluate_cost`) decreases, else the trust region
+shrinks. The solve stops when the decrease is below
+``tolerance * cost + cost_tolerance`` (status ``solved``), after
+``max_iterations`` QPs (``max_iterations``) or past ``time_limit`` (``time_limit``).
+All linearisation is vectorised numpy.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from controllers.problem import (
+    STATUS_INFEASIBLE_START,
+    STATUS_MAX_ITERATIONS,
+    STATUS_SOLVED,
+    STATUS_SOLVER_ERROR,
+    STATUS_TIME_LIMIT,
+    MPCConfig,
+    MPCResult,
+    Problem,
+    default_footprint,
+    evaluate_cost,
+    finalize,
+    initial_start_blocked,
+    make_problem,
+    reachable_bounds,
+    track_reference,
+)
+from controllers.vehicle import (
+    CONTROL_DIM,
+    IACCEL,
+    ISTEER,
+    ISTEER_RATE,
+    IV,
+    IX,
+    IY,
+    IYAW,
+    STATE_DIM,
+    VehicleState,
+    bicycle_step_jacobians,
+    saturate_controls,
+)
+from occplan.errors import SolverError
+
+# Structural non-zeros of the bicycle step Jacobians (row = next state, col = state/control).
+_A_PATTERN = ((IX, IX), (IX, IYAW), (IX, IV), (IX, ISTEER), (IY, IY), (IY, IYAW), (IY, IV),
+              (IY, ISTEER), (IYAW, IYAW), (IYAW, IV), (IYAW, ISTEER), (IV, IV),
+              (ISTEER, ISTEER))  # fmt: skip
+_B_PATTERN = ((IX, IACCEL), (IX, ISTEER_RATE), (IY, IACCEL), (IY, ISTEER_RATE),
+              (IYAW, IACCEL), (IYAW, ISTEER_RATE), (IV, IACCEL), (ISTEER, ISTEER_RATE))  # fmt: skip
+_INF = np.inf
+# Trust radii never shrink below these (x, y [m]; yaw [rad]); a rejected step at the floor ends.
+_MIN_TRUST_POSITION = 0.05
+_MIN_TRUST_YAW = 0.01
+# Lateral shifts [m] tried for the first linearisation point of a path in conflict,
+# ramped in over _SHIFT_RAMP [s].
+_SHIFTS = (-3.0, -1.5, 1.5, 3.0)
+_SHIFT_RAMP = 1.0
+# [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
+# tolerance so that the rolled-out plan clears the true margin.
+_QP_MARGIN_PAD = 0.03
+# OSQP statuses whose solution is used.
+_QP_OK = ("solved", "solved inaccurate", "maximum iterations reached")
+
+
+class OSQPController:
+    """MPC by SQP on OSQP. ``setup`` builds the QP structure once; ``solve`` per plan."""
+
+    backend = "osqp"
+
+    def __init__(self, config: MPCConfig):
+        self.config = config
+        self.footprint = default_footprint(config)
+        self._solver = None
+        self.setup(config)
+
+    # --- structure ----------------------------------------------------------------
+
+    def setup(self, config: MPCConfig) -> None:
+        """Index layout, constant P, A's sparsity and the OSQP workspace."""
+        self.config = config
+        n, d = config.num_steps, self.footprint.offsets.shape[0]
+        dt, w = config.dt, config.weights
+        self.n, self.d = n, d
+        nx, nu, nd = (n + 1) * STATE_DIM, n * CONTROL_DIM, n * d
+        self.ix_u = nx
+        self.ix_s = nx + nu
+        self.ix_b = self.ix_s + nd
+        self.ix_e = self.ix_b + nd
+        self.ix_l = self.ix_e + nd
+        self.nz = self.ix_l + n
+        nz = self.nz
+
+        # P (upper triangle) and the constant part of q.
+        diag = np.zeros(nz)
+        xs = np.arange(1, n + 1) * STATE_DIM
+        diag[xs + IX] = diag[xs + IY] = 2 * dt * w.position
+        diag[xs[-1] + IX] += 2 * w.terminal
+        diag[xs[-1] + IY] += 2 * w.terminal
+        diag[xs + IYAW] = 2 * dt * w.yaw
+        diag[xs + IV] = 2 * dt * w.speed
+        ua = self.ix_u + np.arange(n) * CONTROL_DIM + IACCEL
+        ur = self.ix_u + np.arange(n) * CONTROL_DIM + ISTEER_RATE
+        diag[ua] = 2 * dt * w.accel
+        diag[ur] = 2 * dt * w.steer_rate
+        rows, cols, vals = [np.arange(nz)], [np.arange(nz)], [diag]
+        for idx, weight in ((ua, w.jerk), (ur, w.steer_accel)):
+            c = 2 * weight / dt  # dt * weight * (du / dt)^2, times 2 for the 1/2 z'Pz form
+            np.add.at(diag, idx[:-1], c)
+            np.add.at(diag, idx[1:], c)
+            rows.append(idx[:-1])
+            cols.append(idx[1:])
+            vals.append(np.full(n - 1, -c))
+        s_, b_, e_ = (np.arange(nd) + o for o in (self.ix_s, self.ix_b, self.ix_e))
+        diag[b_] = 2 * dt * w.clearance
+        diag[e_] = 2 * dt * w.offroad
+        diag[self.ix_l + np.arange(n)] = 2 * dt * w.lateral
+        P = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(nz, nz)).tocsc()  # fmt: skip
+        self.q0 = np.zeros(nz)
+        self.q0[s_] = w.slack
+
+        # A: blocks in a fixed order; `_a_values` fills the same order.
+        k = np.arange(n)
+        a_r = np.array([p[0] for p in _A_PATTERN])
+        a_c = np.array([p[1] for p in _A_PATTERN])
+        b_r = np.array([p[0] for p in _B_PATTERN])
+        b_c = np.array([p[1] for p in _B_PATTERN])
+        blocks_r, blocks_c = [], []
+        # dynamics rows 0 .. 5N-1: row 5k + i
+        blocks_r += [(STATE_DIM * k[:, None] + a_r).ravel(), (STATE_DIM * k[:, None] + b_r).ravel(),
+                     (STATE_DIM * k[:, None] + np.arange(STATE_DIM)).ravel()]  # fmt: skip
+        blocks_c += [(STATE_DIM * k[:, None] + a_c).ravel(),
+                     (self.ix_u + CONTROL_DIM * k[:, None] + b_c).ravel(),
+                     (STATE_DIM * (k[:, None] + 1) + np.arange(STATE_DIM)).ravel()]  # fmt: skip
+        r0 = STATE_DIM * n
+        self.row_id = r0  # identity rows
+        blocks_r.append(r0 + np.arange(nz))
+        blocks_c.append(np.arange(nz))
+        r1 = r0 + nz
+        self.row_clear, self.row_buf, self.row_off = r1, r1 + nd, r1 + 2 * nd
+        self.row_lat = r1 + 3 * nd
+        m = self.row_lat + 2 * n
+        self.m = m
+        # clearance / buffer / off-road rows: (x, y, yaw) of state k+1 and the excess variable
+        kd = np.repeat(k, d)  # step index of each (k, j), step-major
+        state_cols = (STATE_DIM * (kd[:, None] + 1) + np.array([IX, IY, IYAW])).ravel()
+        for row0, var0 in ((self.row_clear, self.ix_s), (self.row_buf, self.ix_b),
+                           (self.row_off, self.ix_e)):  # fmt: skip
+            blocks_r += [np.repeat(row0 + np.arange(nd), 3), row0 + np.arange(nd)]
+            blocks_c += [state_cols, var0 + np.arange(nd)]
+        # lateral rows: (v, steer) of state k+1 and l_k, two rows per step
+        lat_cols = (STATE_DIM * (k[:, None] + 1) + np.array([IV, ISTEER])).ravel()
+        for row0 in (self.row_lat, self.row_lat + n):
+            blocks_r += [np.repeat(row0 + k, 2), row0 + k]
+            blocks_c += [lat_cols, self.ix_l + k]
+        rows = np.concatenate(blocks_r)
+        cols = np.concatenate(blocks_c)
+        order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
+                              shape=(m, nz)).tocsc()  # fmt: skip
+        if order.nnz != rows.size:
+            raise SolverError("OSQP back end: duplicate entries in the constraint pattern")
+        self._perm = order.data.astype(np.int64) - 1  # CSC position -> COO position
+        self._A = order
+        self._ones_id = np.ones(nz)
+        opts = self.config.osqp
+        settings = dict(verbose=False, warm_starting=True, polishing=False, rho=opts.qp_rho,
+                        max_iter=opts.qp_max_iter, eps_abs=opts.qp_eps, eps_rel=opts.qp_eps,
+                        adaptive_rho=True, check_termination=10)  # fmt: skip
+        A0 = order.copy()
+        A0.data = np.ones_like(A0.data)
+        l0 = np.zeros(m)
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=sp.triu(P, format="csc"), q=self.q0, A=A0, l=l0, u=l0 + 1.0,
+                           **settings)  # fmt: skip
+        self._P = P
+
+    # --- per iteration --------------------------------------------------------------
+
+    def _linearise(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, trust: tuple):
+        """A values (CSC order), l, u (m,) of the QP around the iterate (states, controls)."""
+        cfg, lim, fp = self.config, self.config.limits, self.footprint
+        n, d, dt = self.n, self.d, cfg.dt
+        nxt, Aj, Bj = bicycle_step_jacobians(xbar[:-1], ubar, dt, lim.wheelbase)
+        a_r = [p[0] for p in _A_PATTERN]
+        a_c = [p[1] for p in _A_PATTERN]
+        b_r = [p[0] for p in _B_PATTERN]
+        b_c = [p[1] for p in _B_PATTERN]
+        c_aff = (np.einsum("kij,kj->ki", Aj, xbar[:-1]) + np.einsum("kij,kj->ki", Bj, ubar)
+                 - nxt)  # fmt: skip  # A x + B u - f: the dynamics rows equal this
+        sdf, grad, offd, offg, _ = pb.fields(xbar)  # (N, D), (N, D, 2), ...
+        yaw = xbar[1:, IYAW][:, None]
+        off = fp.offsets[None, :]
+        dcx, dcy = -off * np.sin(yaw), off * np.cos(yaw)  # d centre / d yaw (N, D)
+        g_yaw = grad[..., 0] * dcx + grad[..., 1] * dcy
+        o_yaw = offg[..., 0] * dcx + offg[..., 1] * dcy
+        gcoef = np.stack([grad[..., 0], grad[..., 1], g_yaw], axis=-1).reshape(-1, 3)  # (ND, 3)
+        ocoef = np.stack([offg[..., 0], offg[..., 1], o_yaw], axis=-1).reshape(-1, 3)
+        xyz = np.repeat(xbar[1:, [IX, IY, IYAW]], d, axis=0)  # (ND, 3)
+        g_aff = np.sum(gcoef * xyz, axis=1) - sdf.ravel()  # g_lin = gcoef . x - g_aff
+        o_aff = np.sum(ocoef * xyz, axis=1) - offd.ravel()
+        v, st = xbar[1:, IV], xbar[1:, ISTEER]
+        tn = np.tan(st)
+        lat = v * v * tn / lim.wheelbase
+        lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
+        l_aff = lv * v + ls * st - lat
+        ones_nd, ones_n = np.ones(n * d), np.ones(n)
+        lat_coef = np.stack([lv, ls], axis=-1).ravel()
+        vals = np.concatenate([
+            Aj[:, a_r, a_c].ravel(), Bj[:, b_r, b_c].ravel(), -np.ones(n * STATE_DIM),
+            self._ones_id,
+            gcoef.ravel(), ones_nd, gcoef.ravel(), ones_nd, -ocoef.ravel(), ones_nd,
+            lat_coef, -ones_n, lat_coef, ones_n,
+        ])  # fmt: skip
+        Ax = vals[self._perm]
+
+        lo = np.empty(self.m)
+        hi = np.empty(self.m)
+        nd = n * d
+        lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
+        # identity rows: variable bounds
+        r0 = self.row_id
+        xlo = np.full((n + 1, STATE_DIM), -_INF)
+        xhi = np.full((n + 1, STATE_DIM), _INF)
+        xlo[0] = xhi[0] = pb.x0
+        tp, ty = trust
+        xlo[1:, IX], xhi[1:, IX] = xbar[1:, IX] - tp, xbar[1:, IX] + tp
+        xlo[1:, IY], xhi[1:, IY] = xbar[1:, IY] - tp, xbar[1:, IY] + tp
+        xlo[1:, IYAW], xhi[1:, IYAW] = xbar[1:, IYAW] - ty, xbar[1:, IYAW] + ty
+        blo, bhi = self._bounds  # (N, 2) for (v, steer)
+        xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
+        xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
+        nx = (n + 1) * STATE_DIM
+        lo[r0 : r0 + nx], hi[r0 : r0 + nx] = xlo.ravel(), xhi.ravel()
+        ulo = np.tile([lim.min_accel, -lim.max_steer_rate], n)
+        uhi = np.tile([lim.max_accel, lim.max_steer_rate], n)
+        lo[r0 + nx : r0 + self.ix_s], hi[r0 + nx : r0 + self.ix_s] = ulo, uhi
+        lo[r0 + self.ix_s : r0 + self.nz], hi[r0 + self.ix_s : r0 + self.nz] = 0.0, _INF
+        rad = fp.radius
+        lo[self.row_clear : self.row_clear + nd] = rad + cfg.safety_margin + _QP_MARGIN_PAD + g_aff
+        lo[self.row_buf : self.row_buf + nd] = rad + cfg.clearance_buffer + g_aff
+        lo[self.row_off : self.row_off + nd] = -o_aff
+        hi[self.row_clear : self.row_lat] = _INF
+        rl = self.row_lat
+        lo[rl : rl + n], hi[rl : rl + n] = -_INF, lim.max_lateral_accel + l_aff
+        lo[rl + n : rl + 2 * n], hi[rl + n : rl + 2 * n] = -lim.max_lateral_accel + l_aff, _INF
+        return Ax, lo, hi
+
+    def _q(self, pb: Problem) -> np.ndarray:
+        """Linear cost: tracking targets (constant per solve) and the slack weight."""
+        cfg, w = self.config, self.config.weights
+        n, dt = self.n, cfg.dt
+        q = self.q0.copy()
+        xs = np.arange(1, n + 1) * STATE_DIM
+        ref = pb.ref
+        q[xs + IX] = -2 * dt * w.position * ref[:, 0]
+        q[xs + IY] = -2 * dt * w.position * ref[:, 1]
+        q[xs[-1] + IX] -= 2 * w.terminal * ref[-1, 0]
+        q[xs[-1] + IY] -= 2 * w.terminal * ref[-1, 1]
+        q[xs + IYAW] = -2 * dt * w.yaw * ref[:, 2]
+        q[xs + IV] = -2 * dt * w.speed * ref[:, 3]
+        return q
+
+    def _best_shift(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, jbar: float
+                    ) -> np.ndarray:  # fmt: skip
+        """The lowest-cost of xbar and its copies shifted sideways (perpendicular to the
+        heading, ramped in over _SHIFT_RAMP s). States (N+1, 5); not dynamically consistent."""
+        t = self.config.dt * np.arange(self.n + 1)
+        ramp = np.minimum(t / _SHIFT_RAMP, 1.0)
+        normal = np.stack([-np.sin(xbar[:, IYAW]), np.cos(xbar[:, IYAW])], axis=-1)
+        best, best_j = xbar, jbar
+        for shift in _SHIFTS:
+            cand = xbar.copy()
+            cand[:, :2] += (shift * ramp)[:, None] * normal
+            terms, _ = evaluate_cost(pb, cand, ubar)
+            j = sum(terms.values())
+            if j < best_j:
+                best, best_j = cand, j
+        return best
+
+    # --- solve ----------------------------------------------------------------------
+
+    def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
+              warm_start: MPCResult | None = None) -> MPCResult:  # fmt: skip
+        """Plan from ``initial_state`` along ``reference`` (6, 3) rear-axle poses (ego frame)
+        at 0.5 .. 3.0 s on ``costmaps``; see :class:`controllers.problem.MPCResult`."""
+        t0 = time.perf_counter()
+        cfg, opts = self.config, self.config.osqp
+        pb = make_problem(cfg, self.footprint, initial_state, reference, costmaps)
+        if initial_start_blocked(pb):
+            return finalize(pb, STATUS_INFEASIBLE_START, None, 0, t0, False)
+        self._bounds = reachable_bounds(pb.x0, self.n, cfg.dt, cfg.limits)
+        if warm_start is not None and warm_start.controls.shape == (self.n, CONTROL_DIM):
+            ubar, xbar = saturate_controls(pb.x0, warm_start.controls, cfg.dt, cfg.limits)
+        else:
+            xbar, ubar = track_reference(pb)
+        terms, slack = evaluate_cost(pb, xbar, ubar)
+        jbar = sum(terms.values())
+        # Linearisation point of the first QP: the iterate, or, when it is in conflict,
+        # the best of laterally shifted copies (breaks the symmetry of an obstacle
+        # centred on the path, where the SDF gradient has no lateral component).
+        x_lin, u_lin = xbar, ubar
+        if slack > 0.0:
+            x_lin = self._best_shift(pb, xbar, ubar, jbar)
+        q = self._q(pb)
+        self._solver.update(q=q)
+        trust = (opts.trust_position, opts.trust_yaw)
+        status, it = STATUS_MAX_ITERATIONS, 0
+        while it < opts.max_iterations:
+            if time.perf_counter() - t0 > opts.time_limit:
+                status = STATUS_TIME_LIMIT
+                break
+            Ax, lo, hi = self._linearise(pb, x_lin, u_lin, trust)
+            self._solver.update(Ax=Ax, l=lo, u=hi)
+            res = self._solver.solve()
+            it += 1
+            if res.info.status not in _QP_OK or res.x is None or not np.all(np.isfinite(res.x)):
+                status = STATUS_SOLVER_ERROR
+                break
+            u_qp = res.x[self.ix_u : self.ix_s].reshape(self.n, CONTROL_DIM)
+            u_new, x_new = saturate_controls(pb.x0, u_qp, cfg.dt, cfg.limits)
+            terms, _ = evaluate_cost(pb, x_new, u_new)
+            j_new = sum(terms.values())
+            actual = jbar - j_new
+            if actual > 0:
+                xbar, ubar, jbar = x_new, u_new, j_new
+                if actual < opts.tolerance * abs(jbar) + opts.cost_tolerance:
+                    status = STATUS_SOLVED
+                    break
+            else:
+                if trust[0] <= _MIN_TRUST_POSITION and trust[1] <= _MIN_TRUST_YAW:
+                    status = STATUS_SOLVED  # no descent left inside the smallest trust region
+                    break
+                trust = (max(trust[0] * opts.trust_shrink, _MIN_TRUST_POSITION),
+                         max(trust[1] * opts.trust_shrink, _MIN_TRUST_YAW))  # fmt: skip
+            x_lin, u_lin = xbar, ubar
+        candidate_ok = it > 0 and status != STATUS_SOLVER_ERROR
+        if status == STATUS_SOLVER_ERROR and it > 1:
+            candidate_ok = True  # the last accepted iterate predates the failed QP
+        return finalize(pb, status, ubar if it > 0 else None, it, t0, candidate_ok)

@@ -1,0 +1,441 @@
+"""The MPC problem both back ends solve: configuration, cost, result, fallback.
+
+Planning frame: the current EGO frame (x forward, y left); every pose is the
+rear axle. Steps k = 0..N at ``t_k = k * dt``; state k = 0 is the given start.
+
+Cost (running terms are integrals: each step's value is multiplied by ``dt``,
+so the weights do not depend on the step size), summed over k = 1..N for
+states and k = 0..N-1 for controls:
+
+* ``tracking``: ``w_position |p_k - p_ref_k|^2 + w_yaw (yaw_k - yaw_ref_k)^2
+  + w_speed (v_k - v_ref_k)^2``, plus ``w_terminal |p_N - p_ref_N|^2`` (not dt-scaled);
+* ``effort``: ``w_accel a^2 + w_steer_rate r^2``;
+* ``smoothness``: ``w_jerk ((a_k - a_{k-1}) / dt)^2 + w_steer_accel ((r_k - r_{k-1}) / dt)^2``;
+* ``lateral``: ``w_lateral max(0, |v^2 tan(steer) / L| - max_lateral_accel)^2`` (the soft limit);
+* ``clearance``: ``w_clearance max(0, radius + clearance_buffer - sdf(c_kj))^2``
+  over discs j (a soft preference for room around the car);
+* ``offroad``: ``w_offroad max(0, offroad(c_kj))^2`` (signed distance [m] of a disc
+  centre outside the drivable area, ``CostMaps.offroad_lookup``);
+* ``slack``: ``w_slack * sum_kj s_kj`` (L1, not dt-scaled) where the constraint
+  ``sdf(c_kj) + s_kj >= radius + safety_margin``, ``s_kj >= 0`` keeps the problem
+  always feasible; ``slack_max = max s_kj`` [m] > 0 is an unresolved conflict.
+
+Both back ends report ``cost_terms`` evaluated by :func:`evaluate_cost` on the
+returned plan with the bilinear cost-map lookup, so their numbers compare.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.lookup import DiscLookup
+from controllers.reference import interpolate_reference, waypoint_times
+from controllers.vehicle import (
+    CONTROL_DIM,
+    IACCEL,
+    ISTEER,
+    ISTEER_RATE,
+    IV,
+    IYAW,
+    STATE_DIM,
+    Footprint,
+    VehicleLimits,
+    VehicleState,
+    footprint_discs,
+    lateral_accel,
+    saturate_controls,
+    saturated_step,
+)
+from occplan.constants import KEYFRAME_DT, NUM_FUTURE
+from occplan.costmap import CostMaps
+from occplan.errors import ConfigError, DataError
+
+# Slack below this [m] counts as zero (solver round-off).
+SLACK_TOLERANCE = 1e-3
+# Status strings of MPCResult.
+STATUS_SOLVED = "solved"
+STATUS_MAX_ITERATIONS = "max_iterations"
+STATUS_TIME_LIMIT = "time_limit"
+STATUS_SOLVER_ERROR = "solver_error"
+STATUS_INFEASIBLE_START = "infeasible_start"
+# Fallback names of MPCResult.
+FALLBACK_LAST_ITERATE = "last_feasible_iterate"
+FALLBACK_REFERENCE_TRACKING = "reference_tracking"
+FALLBACK_REFERENCE_BRAKING = "reference_braking"
+
+
+@dataclass(frozen=True)
+class MPCWeights:
+    """Cost weights (see the module docstring for each term); running terms are per second."""
+
+    position: float = 10.0  # [1/(m^2 s)] position tracking
+    yaw: float = 1.0  # [1/(rad^2 s)] heading tracking
+    speed: float = 0.5  # [s/m^2] speed tracking
+    terminal: float = 5.0  # [1/m^2] final position tracking
+    accel: float = 0.05  # [s^3/m^2] acceleration effort
+    steer_rate: float = 0.5  # [s/rad^2] steering-rate effort
+    jerk: float = 0.01  # [s^5/m^2] (accel change / dt)^2
+    steer_accel: float = 0.02  # [s^3/rad^2] (steering-rate change / dt)^2
+    lateral: float = 5.0  # [s^3/m^2] lateral acceleration beyond its soft limit
+    clearance: float = 20.0  # [1/(m^2 s)] clearance below radius + buffer
+    offroad: float = 10.0  # [1/(m^2 s)] disc centre outside the drivable area
+    slack: float = 200.0  # [1/m] L1 weight of the clearance-constraint slack
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"MPCWeights.{name}: expected >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class OSQPOptions:
+    """Sequential convex programming (SQP on OSQP) settings."""
+
+    max_iterations: int = 8  # SQP iterations (QP solves) at most; 0 forces the fallback
+    trust_position: float = 3.0  # [m] initial trust radius on x, y of every state
+    trust_yaw: float = 0.5  # [rad] initial trust radius on yaw
+    trust_shrink: float = 0.5  # factor applied to the radii after a rejected step
+    tolerance: float = 1e-3  # stop when the cost decrease < tolerance * cost + cost_tolerance
+    cost_tolerance: float = 0.05  # [cost units] absolute part of the stopping test
+    qp_max_iter: int = 400  # ADMM iterations per QP
+    qp_eps: float = 1e-3  # OSQP eps_abs = eps_rel
+    qp_rho: float = 0.1  # OSQP initial ADMM step (adaptive)
+    time_limit: float = 0.1  # [s] wall time for the whole solve (checked between QPs)
+
+
+@dataclass(frozen=True)
+class CasadiOptions:
+    """IPOPT on a smooth (cubic B-spline) SDF."""
+
+    max_iterations: int = 60  # IPOPT max_iter; 0 forces the fallback
+    time_limit: float = 0.2  # [s] IPOPT max_wall_time
+    tolerance: float = 1e-4  # IPOPT tol (acceptable_tol is 10x)
+    spline_cells: tuple[int, int] = (48, 32)  # crop size (x, y) in spline cells (NLP parameters)
+    spline_resolution: float = 0.8  # [m] finest spline cell; grows if the crop must be larger
+    crop_margin: float = 5.0  # [m] crop margin around the reference (and start)
+    sdf_far: float = 10.0  # [m] SDF beyond which the map is not needed (clamp, outside map)
+    exact_hessian: bool = True  # False: L-BFGS Hessian approximation
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Model-predictive refinement of a learned trajectory (both back ends)."""
+
+    horizon: float = 3.0  # [s] planning horizon (the 6 learned waypoints at 0.5 s)
+    dt: float = 0.1  # [s] internal step, 0.1 .. 0.25
+    limits: VehicleLimits = field(default_factory=VehicleLimits)
+    weights: MPCWeights = field(default_factory=MPCWeights)
+    safety_margin: float = 0.1  # [m] hard clearance beyond the disc radius (slack-penalised)
+    clearance_buffer: float = 0.6  # [m] soft clearance beyond the radius (>= safety_margin)
+    fallback_decel: float = 6.0  # [m/s^2] braking of the fallback, <= -limits.min_accel
+    lookahead_time: float = 0.6  # [s] pure-pursuit look-ahead of the reference tracker
+    min_lookahead: float = 2.0  # [m] pure-pursuit minimum look-ahead distance
+    osqp: OSQPOptions = field(default_factory=OSQPOptions)
+    casadi: CasadiOptions = field(default_factory=CasadiOptions)
+
+    def __post_init__(self):
+        if not 0.1 - 1e-9 <= self.dt <= 0.25 + 1e-9:
+            raise ConfigError(f"MPCConfig.dt: expected 0.1 .. 0.25 s, got {self.dt}")
+        steps = self.horizon / self.dt
+        if self.horizon <= 0 or abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(
+                f"MPCConfig.horizon: must be a positive multiple of dt={self.dt}, "
+                f"got {self.horizon}"
+            )
+        if not 0 <= self.safety_margin <= self.clearance_buffer:
+            raise ConfigError(
+                "MPCConfig: expected 0 <= safety_margin <= clearance_buffer, "
+                f"got {self.safety_margin}, {self.clearance_buffer}"
+            )
+        if not 0 < self.fallback_decel <= -self.limits.min_accel:
+            raise ConfigError(
+                f"MPCConfig.fallback_decel: expected in (0, {-self.limits.min_accel}], "
+                f"got {self.fallback_decel}"
+            )
+
+    @property
+    def num_steps(self) -> int:
+        """N, the number of control steps."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def step_times(self) -> np.ndarray:
+        """Times (N,) [s] of states 1..N."""
+        return self.dt * np.arange(1, self.num_steps + 1)
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """A plan in the planning ego frame (rear axle); never contains a NaN.
+
+    status: one of ``solved``, ``max_iterations``, ``time_limit``, ``solver_error``,
+    ``infeasible_start``; success: status == solved; states (N+1, 5)
+    ``(x, y, yaw, v, steer)``; controls (N, 2) ``(accel, steer_rate)``; waypoints
+    (6, 3) ``(x, y, yaw)`` at 0.5 .. 3.0 s; cost_terms: name -> value (see
+    :mod:`controllers.problem`); iterations: SQP iterations / IPOPT iterations;
+    solve_time [s] wall time of ``solve`` including the cost-map lookups;
+    slack_max [m]: largest clearance shortfall below radius + safety_margin of
+    the returned plan; fallback: None or the name of the fallback used.
+    """
+
+    status: str
+    success: bool
+    states: np.ndarray
+    controls: np.ndarray
+    waypoints: np.ndarray
+    cost_terms: dict[str, float]
+    iterations: int
+    solve_time: float
+    slack_max: float
+    fallback: str | None
+
+    def __post_init__(self):
+        n = self.controls.shape[0] if self.controls.ndim == 2 else -1
+        shapes = {"states": (self.states, (n + 1, STATE_DIM)),
+                  "controls": (self.controls, (n, CONTROL_DIM)),
+                  "waypoints": (self.waypoints, (NUM_FUTURE, 3))}  # fmt: skip
+        for name, (arr, shape) in shapes.items():
+            if arr.shape != shape:
+                raise DataError(f"MPCResult.{name}: expected shape {shape}, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise DataError(f"MPCResult.{name}: contains non-finite values")
+        scalars = [self.solve_time, self.slack_max, *self.cost_terms.values()]
+        if not all(math.isfinite(v) for v in scalars):
+            raise DataError("MPCResult: non-finite cost term, solve time or slack")
+
+    @property
+    def total_cost(self) -> float:
+        return float(sum(self.cost_terms.values()))
+
+
+def validate_reference(reference: np.ndarray) -> np.ndarray:
+    """(6, 3) rear-axle poses (x [m], y [m], yaw [rad]), finite."""
+    reference = np.asarray(reference, dtype=np.float64)
+    if reference.shape != (NUM_FUTURE, 3):
+        raise DataError(f"reference: expected shape (6, 3) (x, y, yaw), got {reference.shape}")
+    if not np.all(np.isfinite(reference)):
+        raise DataError("reference: contains non-finite values")
+    return reference
+
+
+@dataclass
+class Problem:
+    """One solve's data: reference at the steps, map access, footprint (shared by back ends)."""
+
+    config: MPCConfig
+    footprint: Footprint
+    x0: np.ndarray  # (5,) start state
+    ref: np.ndarray  # (N, 4) x, y, yaw, v at steps 1..N
+    ref_waypoints: np.ndarray  # (6, 3)
+    costmaps: CostMaps
+    disc_times: np.ndarray  # (N * D,) time of each (step, disc) lookup, step-major
+
+    def __post_init__(self):
+        self._lookup = DiscLookup(self.costmaps, self.disc_times)
+        self._cache_key = None
+        self._cache_val = None
+
+    def fields(self, states: np.ndarray):
+        """Map values at the disc centres of states 1..N (states (N+1, 5)):
+        sdf (N, D) [m], sdf grad (N, D, 2), offroad (N, D) [m], offroad grad (N, D, 2),
+        centres (N, D, 2) [m]. The last call is cached (an iterate is evaluated, then
+        linearised)."""
+        if self._cache_key is states:
+            return self._cache_val
+        centers = self.footprint.centers(states[1:])  # (N, D, 2)
+        n, d = centers.shape[:2]
+        s, g, o, og = self._lookup(centers.reshape(-1, 2))
+        val = (s.reshape(n, d), g.reshape(n, d, 2), o.reshape(n, d), og.reshape(n, d, 2), centers)
+        self._cache_key, self._cache_val = states, val
+        return val
+
+
+def make_problem(config: MPCConfig, footprint: Footprint, initial_state: VehicleState,
+                 reference: np.ndarray, costmaps) -> Problem:  # fmt: skip
+    """Validate inputs and precompute what every back end needs for one solve."""
+    if not isinstance(initial_state, VehicleState):
+        raise DataError(f"initial_state: expected a VehicleState, got {type(initial_state)}")
+    reference = validate_reference(reference)
+    if not isinstance(costmaps, CostMaps):
+        raise DataError(f"costmaps: expected occplan.costmap.CostMaps, got {type(costmaps)}")
+    ref = interpolate_reference(initial_state, reference, config.step_times, waypoint_times())
+    d = footprint.offsets.shape[0]
+    disc_times = np.repeat(config.step_times, d)
+    return Problem(config, footprint, initial_state.as_array(), ref, reference, costmaps,
+                   disc_times)  # fmt: skip
+
+
+def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
+                  ) -> tuple[dict[str, float], float]:  # fmt: skip
+    """Cost terms of a plan (states (N+1, 5), controls (N, 2)) and its slack_max [m]."""
+    cfg, w = problem.config, problem.config.weights
+    dt, lim = cfg.dt, cfg.limits
+    x = states[1:]
+    ref = problem.ref
+    pos_err = np.sum((x[:, :2] - ref[:, :2]) ** 2, axis=1)
+    tracking = dt * np.sum(w.position * pos_err + w.yaw * (x[:, IYAW] - ref[:, 2]) ** 2
+                           + w.speed * (x[:, IV] - ref[:, 3]) ** 2) + w.terminal * pos_err[-1]
+    a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
+    effort = dt * np.sum(w.accel * a**2 + w.steer_rate * r**2)
+    smooth = dt * np.sum(w.jerk * (np.diff(a) / dt) ** 2 + w.steer_accel * (np.diff(r) / dt) ** 2)
+    lat_excess = np.maximum(0.0, np.abs(lateral_accel(x, lim.wheelbase)) - lim.max_lateral_accel)
+    lateral = dt * w.lateral * np.sum(lat_excess**2)
+    sdf, _, offd, _, _ = problem.fields(states)
+    rad = problem.footprint.radius
+    clearance = dt * w.clearance * np.sum(np.maximum(0.0, rad + cfg.clearance_buffer - sdf) ** 2)
+    offroad = dt * w.offroad * np.sum(np.maximum(offd, 0.0) ** 2)
+    slack = np.maximum(0.0, rad + cfg.safety_margin - sdf)
+    terms = {"tracking": tracking, "effort": effort, "smoothness": smooth, "lateral": lateral,
+             "clearance": clearance, "offroad": offroad,
+             "slack": w.slack * np.sum(slack)}  # fmt: skip
+    return {k: float(v) for k, v in terms.items()}, float(slack.max(initial=0.0))
+
+
+# --- reference tracker (initial guess and fallback) -----------------------------------
+
+
+def track_reference(problem: Problem, braking: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Follow the reference path with the model: pure pursuit + speed control.
+
+    Steering: pure pursuit on the reference polyline (start pose + the N step
+    poses, extended straight beyond its end) at look-ahead
+    ``max(min_lookahead, v * lookahead_time)``, as a steering-rate command.
+    Speed: ``accel = (v_ref - v) / 0.5 s`` plus 0.5 1/s^2 times the along-track
+    position error; with ``braking`` the car instead decelerates at
+    ``fallback_decel`` to a stop (steering still follows the path). Controls are
+    saturated to the limits, so the plan is always feasible. Scalar Python (the
+    steps are sequential). Returns (states (N+1, 5), controls (N, 2)).
+    """
+    cfg, lim = problem.config, problem.config.limits
+    dt, n, L = cfg.dt, cfg.num_steps, lim.wheelbase
+    path = np.concatenate([problem.x0[None, :2], problem.ref[:, :2]], axis=0)
+    seg = np.diff(path, axis=0)
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    arc = np.concatenate([[0.0], np.cumsum(seg_len)]).tolist()
+    px, py = path[:, 0].tolist(), path[:, 1].tolist()
+    ref = problem.ref.tolist()
+    # direction of the straight extension beyond the end (last non-degenerate segment)
+    nz = np.flatnonzero(seg_len > 1e-6)
+    ext = (seg[nz[-1]] / seg_len[nz[-1]]).tolist() if nz.size else [math.cos(problem.x0[IYAW]),
+                                                                      math.sin(problem.x0[IYAW])]
+    m = len(px)
+    controls = np.zeros((n, CONTROL_DIM))
+    states = np.empty((n + 1, STATE_DIM))
+    states[0] = problem.x0
+    x = tuple(float(c) for c in problem.x0)
+    i = 0
+    for k in range(n):
+        xx, yy, yaw, v, steer = x
+        # nearest vertex, searched forward from the previous one
+        best = (px[i] - xx) ** 2 + (py[i] - yy) ** 2
+        while i + 1 < m:
+            d2 = (px[i + 1] - xx) ** 2 + (py[i + 1] - yy) ** 2
+            if d2 > best:
+                break
+            best, i = d2, i + 1
+        s_t = arc[i] + max(cfg.min_lookahead, v * cfg.lookahead_time)
+        if s_t >= arc[-1]:
+            tx, ty = px[-1] + ext[0] * (s_t - arc[-1]), py[-1] + ext[1] * (s_t - arc[-1])
+        else:
+            j = i
+            while arc[j + 1] < s_t:
+                j += 1
+            f = (s_t - arc[j]) / max(arc[j + 1] - arc[j], 1e-9)
+            tx, ty = px[j] + f * (px[j + 1] - px[j]), py[j] + f * (py[j + 1] - py[j])
+        dxp, dyp = tx - xx, ty - yy
+        alpha = math.atan2(dyp, dxp) - yaw
+        ld = max(math.hypot(dxp, dyp), 1e-3)
+        steer_des = math.atan(2.0 * L * math.sin(alpha) / ld)
+        if braking:
+            accel = -cfg.fallback_decel
+        else:
+            rk = ref[k]
+            along = (rk[0] - xx) * math.cos(yaw) + (rk[1] - yy) * math.sin(yaw)
+            accel = (rk[3] - v) / KEYFRAME_DT + 0.5 * along
+        a, r, x = saturated_step(x, accel, (steer_des - steer) / dt, dt, lim)
+        controls[k] = (a, r)
+        states[k + 1] = x
+    return states, controls
+
+
+def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:
+    """Rear-axle poses (6, 3) at 0.5 .. 3.0 s, linearly interpolated from states (N+1, 5)."""
+    t = dt * np.arange(states.shape[0])
+    tw = waypoint_times()
+    return np.stack([np.interp(tw, t, states[:, i]) for i in range(3)], axis=-1)
+
+
+def initial_start_blocked(problem: Problem) -> bool:
+    """True if a disc centre of the start pose lies inside an obstacle (SDF < 0 at t_1)."""
+    centers = problem.footprint.centers(problem.x0)  # (D, 2)
+    t = np.full(centers.shape[0], problem.config.step_times[0])
+    sdf, _ = problem.costmaps.lookup(t, centers)
+    return bool(np.min(sdf) < 0.0)
+
+
+def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,
+             t_start: float, candidate_ok: bool) -> MPCResult:  # fmt: skip
+    """Turn a back end's controls into a checked MPCResult, with the documented fallback.
+
+    The controls are saturated and re-simulated (so states always follow the
+    model and the limits). If the status is not ``solved``: the solver's last
+    iterate is used when ``candidate_ok`` (it was feasible: finite, zero slack);
+    otherwise the reference is tracked by forward simulation, with braking when
+    the tracked plan would violate the clearance constraint
+    (``reference_tracking`` / ``reference_braking``).
+    """
+    import time
+
+    cfg = problem.config
+    fallback = None
+    states = None
+    if controls is not None and np.all(np.isfinite(controls)):
+        controls, states = saturate_controls(problem.x0, controls, cfg.dt, cfg.limits)
+        if not np.all(np.isfinite(states)):
+            states = None
+    if status != STATUS_SOLVED:
+        if states is not None and candidate_ok:
+            terms, slack_max = evaluate_cost(problem, states, controls)
+            if slack_max <= SLACK_TOLERANCE:
+                fallback = FALLBACK_LAST_ITERATE
+            else:
+                states = None
+        else:
+            states = None
+    if states is None:
+        states, controls = track_reference(problem, braking=status == STATUS_INFEASIBLE_START)
+        fallback = FALLBACK_REFERENCE_TRACKING
+        if status != STATUS_INFEASIBLE_START:
+            _, slack_max = evaluate_cost(problem, states, controls)
+            if slack_max > SLACK_TOLERANCE:
+                states, controls = track_reference(problem, braking=True)
+                fallback = FALLBACK_REFERENCE_BRAKING
+        else:
+            fallback = FALLBACK_REFERENCE_BRAKING
+    terms, slack_max = evaluate_cost(problem, states, controls)
+    return MPCResult(
+        status=status, success=status == STATUS_SOLVED, states=states, controls=controls,
+        waypoints=waypoints_from_states(states, cfg.dt), cost_terms=terms, iterations=iterations,
+        solve_time=time.perf_counter() - t_start, slack_max=slack_max, fallback=fallback,
+    )  # fmt: skip
+
+
+def reachable_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits
+                        ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Bounds (N, 2, 2) [lo/hi, (v, steer)] of states 1..N: the hard limits intersected
+    with the set reachable from x0 (never empty, even for a start outside the limits)."""
+    k = np.arange(1, n + 1) * dt
+    v_lo_r, v_hi_r = x0[IV] + k * limits.min_accel, x0[IV] + k * limits.max_accel
+    s_lo_r, s_hi_r = x0[ISTEER] - k * limits.max_steer_rate, x0[ISTEER] + k * limits.max_steer_rate
+    v_lo = np.clip(limits.min_speed, v_lo_r, v_hi_r)
+    v_hi = np.clip(limits.max_speed, v_lo_r, v_hi_r)
+    s_lo = np.clip(-limits.max_steer, s_lo_r, s_hi_r)
+    s_hi = np.clip(limits.max_steer, s_lo_r, s_hi_r)
+    return np.stack([v_lo, s_lo], -1), np.stack([v_hi, s_hi], -1)
+
+
+def default_footprint(config: MPCConfig) -> Footprint:
+    return footprint_discs(config.limits)

@@ -1,0 +1,339 @@
+"""Kinematic bicycle model at the rear axle, its limits and its disc footprint.
+
+Frame: the planning frame is the EGO frame of the current sample (x forward,
+y left, origin at the rear axle of the current pose). Every pose here is the
+REAR AXLE pose in that frame.
+
+State  ``(x [m], y [m], yaw [rad], v [m/s], steer [rad])``  -> ``STATE_DIM = 5``
+Control ``(accel [m/s^2], steer_rate [rad/s])``               -> ``CONTROL_DIM = 2``
+
+Continuous model (rear-axle kinematic bicycle, wheelbase ``L``)::
+
+    x' = v cos(yaw)    y' = v sin(yaw)    yaw' = v tan(steer) / L
+    v' = accel         steer' = steer_rate
+
+Discretisation (:func:`bicycle_step`): controls are held constant over a step
+``dt``; speed and steering integrate exactly (they are linear in the controls);
+heading and position use the midpoint rule (speed, steering and heading taken
+at ``t + dt/2``), second-order accurate. The SAME step is used by the forward
+simulation, the OSQP linearisation (:func:`bicycle_step_jacobians`) and the
+CasADi NLP (:func:`bicycle_step_casadi`), so a plan re-simulated from its
+controls reproduces its states to round-off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH
+from occplan.errors import ConfigError, DataError
+
+STATE_DIM = 5
+CONTROL_DIM = 2
+# state indices
+IX, IY, IYAW, IV, ISTEER = range(STATE_DIM)
+# control indices
+IACCEL, ISTEER_RATE = range(CONTROL_DIM)
+
+# Tolerance when checking that a plan respects its limits (solver round-off).
+LIMIT_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """Vehicle geometry and actuation limits (defaults: the nuScenes Renault Zoe).
+
+    Hard limits (``max_steer``, ``max_steer_rate``, accel and speed bounds) are
+    constraints of both MPC back ends and are never violated by a returned
+    plan; ``max_lateral_accel`` is soft (penalised, see ``MPCWeights``).
+    """
+
+    wheelbase: float = EGO_WHEELBASE  # [m] rear axle to front axle
+    length: float = EGO_LENGTH  # [m] collision box length
+    width: float = EGO_WIDTH  # [m] collision box width
+    rear_axle_to_center: float = EGO_REAR_AXLE_TO_CENTER  # [m] box centre ahead of the rear axle
+    max_steer: float = 0.5  # [rad] |front wheel angle|
+    max_steer_rate: float = 0.6  # [rad/s] |d steer / dt|
+    min_accel: float = -6.0  # [m/s^2] strongest braking
+    max_accel: float = 2.5  # [m/s^2]
+    min_speed: float = 0.0  # [m/s] no reversing
+    max_speed: float = 20.0  # [m/s]
+    max_lateral_accel: float = 4.0  # [m/s^2] soft limit on v^2 tan(steer) / L
+    num_discs: int = 3  # discs covering the collision box (>= 3, see footprint_discs)
+
+    def __post_init__(self):
+        positive = ("wheelbase", "length", "width", "max_steer", "max_steer_rate", "max_speed",
+                    "max_lateral_accel")  # fmt: skip
+        for name in positive:
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"VehicleLimits.{name}: expected > 0, got {getattr(self, name)}")
+        if not self.min_accel < 0 < self.max_accel:
+            raise ConfigError(
+                f"VehicleLimits: expected min_accel < 0 < max_accel, "
+                f"got {self.min_accel}, {self.max_accel}"
+            )
+        if not 0 <= self.min_speed < self.max_speed:
+            raise ConfigError(
+                f"VehicleLimits: expected 0 <= min_speed < max_speed, "
+                f"got {self.min_speed}, {self.max_speed}"
+            )
+        if self.num_discs < 3:
+            raise ConfigError(f"VehicleLimits.num_discs: expected >= 3, got {self.num_discs}")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Rear-axle state in the planning (current ego) frame.
+
+    x, y [m]; yaw [rad]; v [m/s] (>= 0); steer [rad] front wheel angle.
+    """
+
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    v: float = 0.0
+    steer: float = 0.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(
+                value
+            ):
+                raise DataError(f"VehicleState.{f.name}: expected a finite number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+
+    def as_array(self) -> np.ndarray:
+        """(5,) float64 ``(x, y, yaw, v, steer)``."""
+        return np.array([self.x, self.y, self.yaw, self.v, self.steer], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, state: np.ndarray) -> VehicleState:
+        """From a (5,) array ``(x, y, yaw, v, steer)``."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (STATE_DIM,):
+            raise DataError(f"VehicleState.from_array: expected shape (5,), got {state.shape}")
+        return cls(*(float(s) for s in state))
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Discs covering the collision box: centres on the longitudinal axis.
+
+    offsets (D,) [m] ahead of the rear axle along the heading; radius [m].
+    """
+
+    offsets: np.ndarray
+    radius: float
+
+    def centers(self, states: np.ndarray) -> np.ndarray:
+        """Disc centres (..., D, 2) [m] of rear-axle states (..., >=3) (x, y, yaw, ...)."""
+        states = np.asarray(states, dtype=np.float64)
+        c, s = np.cos(states[..., IYAW]), np.sin(states[..., IYAW])
+        off = self.offsets
+        cx = states[..., IX, None] + c[..., None] * off  # (..., D)
+        cy = states[..., IY, None] + s[..., None] * off
+        return np.stack([cx, cy], axis=-1)
+
+
+def footprint_discs(limits: VehicleLimits) -> Footprint:
+    """Cover the ``length x width`` box with ``num_discs`` equal discs.
+
+    Derivation: cut the box along its length into D equal cells of size
+    ``(length / D) x width``; the smallest disc containing a cell is centred on
+    it with radius ``sqrt((length / (2 D))^2 + (width / 2)^2)`` (its corners lie
+    on the circle). The union of the D discs covers the box. Centres, measured
+    from the rear axle along the heading, are
+    ``rear_axle_to_center - length / 2 + (i + 1/2) length / D``. Zoe, D = 3:
+    radius 1.149 m, offsets (0.024, 1.385, 2.746) m.
+    """
+    d = limits.num_discs
+    cell = limits.length / d
+    radius = math.hypot(cell / 2.0, limits.width / 2.0)
+    offsets = limits.rear_axle_to_center - limits.length / 2.0 + cell * (np.arange(d) + 0.5)
+    return Footprint(offsets=offsets.astype(np.float64), radius=radius)
+
+
+# --- dynamics ------------------------------------------------------------------------
+
+
+def bicycle_step(states: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float):
+    """One step of the discrete bicycle model, batch-first.
+
+    states (..., 5) ``(x, y, yaw, v, steer)``; controls (..., 2) ``(accel, steer_rate)``;
+    dt [s]; wheelbase [m]. Returns next states (..., 5).
+    """
+    x, y, yaw, v, steer = np.moveaxis(np.asarray(states, dtype=np.float64), -1, 0)
+    a, r = np.moveaxis(np.asarray(controls, dtype=np.float64), -1, 0)
+    vm = v + 0.5 * dt * a
+    sm = steer + 0.5 * dt * r
+    w = vm * np.tan(sm) / wheelbase  # yaw rate at the midpoint [rad/s]
+    ym = yaw + 0.5 * dt * w
+    return np.stack(
+        [x + dt * vm * np.cos(ym), y + dt * vm * np.sin(ym), yaw + dt * w, v + dt * a,
+         steer + dt * r],
+        axis=-1,
+    )  # fmt: skip
+
+
+def bicycle_step_jacobians(states: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float):
+    """Next states and Jacobians of :func:`bicycle_step`, vectorised over steps.
+
+    states (T, 5), controls (T, 2) -> (next (T, 5), A (T, 5, 5) = d next / d state,
+    B (T, 5, 2) = d next / d control).
+    """
+    states = np.asarray(states, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64)
+    n = states.shape[0]
+    yaw, v, steer = states[:, IYAW], states[:, IV], states[:, ISTEER]
+    a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
+    vm = v + 0.5 * dt * a
+    sm = steer + 0.5 * dt * r
+    tn = np.tan(sm)
+    sec2 = 1.0 + tn * tn
+    w = vm * tn / wheelbase
+    ym = yaw + 0.5 * dt * w
+    cm, sn = np.cos(ym), np.sin(ym)
+    nxt = np.stack(
+        [states[:, IX] + dt * vm * cm, states[:, IY] + dt * vm * sn, yaw + dt * w, v + dt * a,
+         steer + dt * r],
+        axis=-1,
+    )  # fmt: skip
+    # partials of w and ym
+    dw_dv = tn / wheelbase
+    dw_ds = vm * sec2 / wheelbase
+    dw_da = 0.5 * dt * dw_dv
+    dw_dr = 0.5 * dt * dw_ds
+    dym_dv, dym_ds = 0.5 * dt * dw_dv, 0.5 * dt * dw_ds
+    dym_da, dym_dr = 0.5 * dt * dw_da, 0.5 * dt * dw_dr
+    A = np.zeros((n, STATE_DIM, STATE_DIM))
+    B = np.zeros((n, STATE_DIM, CONTROL_DIM))
+    A[:, IX, IX] = 1.0
+    A[:, IX, IYAW] = -dt * vm * sn
+    A[:, IX, IV] = dt * cm - dt * vm * sn * dym_dv
+    A[:, IX, ISTEER] = -dt * vm * sn * dym_ds
+    A[:, IY, IY] = 1.0
+    A[:, IY, IYAW] = dt * vm * cm
+    A[:, IY, IV] = dt * sn + dt * vm * cm * dym_dv
+    A[:, IY, ISTEER] = dt * vm * cm * dym_ds
+    A[:, IYAW, IYAW] = 1.0
+    A[:, IYAW, IV] = dt * dw_dv
+    A[:, IYAW, ISTEER] = dt * dw_ds
+    A[:, IV, IV] = 1.0
+    A[:, ISTEER, ISTEER] = 1.0
+    B[:, IX, IACCEL] = 0.5 * dt * dt * cm - dt * vm * sn * dym_da
+    B[:, IX, ISTEER_RATE] = -dt * vm * sn * dym_dr
+    B[:, IY, IACCEL] = 0.5 * dt * dt * sn + dt * vm * cm * dym_da
+    B[:, IY, ISTEER_RATE] = dt * vm * cm * dym_dr
+    B[:, IYAW, IACCEL] = dt * dw_da
+    B[:, IYAW, ISTEER_RATE] = dt * dw_dr
+    B[:, IV, IACCEL] = dt
+    B[:, ISTEER, ISTEER_RATE] = dt
+    return nxt, A, B
+
+
+def bicycle_step_casadi(state, control, dt: float, wheelbase: float):
+    """:func:`bicycle_step` on CasADi symbols: state (5,), control (2,) -> next (5,)."""
+    import casadi as ca
+
+    x, y, yaw, v, steer = (state[i] for i in range(STATE_DIM))
+    a, r = control[0], control[1]
+    vm = v + 0.5 * dt * a
+    sm = steer + 0.5 * dt * r
+    w = vm * ca.tan(sm) / wheelbase
+    ym = yaw + 0.5 * dt * w
+    return ca.vertcat(
+        x + dt * vm * ca.cos(ym), y + dt * vm * ca.sin(ym), yaw + dt * w, v + dt * a, steer + dt * r
+    )
+
+
+def simulate(initial_state: VehicleState | np.ndarray, controls: np.ndarray, dt: float,
+             wheelbase: float = EGO_WHEELBASE) -> np.ndarray:  # fmt: skip
+    """Forward-simulate controls (T, 2) from a state: returns states (T + 1, 5).
+
+    Plain model, no saturation: use :func:`saturate_controls` first to keep the
+    speed and steering inside their limits.
+    """
+    x0 = initial_state.as_array() if isinstance(initial_state, VehicleState) else initial_state
+    x0 = np.asarray(x0, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64)
+    if x0.shape != (STATE_DIM,) or controls.ndim != 2 or controls.shape[1] != CONTROL_DIM:
+        raise DataError(
+            f"simulate: expected state (5,) and controls (T, 2), got {x0.shape}, {controls.shape}"
+        )
+    out = np.empty((controls.shape[0] + 1, STATE_DIM))
+    out[0] = x0
+    for k in range(controls.shape[0]):
+        out[k + 1] = bicycle_step(out[k], controls[k], dt, wheelbase)
+    return out
+
+
+def saturate_controls(initial_state: np.ndarray, controls: np.ndarray, dt: float,
+                      limits: VehicleLimits) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Clip controls (T, 2) so the simulated plan respects every hard limit.
+
+    Step by step: accel within [min_accel, max_accel] and such that the next speed
+    stays in [min_speed, max_speed]; steering rate within +-max_steer_rate and
+    such that the next steering stays within +-max_steer. Controls already
+    inside the limits are returned unchanged. A start state outside the speed /
+    steering bounds is brought back as fast as the rate limits allow.
+    Returns (controls (T, 2), states (T + 1, 5)).
+    """
+    u = np.array(controls, dtype=np.float64)
+    n = u.shape[0]
+    out = np.empty((n + 1, STATE_DIM))
+    out[0] = initial_state
+    state = tuple(float(c) for c in out[0])
+    ul = u.tolist()
+    for k in range(n):
+        ul[k][0], ul[k][1], state = saturated_step(state, ul[k][0], ul[k][1], dt, limits)
+        out[k + 1] = state
+    return np.asarray(ul, dtype=np.float64).reshape(n, CONTROL_DIM), out
+
+
+def saturated_step(state: tuple, accel: float, steer_rate: float, dt: float,
+                   limits: VehicleLimits) -> tuple[float, float, tuple]:  # fmt: skip
+    """Scalar :func:`bicycle_step` after clipping the controls as :func:`saturate_controls`.
+
+    state: 5 floats; returns (accel, steer_rate, next state). Plain floats: about
+    20x faster than numpy for one 5-vector.
+    """
+    x, y, yaw, v, s = state
+    a_min, a_max, r_max = limits.min_accel, limits.max_accel, limits.max_steer_rate
+    a_lo = max(a_min, min((limits.min_speed - v) / dt, a_max))
+    a_hi = min(a_max, max((limits.max_speed - v) / dt, a_min))
+    a = min(max(accel, a_lo), a_hi)
+    r_lo = max(-r_max, min((-limits.max_steer - s) / dt, r_max))
+    r_hi = min(r_max, max((limits.max_steer - s) / dt, -r_max))
+    r = min(max(steer_rate, r_lo), r_hi)
+    h = 0.5 * dt
+    vm = v + h * a
+    w = vm * math.tan(s + h * r) / limits.wheelbase
+    ym = yaw + h * w
+    nxt = (x + dt * vm * math.cos(ym), y + dt * vm * math.sin(ym), yaw + dt * w, v + dt * a,
+           s + dt * r)  # fmt: skip
+    return a, r, nxt
+
+
+def limit_violation(states: np.ndarray, controls: np.ndarray, limits: VehicleLimits) -> float:
+    """Largest violation (>= 0) of the hard limits by states (T+1, 5) and controls (T, 2).
+
+    Units mixed ([m/s], [rad], [m/s^2], [rad/s]); 0 means every limit holds.
+    The start state (row 0) is not the plan's choice and is not checked.
+    """
+    v, s = states[1:, IV], states[1:, ISTEER]
+    a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
+    parts = [
+        limits.min_speed - v, v - limits.max_speed, np.abs(s) - limits.max_steer,
+        limits.min_accel - a, a - limits.max_accel, np.abs(r) - limits.max_steer_rate,
+    ]  # fmt: skip
+    return float(max(0.0, max(float(np.max(p)) for p in parts)))
+
+
+def lateral_accel(states: np.ndarray, wheelbase: float) -> np.ndarray:
+    """Lateral acceleration v^2 tan(steer) / L [m/s^2] of states (..., 5)."""
+    return states[..., IV] ** 2 * np.tan(states[..., ISTEER]) / wheelbase
