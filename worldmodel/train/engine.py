@@ -174,6 +174,8 @@ class Engine:
         stage: a name written into the log and checked on resume ("tokenizer", ...).
         collate_fn: DataLoader collate function (default: torch's).
         show_progress: draw a tqdm bar on rank 0.
+        fingerprint: identities of the inputs (e.g. data and frozen-tokenizer hashes),
+            stored in every checkpoint; a resume with different inputs is refused.
     """
 
     def __init__(
@@ -186,8 +188,10 @@ class Engine:
         stage: str,
         collate_fn: Callable[[list[Any]], Any] | None = None,
         show_progress: bool = True,
+        fingerprint: dict[str, str] | None = None,
     ) -> None:
         self.loop = loop
+        self.fingerprint = dict(fingerprint or {})
         self.run_dir = Path(run_dir)
         self.ctx = ctx
         self.seed = seed
@@ -239,6 +243,7 @@ class Engine:
             "seed": self.seed,
             "world_size": self.ctx.world_size,
             "loop": to_dict(self.loop),
+            "fingerprint": self.fingerprint,
             "objective": self.objective.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
@@ -278,12 +283,13 @@ class Engine:
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointError(f"{path}: not an occplan training checkpoint")
         expect = {"stage": self.stage, "world_size": self.ctx.world_size, "seed": self.seed,
-                  "loop": to_dict(self.loop)}
+                  "loop": to_dict(self.loop), "fingerprint": self.fingerprint}
         for key, want in expect.items():
-            if state[key] != want:
+            if state.get(key) != want:
                 raise CheckpointError(
-                    f"{path}: '{key}' is {state[key]!r} in the checkpoint but {want!r} now; "
-                    "an exact resume needs the same stage, process count, seed and loop config"
+                    f"{path}: '{key}' is {state.get(key)!r} in the checkpoint but {want!r} now; "
+                    "an exact resume needs the same stage, process count, seed, loop config "
+                    "and inputs (data, frozen tokenizer)"
                 )
         try:
             self.objective.load_state_dict(state["objective"])

@@ -117,7 +117,10 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         out = Path(args.out)
         spent = _prior_wall_s(out, args.resume)
         stage = train_cfg.tokenizer
-        train_set = FrameDataset(_split_frames(args.data_root, args.infos, model_cfg))
+        frames = _split_frames(args.data_root, args.infos, model_cfg)
+        keys = [f.key for f in frames]
+        data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
+        train_set = FrameDataset(frames)
         val_set = None
         if args.val_infos:
             val_root = args.val_data_root or args.data_root
@@ -127,7 +130,7 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         seed_everything(seed + RANK_SEED_STRIDE * ctx.rank)
         objective = TokenizerObjective(model.tokenizer, stage)
         engine = Engine(objective, stage.loop, out, ctx, seed, "tokenizer",
-                        show_progress=args.progress)
+                        show_progress=args.progress, fingerprint={"data_sha256": data_sha})
 
         def validate(step: int) -> dict[str, float]:
             return evaluate_tokenizer(model.tokenizer, val_set, ctx, stage.loop.max_val_samples)
@@ -180,9 +183,9 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         windows = build_windows(load_infos(args.infos), args.data_root, n_hist, n_fut,
                                 stage.protocol)
         t_cache = time.perf_counter()
+        data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
         cache, rebuilt = load_or_build_token_cache(
-            out / TOKEN_CACHE_FILE, model.tokenizer, FrameDataset(frames), keys,
-            data_fingerprint(args.infos, [f.path for f in frames], keys), ctx)
+            out / TOKEN_CACHE_FILE, model.tokenizer, FrameDataset(frames), keys, data_sha, ctx)
         cache_s = time.perf_counter() - t_cache
         train_set = WindowTokens(windows, cache)
         val_set = None
@@ -193,7 +196,8 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
                                               n_fut, stage.protocol))
         objective = WorldModelObjective(model, stage)
         engine = Engine(objective, stage.loop, out, ctx, seed, "worldmodel",
-                        show_progress=args.progress)
+                        show_progress=args.progress, fingerprint={
+                            "data_sha256": data_sha, "tokenizer_sha256": cache.tokenizer_sha256})
 
         def validate(step: int) -> dict[str, float]:
             return evaluate_worldmodel(model, val_set, ctx, stage.loop.max_val_samples)
