@@ -5,9 +5,10 @@ Pipeline (all vectorised over the K frames):
 1. **Column masks** (:func:`bev_masks`), in each frame's own ego frame: a column is
    *obstacle* if a voxel of an obstacle class has its centre in the height band
    [z_min, z_max], *drivable* if a voxel of a drivable class does. The fast path
-   reads 8 voxel layers as one uint64 and tests all 8 class ids at once with
-   SWAR byte arithmetic (no table look-up per voxel); :func:`bev_masks_reference`
-   is the plain numpy formulation it is tested against.
+   compares uint8 class ids against runs of class ids and reduces over height by
+   reading 8 bool layers as one uint64 (no table look-up per voxel, no reduction
+   over a short axis); :func:`bev_masks_reference` is the plain numpy formulation
+   it is tested against.
 2. **Warp** (:func:`warp_bev`): nearest-neighbour inverse mapping. Each output cell
    centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
    (x, y, yaw only) and takes the column it falls in; the affine index map is
@@ -35,9 +36,6 @@ RIGID_TOL = 1e-4  # tolerance on R^T R = I, det R = 1 and the last row (0, 0, 0,
 MAX_POSE_TRANSLATION = 1000.0  # [m] |x|, |y| of T_plan_ego_k; a 3 s horizon moves < 100 m
 _FIXED_BITS = 16  # fractional bits of the fixed-point warp index
 _LAYERS_PER_WORD = 8  # uint8 voxel layers read as one uint64
-_ONES = np.uint64(0x0101010101010101)
-_HIGH = np.uint64(0x8080808080808080)
-_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
 _OBSTACLE_BIT = np.uint8(1)  # BEV code bits used while warping
 _DRIVABLE_BIT = np.uint8(2)
 
@@ -93,25 +91,54 @@ def bev_masks(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.nd
 
 
 def bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
-    """(K, X, Y) uint8: bit 0 obstacle column, bit 1 drivable column (SWAR fast path
-    where Z is a multiple of 8, else :func:`bev_masks_reference`)."""
-    z_lo, z_hi = height_band(occ.shape[-1], config)
-    if occ.shape[-1] % _LAYERS_PER_WORD:
+    """(K, X, Y) uint8: bit 0 obstacle column, bit 1 drivable column.
+
+    Fast path (Z a multiple of 8): per frame (so the working set stays in cache),
+    one or two uint8 comparisons per run of consecutive class ids, then the bool
+    layers are read 8 at a time as uint64 words, masked to the height band and
+    tested for non-zero. Otherwise :func:`bev_masks_reference`.
+    """
+    k, nx, ny, nz = occ.shape
+    z_lo, z_hi = height_band(nz, config)
+    if nz % _LAYERS_PER_WORD:
         obstacle, drivable = bev_masks_reference(occ, config)
         return obstacle.view(np.uint8) | (drivable.view(np.uint8) << 1)
-    words = np.ascontiguousarray(occ).view(np.uint64)  # (K, X, Y, Z / 8)
-    w_lo, w_hi = z_lo // _LAYERS_PER_WORD, (z_hi - 1) // _LAYERS_PER_WORD + 1
-    obstacle = None
-    drivable = None
-    for w in range(w_lo, w_hi):
-        fill = np.full(_LAYERS_PER_WORD, 0xFF, dtype=np.uint8)  # 255 is in no class set
-        fill[max(z_lo - w * 8, 0) : z_hi - w * 8] = 0
-        x = words[..., w] | fill.view(np.uint64)[0]  # layers outside the band -> 255
-        obstacle = _or(obstacle, _any_byte_in(x, config.obstacle_classes))
-        drivable = _or(drivable, _any_byte_in(x, config.drivable_classes))
-    code = (obstacle != 0).view(np.uint8)
-    code |= (drivable != 0).view(np.uint8) << 1
-    return code
+    band = np.zeros(nz, dtype=bool)
+    band[z_lo:z_hi] = True
+    band_words = band.view(np.uint64)  # (Z / 8,) 0x01 bytes on band layers
+    used = np.flatnonzero(band_words)
+    out = np.empty((k, nx, ny), dtype=np.uint8)
+    hit = np.empty((nx, ny, nz), dtype=bool)
+    tmp = np.empty_like(hit)
+    for f in range(k):
+        code = out[f]
+        code[...] = 0
+        for bit, classes in ((_OBSTACLE_BIT, config.obstacle_classes),
+                             (_DRIVABLE_BIT, config.drivable_classes)):  # fmt: skip
+            if not classes:
+                continue
+            _in_classes(occ[f], classes, hit, tmp)
+            words = hit.view(np.uint64)  # (X, Y, Z / 8)
+            acc = None
+            for w in used:
+                x = words[..., w] & band_words[w]
+                acc = x if acc is None else acc | x
+            code |= (acc != 0).view(np.uint8) * bit
+    return out
+
+
+def _in_classes(occ_f: np.ndarray, classes: tuple[int, ...], out: np.ndarray, tmp: np.ndarray):
+    """out (X, Y, Z) bool = occ_f in classes, one or two comparisons per run of ids."""
+    for n, (first, last) in enumerate(_class_runs(classes)):
+        dst = out if n == 0 else tmp
+        if first == last:
+            np.equal(occ_f, first, out=dst)
+        elif first == 0:
+            np.less_equal(occ_f, last, out=dst)
+        else:  # (occ - first) mod 256 <= last - first
+            np.less_equal(occ_f - np.uint8(first), np.uint8(last - first), out=dst)
+        if n:
+            out |= tmp
 
 
 def bev_masks_reference(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -135,10 +162,6 @@ def height_band(nz: int, config: CostMapConfig) -> tuple[int, int]:
     return int(sel[0]), int(sel[-1]) + 1
 
 
-def _or(acc, x):
-    return x if acc is None else acc | x
-
-
 def _class_runs(classes: tuple[int, ...]) -> list[tuple[int, int]]:
     """Sorted class ids as maximal runs of consecutive ids [(first, last), ...]."""
     runs: list[tuple[int, int]] = []
@@ -148,30 +171,6 @@ def _class_runs(classes: tuple[int, ...]) -> list[tuple[int, int]]:
         else:
             runs.append((c, c))
     return runs
-
-
-def _any_byte_in(x: np.ndarray, classes: tuple[int, ...]) -> np.ndarray:
-    """Per uint64 word of x (...,): non-zero iff some byte's value is in ``classes``
-    (ids 0..127; bytes of 255 never match). Bit-twiddling 'hasless' / 'hasbetween':
-    exact for the any-byte question, whatever the borrows do to the other bytes."""
-    out = np.zeros(x.shape, dtype=np.uint64)
-    if not classes:
-        return out
-    not_x = ~x
-    low7 = None
-    for first, last in _class_runs(classes):
-        if first == 0:  # some byte < last + 1
-            hit = x - _ONES * np.uint64(last + 1)
-            hit &= not_x
-        else:  # some byte with first - 1 < byte < last + 1
-            if low7 is None:
-                low7 = x & _LOW7
-            hit = _ONES * np.uint64(127 + last + 1) - low7
-            hit &= not_x
-            hit &= low7 + _ONES * np.uint64(127 - (first - 1))
-        out |= hit
-    out &= _HIGH
-    return out
 
 
 # --- 2. warp ------------------------------------------------------------------------

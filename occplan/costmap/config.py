@@ -92,10 +92,10 @@ class CostMapConfig:
         for name in ("x_range", "y_range"):
             lo, hi = getattr(self, name)
             n = (hi - lo) / self.resolution
-            if not hi > lo or abs(n - round(n)) > 1e-6:
+            if not hi > lo or abs(n - round(n)) > 1e-6 or round(n) < 2:
                 raise ConfigError(
                     f"CostMapConfig.{name}: ({lo}, {hi}) must be increasing and a whole number "
-                    f"of cells of resolution {self.resolution}"
+                    f"(>= 2) of cells of resolution {self.resolution}"
                 )
         if self.time_rule not in TIME_RULES:
             raise ConfigError(f"CostMapConfig.time_rule: {self.time_rule!r} not in {TIME_RULES}")

@@ -12,9 +12,11 @@ saturate at +-clip. Cells beyond the grid border belong to neither side.
 The fast path (:func:`signed_distance`) computes the distance only up to the clip
 radius, with uint8 arithmetic vectorised over all maps at once:
 
-1. along axis 1 (y), the 1D distance to the nearest target cell, capped at
+1. along axis 1 (y), the 1D distance g to the nearest target cell, capped at
    ``r + 1`` cells, by doubling (shifts 1, 2, 4, ...: log2(r) passes);
-2. along axis 0 (x), ``d2(i) = min_{|di| <= r} g(i + di)^2 + di^2`` (2r passes);
+2. along axis 0 (x), ``d2(i) = min_{|di| <= r} g(i + di)^2 + di^2`` (r passes),
+   where r = floor(clip / resolution + 0.5) bounds the offsets of every distance
+   that does not saturate;
 3. one table look-up turns (squared distance, side) into the clipped metres.
 
 It equals scipy's exact EDT wherever the distance is within the clip radius
@@ -33,9 +35,12 @@ _INSIDE_BIT = np.uint8(128)  # code bit marking a cell inside the region
 _CHUNK_MAPS = 8  # maps per block: keeps the uint8 working set in cache
 
 
-def clip_radius(resolution: float, clip: float) -> int:
-    """Cells of exact distance needed so that every farther cell saturates at ``clip`` [m]."""
-    return max(1, math.ceil(clip / resolution + 0.5))
+def clip_radius(resolution: float, clip: float) -> tuple[int, int]:
+    """(r, lim2): squared cell distances up to lim2 [cells^2] map below ``clip`` [m] and
+    need exact values; they need offsets of at most r cells per axis. Every larger
+    squared distance saturates at clip."""
+    lim2 = math.floor((clip / resolution + 0.5) ** 2)
+    return max(1, math.isqrt(lim2)), lim2
 
 
 def signed_distance(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
@@ -46,7 +51,7 @@ def signed_distance(mask: np.ndarray, resolution: float, clip: float) -> np.ndar
     of the mask's shape.
     """
     mask = np.asarray(mask, dtype=bool)
-    r = clip_radius(resolution, clip)
+    r, lim2 = clip_radius(resolution, clip)
     if r > MAX_FAST_RADIUS or mask.ndim < 2:
         return signed_distance_reference(mask, resolution, clip)
     maps = np.ascontiguousarray(mask.reshape((-1,) + mask.shape[-2:]))  # (N, H, W)
@@ -58,7 +63,7 @@ def signed_distance(mask: np.ndarray, resolution: float, clip: float) -> np.ndar
     code = d2[:n]
     code |= d2[n:]  # one of the two is 0 in every cell
     code |= maps.view(np.uint8) * _INSIDE_BIT
-    return np.take(_code_table(resolution, clip, r), code).reshape(mask.shape)
+    return np.take(_code_table(resolution, clip, lim2), code).reshape(mask.shape)
 
 
 def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
@@ -114,11 +119,11 @@ def capped_squared_distance(targets: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
-def _code_table(resolution: float, clip: float, r: int) -> np.ndarray:
+def _code_table(resolution: float, clip: float, lim2: int) -> np.ndarray:
     """(256,) float32: code = squared distance [cells^2] | 128 if inside -> signed metres."""
     d2 = np.arange(256) & 127
     dist = np.clip(resolution * (np.sqrt(d2) - 0.5), 0.0, clip)
-    dist[d2 > r * r] = clip  # beyond the exact radius: saturated by construction of r
+    dist[d2 > lim2] = clip  # not exact there, but saturated: lim2 from clip_radius
     inside = np.arange(256) >= 128
     return np.where(inside, -dist, dist).astype(np.float32)
 
@@ -130,17 +135,21 @@ def grid_gradient(field: np.ndarray, resolution: float) -> np.ndarray:
     f = np.asarray(field, dtype=np.float32)
     if f.ndim < 2 or f.shape[-1] < 2 or f.shape[-2] < 2:
         raise ValueError(f"grid_gradient: need (..., H, W) with H, W >= 2, got {f.shape}")
-    out = np.empty(f.shape + (2,), dtype=np.float32)
-    gx, gy = out[..., 0], out[..., 1]
-    np.subtract(f[..., 2:, :], f[..., :-2, :], out=gx[..., 1:-1, :])
-    np.subtract(f[..., 1, :], f[..., 0, :], out=gx[..., 0, :])
-    np.subtract(f[..., -1, :], f[..., -2, :], out=gx[..., -1, :])
-    np.subtract(f[..., :, 2:], f[..., :, :-2], out=gy[..., :, 1:-1])
-    np.subtract(f[..., :, 1], f[..., :, 0], out=gy[..., :, 0])
-    np.subtract(f[..., :, -1], f[..., :, -2], out=gy[..., :, -1])
-    out *= np.float32(0.5 / resolution)
-    out[..., 0, :, 0] *= 2  # one-sided differences span one cell, not two
-    out[..., -1, :, 0] *= 2
-    out[..., :, 0, 1] *= 2
-    out[..., :, -1, 1] *= 2
-    return out
+    maps = f.reshape((-1,) + f.shape[-2:])
+    out = np.empty(maps.shape + (2,), dtype=np.float32)
+    half = np.float32(0.5 / resolution)
+    for c0 in range(0, maps.shape[0], _CHUNK_MAPS):  # blocks of maps stay in cache
+        m, o = maps[c0 : c0 + _CHUNK_MAPS], out[c0 : c0 + _CHUNK_MAPS]
+        gx, gy = o[..., 0], o[..., 1]
+        np.subtract(m[:, 2:], m[:, :-2], out=gx[:, 1:-1])
+        np.subtract(m[:, 1], m[:, 0], out=gx[:, 0])
+        np.subtract(m[:, -1], m[:, -2], out=gx[:, -1])
+        np.subtract(m[:, :, 2:], m[:, :, :-2], out=gy[:, :, 1:-1])
+        np.subtract(m[:, :, 1], m[:, :, 0], out=gy[:, :, 0])
+        np.subtract(m[:, :, -1], m[:, :, -2], out=gy[:, :, -1])
+        o *= half
+        gx[:, 0] *= 2  # one-sided differences span one cell, not two
+        gx[:, -1] *= 2
+        gy[:, :, 0] *= 2
+        gy[:, :, -1] *= 2
+    return out.reshape(f.shape + (2,))
