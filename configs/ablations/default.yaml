@@ -1,0 +1,29 @@
+# Default ablation grid: how much does the MPC change L2 and collision against the
+# raw learned plan, with forecast vs GT vs copy-paste occupancy, and CasADi vs OSQP at
+# what cost in time. Every variant runs through `occplan eval` unchanged.
+#   occplan ablate --grid configs/ablations/default.yaml --data-root D --infos I --out O
+base:
+  controllers: [learned, osqp, casadi]
+  occupancy: [forecast, gt, copy]
+variants:
+  - name: default               # 0.1 s internal step, 3 discs, all cost terms
+  - name: mode-by-cost          # command withheld: the planner picks its mode on the cost maps
+    use_command: false
+  - name: no-clearance-cost     # hard clearance constraint only (no soft clearance term)
+    controllers: [learned, osqp]
+    mpc: {weights: {clearance: 0.0}}
+  - name: no-offroad-cost       # drop the off-road penalty
+    controllers: [learned, osqp]
+    mpc: {weights: {offroad: 0.0}}
+  - name: dt-0.2                # coarser internal step
+    controllers: [learned, osqp]
+    mpc: {dt: 0.2}
+  - name: discs-5               # finer footprint cover
+    controllers: [learned, osqp]
+    mpc: {limits: {num_discs: 5}}
+  - name: tracking-x4           # stick closer to the learned plan
+    controllers: [learned, osqp]
+    mpc: {weights: {position: 40.0}}
+  - name: union-time-rule       # conservative union of neighbouring forecast frames
+    controllers: [learned, osqp]
+    planner: {costmap: {time_rule: union}}

@@ -1,0 +1,112 @@
+"""``occplan eval`` and ``occplan eval-forecast``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _csv(choices: tuple[str, ...]):
+    def parse(text: str) -> tuple[str, ...]:
+        items = tuple(t.strip() for t in text.split(",") if t.strip())
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"{bad or text!r}: choose from {','.join(choices)}")
+        return items
+
+    return parse
+
+
+def add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help="directory holding gts/<scene>/<token>/")
+    p.add_argument("--infos", required=True, help="info pickle (nuscenes_infos_*_scene.pkl)")
+    p.add_argument("--checkpoint", default="occworld-tiny-synth",
+                   help="world-model checkpoint: a shipped name or a path "
+                        "(default: %(default)s)")  # fmt: skip
+    p.add_argument("--protocol", choices=("clean", "occworld"), default="clean",
+                   help="windowing protocol (README: Protocols; default: %(default)s)")
+    p.add_argument("--max-samples", type=int, default=None, help="evaluate the first N windows")
+    p.add_argument("--device", default="cpu", help="torch device of the world model")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+
+
+def register(sub) -> None:
+    from occplan.eval.runner import MPC_BACKENDS, ROW_CONTROLLERS
+    from occplan.planner import OCCUPANCY_SOURCES
+
+    p = sub.add_parser("eval", help="planning evaluation: learned vs MPC plans (published "
+                                    "protocol + occplan metrics)")  # fmt: skip
+    add_data_args(p)
+    p.add_argument("--controllers", type=_csv(ROW_CONTROLLERS), default=ROW_CONTROLLERS,
+                   help=f"rows, comma-separated from {','.join(ROW_CONTROLLERS)} "
+                        "(default: all)")  # fmt: skip
+    p.add_argument("--occupancy", type=_csv(OCCUPANCY_SOURCES), default=OCCUPANCY_SOURCES,
+                   help=f"cost-map sources, comma-separated from {','.join(OCCUPANCY_SOURCES)} "
+                        "(default: all)")  # fmt: skip
+    p.add_argument("--no-command", action="store_true",
+                   help="withhold the driving command: the planner picks its mode by cost")
+    p.add_argument("--mpc-config", default=None, help=f"YAML of MPCConfig overrides "
+                   f"(backends: {', '.join(MPC_BACKENDS)})")  # fmt: skip
+    p.add_argument("--out", required=True, help="results directory (resumable)")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="write plots into OUT/plots (default: on)")
+    p.set_defaults(func=cmd_eval)
+
+    q = sub.add_parser("eval-forecast", help="forecast mIoU / IoU at 1/2/3 s beside "
+                                             "Copy & Paste")  # fmt: skip
+    add_data_args(q)
+    q.add_argument("--out", default=None, help="write metrics.json / table.md here")
+    q.set_defaults(func=cmd_eval_forecast)
+
+
+def settings_from_args(args):
+    from occplan.config import load_yaml
+    from occplan.eval.runner import EvalSettings
+
+    overrides = load_yaml(args.mpc_config) if getattr(args, "mpc_config", None) else {}
+    return EvalSettings(
+        data_root=str(args.data_root), infos=str(args.infos), checkpoint=str(args.checkpoint),
+        protocol=args.protocol, controllers=tuple(args.controllers),
+        occupancy=tuple(args.occupancy), use_command=not args.no_command,
+        max_samples=args.max_samples, mpc_overrides=overrides,
+    )  # fmt: skip
+
+
+def cmd_eval(args) -> int:
+    import torch
+
+    from occplan.eval.runner import evaluate
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = settings_from_args(args)
+    results = evaluate(settings, args.out, workers=args.workers, device=args.device)
+    if results is None:  # a non-zero torchrun rank
+        return 0
+    if args.plots:
+        from occplan.eval.plots import write_eval_plots
+
+        write_eval_plots(results, Path(args.out) / "plots")
+    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, per_sample.jsonl")
+    return 0
+
+
+def cmd_eval_forecast(args) -> int:
+    import torch
+
+    from occplan.eval.forecast_eval import evaluate_forecast
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = evaluate_forecast(args.data_root, args.infos, args.checkpoint, args.protocol,
+                                args.max_samples, args.device, out_dir=args.out)  # fmt: skip
+    print(results.to_markdown())
+    return 0
+
+
+SUMMARY_FAMILIES = (
+    "plan.l2_at_t", "plan.col_box_at_t", "plan.col_box_avg_up_to_t",
+    "quality.col_footprint_at_t", "quality.feasible_rate", "solve.time_median_ms",
+)

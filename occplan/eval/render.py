@@ -1,0 +1,99 @@
+"""Pictures of evaluated samples: ``occplan viz --results DIR --sample TOKEN``.
+
+An evaluation keeps every sample's plans in ``records/``; the pictures need the
+occupancy too, so the sample is re-read from the data root named in
+``settings.json`` and the world model forecasts it again (deterministic: the
+same checkpoint and inputs give the same forecast the evaluation used).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from occplan.errors import DataError
+from occplan.eval.records import read_record
+
+
+def load_settings(results_dir: Path):
+    from occplan.eval.runner import EvalSettings
+
+    path = Path(results_dir) / "settings.json"
+    if not path.is_file():
+        raise DataError(f"{path}: not found: is {results_dir} an 'occplan eval' results directory?")
+    data = json.loads(path.read_text())
+    for key in ("controllers", "occupancy"):
+        data[key] = tuple(data[key])
+    return EvalSettings(**data)
+
+
+def find_sample_index(dataset, token: str) -> int:
+    for i in range(len(dataset)):
+        if dataset.token_of(i) == token:
+            return i
+    raise DataError(f"sample token {token!r} is not a window of this split")
+
+
+def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Path | None = None,
+                          source: str | None = None) -> list[Path]:  # fmt: skip
+    """Render the BEV figure, the GIF and the forecast strip of one evaluated sample."""
+    from occplan.eval.runner import SampleEvaluator, open_dataset
+    from occplan.viz import SampleView, TrajectoryView, render_forecast_strip, render_gif
+    from occplan.viz import render_sample as render_bev
+
+    results_dir = Path(results_dir)
+    settings = load_settings(results_dir)
+    dataset = open_dataset(settings)
+    index = find_sample_index(dataset, token)
+    record = read_record(results_dir, index)
+    if record is None:
+        raise DataError(f"{results_dir}: sample {token} (index {index}) has no record yet")
+    sample = dataset[index]
+    evaluator = SampleEvaluator(settings)
+    base = evaluator.base
+    cmd = sample.command if settings.use_command else None
+    hist_cmd = None
+    if cmd is not None:
+        hist_cmd = np.asarray(sample.history_command, dtype=np.float32).copy()
+        hist_cmd[-1] = cmd
+    forecast_occ, modes = base.forecast(np.asarray(sample.history_occ),
+                                        np.asarray(sample.history_disp, np.float64), hist_cmd)
+    source = source or settings.occupancy[0]
+    mode = int(np.argmax(cmd)) if cmd is not None else 2
+    maps = base.costmaps_for(source, np.asarray(sample.history_occ)[-1], forecast_occ, modes[mode],
+                             sample.future_occ, sample.future_poses)  # fmt: skip
+    trajs = []
+    for name, row in record.rows.items():
+        controller, _, src = name.partition("/")
+        if src and src != source:
+            continue
+        trajs.append(TrajectoryView(name, row.traj_lidar, heading=row.heading_ego,
+                                    style=controller))  # fmt: skip
+    view = SampleView(token=token, current_occ=np.asarray(sample.history_occ)[-1],
+                      trajectories=tuple(trajs), costmaps=maps, forecast_occ=forecast_occ,
+                      gt_future_occ=sample.future_occ, lidar2ego=sample.lidar2ego,
+                      title=f"{sample.scene} / {token} (cost maps: {source})")  # fmt: skip
+    out_dir = Path(out_dir) if out_dir is not None else results_dir / "viz" / token
+    paths = [render_bev(view, out_dir / "bev.png"), render_gif(view, out_dir / "horizon.gif")]
+    if sample.future_occ is not None:
+        paths.append(render_forecast_strip(forecast_occ, sample.future_occ,
+                                           out_dir / "forecast_strip.png"))  # fmt: skip
+    return paths
+
+
+def register(sub) -> None:
+    p = sub.add_parser("viz", help="render an evaluated sample: BEV figure, GIF, forecast strip")
+    p.add_argument("--results", required=True, help="an 'occplan eval' results directory")
+    p.add_argument("--sample", required=True, help="sample token (see per_sample.jsonl)")
+    p.add_argument("--source", default=None, choices=("forecast", "gt", "copy"),
+                   help="cost-map source drawn (default: the evaluation's first)")
+    p.add_argument("--out", default=None, help="output directory (default RESULTS/viz/TOKEN)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    for path in render_results_sample(args.results, args.sample, args.out, args.source):
+        print(path)
+    return 0

@@ -1,0 +1,332 @@
+"""Offline planning evaluation: learned vs optimized plans over a split, streamed.
+
+For every sample of a :class:`occplan.data.dataset.WindowDataset` the world
+model forecasts once; each occupancy source (``forecast`` / ``gt`` / ``copy``)
+gives cost maps; the learned plan and every MPC back end's plan on those maps
+become rows, beside two baselines: ``cv`` (constant velocity: the displacement
+into the current frame repeated) and ``gt`` (the GT trajectory: 0 L2; its
+collision rate shows the metric's own noise). Row names: ``learned`` (with the
+command given, the learned plan does not depend on the source; withheld, the
+mode is chosen on each source's maps: ``learned/<source>``),
+``<controller>/<source>``, ``cv``, ``gt``.
+
+Samples are processed in shards (``--workers K`` processes on one machine, or
+the ranks of a ``torchrun`` launch); each sample's record is written
+atomically to ``records/``; every shard scores its records into metric
+accumulators that are merged at the end, so the result does not depend on how
+the split was sharded. A run that is interrupted continues where it stopped:
+records on disk are re-scored, never recomputed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from occplan.atomic import atomic_write_text
+from occplan.config import to_dict
+from occplan.errors import DataError
+from occplan.eval.records import (
+    RowRecord,
+    SampleRecord,
+    finite_or_none,
+    read_record,
+    write_per_sample,
+    write_record,
+)
+from occplan.eval.scoring import RowScorer, merge_scorers, summarize
+from occplan.planner import (
+    OCCUPANCY_SOURCES,
+    Planner,
+    PlannerConfig,
+    constant_velocity_lidar,
+    history_yaw_change,
+    make_controller,
+    resolve_checkpoint,
+)
+
+MPC_BACKENDS: tuple[str, ...] = ("osqp", "casadi")
+ROW_CONTROLLERS: tuple[str, ...] = ("learned", *MPC_BACKENDS)
+BASELINES: tuple[str, ...] = ("cv", "gt")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """One evaluation: what to read, which rows to produce."""
+
+    data_root: str
+    """Directory holding ``gts/<scene>/<token>/labels.npz``."""
+    infos: str
+    """Info pickle path."""
+    checkpoint: str = "occworld-tiny-synth"
+    """World-model checkpoint: a shipped name or a path."""
+    protocol: str = "clean"
+    """'clean' (past-only inputs, default) or 'occworld' (the reference's windows)."""
+    controllers: tuple[str, ...] = ROW_CONTROLLERS
+    """Rows: 'learned' and/or MPC back ends 'osqp', 'casadi'."""
+    occupancy: tuple[str, ...] = OCCUPANCY_SOURCES
+    """Cost-map sources: 'forecast', 'gt', 'copy'."""
+    use_command: bool = True
+    """Give the planner the driving command (route); False: modes are chosen by cost."""
+    max_samples: int | None = None
+    """Evaluate the first N windows only (None: all)."""
+    mpc_overrides: dict = field(default_factory=dict)
+    """Overrides of :class:`controllers.MPCConfig` fields (nested dicts), e.g. from ablations."""
+    planner_overrides: dict = field(default_factory=dict)
+    """Overrides of :class:`occplan.planner.PlannerConfig` fields."""
+
+    def __post_init__(self):
+        if self.protocol not in ("clean", "occworld"):
+            raise DataError(f"protocol: {self.protocol!r} is not 'clean' or 'occworld'")
+        bad = [c for c in self.controllers if c not in ROW_CONTROLLERS]
+        if bad or not self.controllers:
+            raise DataError(f"controllers: {bad or 'none given'}; choose from {ROW_CONTROLLERS}")
+        bad = [o for o in self.occupancy if o not in OCCUPANCY_SOURCES]
+        if bad or not self.occupancy:
+            raise DataError(f"occupancy: {bad or 'none given'}; choose from {OCCUPANCY_SOURCES}")
+        if self.max_samples is not None and self.max_samples < 1:
+            raise DataError(f"max_samples: expected >= 1, got {self.max_samples}")
+
+    def row_names(self) -> list[str]:
+        rows = []
+        if "learned" in self.controllers:
+            rows += ["learned"] if self.use_command else [f"learned/{o}" for o in self.occupancy]
+        rows += [f"{c}/{o}" for c in self.controllers if c in MPC_BACKENDS for o in self.occupancy]
+        return rows + list(BASELINES)
+
+
+class SampleEvaluator:
+    """Builds the planners of one evaluation once and turns samples into records."""
+
+    def __init__(self, settings: EvalSettings, device: str = "cpu"):
+        from controllers import MPCConfig
+        from occplan.config import from_dict
+        from worldmodel import Forecaster, load_checkpoint
+
+        self.settings = settings
+        model, _, _ = load_checkpoint(resolve_checkpoint(settings.checkpoint), map_location=device)
+        forecaster = Forecaster(model.to(device))
+        pcfg = _merge(to_dict(PlannerConfig()), settings.planner_overrides)
+        pcfg = from_dict(PlannerConfig, pcfg, "planner")
+        mcfg = from_dict(MPCConfig, _merge(to_dict(MPCConfig()), settings.mpc_overrides), "mpc")
+        self.base = Planner(forecaster, None, pcfg)
+        self.mpc = {c: Planner(forecaster, make_controller(c, mcfg), pcfg)
+                    for c in settings.controllers if c in MPC_BACKENDS}  # fmt: skip
+
+    def __call__(self, index: int, sample) -> SampleRecord:
+        s = self.settings
+        t0 = time.perf_counter()
+        cmd = sample.command if s.use_command else None
+        hist_cmd = sample.history_command if s.use_command else None
+        occ_hist = np.asarray(sample.history_occ)
+        disp = np.asarray(sample.history_disp, dtype=np.float64)
+        forecast_occ, modes = self.base.forecast(occ_hist, disp, _history_command(cmd, hist_cmd))
+        timings = {"forecast": time.perf_counter() - t0}
+        default_mode = int(np.argmax(cmd)) if cmd is not None else 2
+        yaw_change = history_yaw_change(sample)
+        rows: dict[str, RowRecord] = {}
+        if "learned" in s.controllers and s.use_command:
+            rows["learned"] = RowRecord(modes[default_mode], selected_mode=default_mode)
+        t_maps = t_mpc = 0.0
+        for src in s.occupancy:
+            t1 = time.perf_counter()
+            maps = self.base.costmaps_for(src, occ_hist[-1], forecast_occ, modes[default_mode],
+                                          sample.future_occ, sample.future_poses)  # fmt: skip
+            mode = default_mode if s.use_command else self.base.select_mode(modes, maps)
+            t_maps += time.perf_counter() - t1
+            if "learned" in s.controllers and not s.use_command:
+                rows[f"learned/{src}"] = RowRecord(modes[mode], selected_mode=mode)
+            for name, planner in self.mpc.items():
+                t2 = time.perf_counter()
+                opt, poses, res = planner.refine(modes[mode], disp, maps, yaw_change)
+                t_mpc += time.perf_counter() - t2
+                rows[f"{name}/{src}"] = RowRecord(
+                    opt, heading_ego=poses[:, 2], status=res.status,
+                    solve_time=finite_or_none(res.solve_time),
+                    slack_max=finite_or_none(res.slack_max), fallback=res.fallback,
+                    iterations=int(res.iterations), limit_hit=_limit_hit(res), selected_mode=mode,
+                )  # fmt: skip
+        rows["cv"] = RowRecord(constant_velocity_lidar(disp))
+        rows["gt"] = RowRecord(np.where(np.asarray(sample.gt_traj_mask)[:, None] > 0,
+                                        sample.gt_traj, 0.0))  # fmt: skip
+        timings.update(costmaps=t_maps, mpc=t_mpc, total=time.perf_counter() - t0)
+        return SampleRecord(index, sample.scene, sample.token, rows, timings)
+
+
+def _limit_hit(res) -> bool:
+    return (not res.success) or res.fallback is not None or "limit" in str(res.status).lower()
+
+
+def _history_command(cmd, hist_cmd):
+    if cmd is None:
+        return None
+    out = np.tile(np.asarray(cmd, dtype=np.float32), (5, 1))
+    if hist_cmd is not None:
+        out = np.asarray(hist_cmd, dtype=np.float32).copy()
+        out[-1] = cmd
+    return out
+
+
+def _merge(base: dict, overrides: dict) -> dict:
+    out = dict(base)
+    for k, v in overrides.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+# --- shards ---------------------------------------------------------------------------
+
+
+def open_dataset(settings: EvalSettings, load_future_occ: bool = True):
+    from occplan.data.dataset import WindowDataset
+
+    return WindowDataset(settings.data_root, settings.infos, protocol=settings.protocol,
+                         load_future_occ=load_future_occ)  # fmt: skip
+
+
+def selected_indices(settings: EvalSettings, dataset_len: int) -> list[int]:
+    n = dataset_len if settings.max_samples is None else min(settings.max_samples, dataset_len)
+    return list(range(n))
+
+
+def run_shard(settings: EvalSettings, results_dir: str, shard: int, num_shards: int,
+              device: str = "cpu", progress: bool = True, threads: int | None = None
+              ) -> RowScorerSet:  # fmt: skip
+    """Evaluate samples ``shard::num_shards``: compute missing records, score all of them."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    results_dir = Path(results_dir)
+    dataset = open_dataset(settings)
+    indices = selected_indices(settings, len(dataset))[shard::num_shards]
+    scorers = RowScorerSet(settings.row_names())
+    evaluator = None
+    bar = _progress(len(indices), f"eval shard {shard}/{num_shards}" if num_shards > 1 else "eval",
+                    progress)  # fmt: skip
+    for i in indices:
+        sample = dataset[i]
+        record = read_record(results_dir, i)
+        if record is None:
+            if evaluator is None:
+                evaluator = SampleEvaluator(settings, device)
+            record = evaluator(i, sample)
+            write_record(results_dir, record)
+        scorers.add(sample, record)
+        bar.update(1)
+    bar.close()
+    return scorers
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="sample", disable=not enabled, dynamic_ncols=True)
+
+
+class RowScorerSet:
+    """One :class:`RowScorer` per row; picklable and mergeable across shards."""
+
+    def __init__(self, rows: list[str]):
+        self.rows = {name: RowScorer(name) for name in rows}
+        self.samples = 0
+
+    def add(self, sample, record: SampleRecord) -> None:
+        missing = set(self.rows) - set(record.rows)
+        if missing:
+            raise DataError(f"record {record.index} ({record.token}) lacks rows {sorted(missing)}: "
+                            "it was written by an evaluation with other settings; use another "
+                            "--out or delete its records/")  # fmt: skip
+        gt_maps = RowScorer.gt_maps(sample)
+        for name, scorer in self.rows.items():
+            scorer.add(sample, record.rows[name], gt_maps)
+        self.samples += 1
+
+    def merge(self, other: RowScorerSet) -> RowScorerSet:
+        for name, scorer in self.rows.items():
+            merge_scorers(scorer, other.rows[name])
+        self.samples += other.samples
+        return self
+
+
+def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: int = 1,
+             device: str = "cpu", progress: bool = True):  # fmt: skip
+    """Run (or resume) an evaluation; write metrics.json, table.md, per_sample.jsonl.
+
+    Under ``torchrun`` (WORLD_SIZE > 1 in the environment) each rank evaluates its
+    shard and rank 0 merges and writes; ``workers`` > 1 runs that many local
+    processes instead. Returns the :class:`occplan.eval.results.EvalResults`.
+    """
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    _check_settings_file(results_dir, settings)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:
+        return _evaluate_distributed(settings, results_dir, device, progress)
+    if workers > 1:
+        import torch.multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ctx.Pool(workers) as pool:
+            parts = pool.starmap(
+                run_shard,
+                [(settings, str(results_dir), w, workers, device, False, threads)
+                 for w in range(workers)],
+            )  # fmt: skip
+        scorers = parts[0]
+        for p in parts[1:]:
+            scorers.merge(p)
+    else:
+        scorers = run_shard(settings, str(results_dir), 0, 1, device, progress)
+    return _finish(settings, results_dir, scorers)
+
+
+def _evaluate_distributed(settings, results_dir, device, progress):
+    import torch.distributed as dist
+
+    backend = "nccl" if device.startswith("cuda") else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    scorers = run_shard(settings, str(results_dir), rank, world, device, progress and rank == 0)
+    gathered = [None] * world if rank == 0 else None
+    dist.gather_object(scorers, gathered, dst=0)
+    result = None
+    if rank == 0:
+        merged = gathered[0]
+        for p in gathered[1:]:
+            merged.merge(p)
+        result = _finish(settings, results_dir, merged)
+    dist.barrier()
+    return result
+
+
+def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
+    results = summarize(scorers, settings)
+    results.to_json(results_dir / "metrics.json")
+    atomic_write_text(results_dir / "table.md", results.to_markdown() + "\n")
+    n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))
+    write_per_sample(results_dir, list(range(n)))
+    return results
+
+
+def _check_settings_file(results_dir: Path, settings: EvalSettings) -> None:
+    """Records of another configuration must not be mixed in: keep settings.json beside them."""
+    path = results_dir / "settings.json"
+    current = dataclasses.asdict(settings)
+    current.pop("max_samples")  # resuming with more samples is fine
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        stored.pop("max_samples", None)
+        if json.loads(json.dumps(current)) != stored:
+            raise DataError(f"{path}: this results directory holds an evaluation with other "
+                            "settings; use another --out (or delete the directory)")  # fmt: skip
+    else:
+        atomic_write_text(path, json.dumps(current, indent=2))

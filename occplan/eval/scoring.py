@@ -1,0 +1,98 @@
+"""Score evaluation records: the published metrics plus occplan's quality metrics per row.
+
+A :class:`RowScorer` holds, for one row, the streaming accumulators of
+:mod:`occplan.eval.planning` (published L2 / box collision) and
+:mod:`occplan.eval.quality` (footprint collision and off-road against the GT
+future occupancy warped into the current frame, feasibility, comfort,
+progress), plus the solver outcomes of MPC rows. Scorers of disjoint shards
+merge exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from occplan.costmap import CostMapConfig, build_costmaps
+from occplan.eval.planning import PlanningMetricAccumulator
+from occplan.eval.quality import QualityAccumulator
+from occplan.eval.records import RowRecord
+from occplan.eval.results import EvalResults
+
+GT_MAP_CONFIG = CostMapConfig()
+"""GT obstacle / drivable masks for the quality metrics: the default class grouping."""
+
+
+class RowScorer:
+    def __init__(self, name: str):
+        self.name = name
+        self.planning = PlanningMetricAccumulator()
+        self.quality = QualityAccumulator()
+        self.solve_times: list[float] = []
+        self.limit_hits = 0
+        self.slack_positive = 0
+        self.fallbacks = 0
+        self.solves = 0
+
+    @staticmethod
+    def gt_maps(sample):
+        """GT future obstacle / drivable masks in the current ego frame (6 steps)."""
+        if sample.future_occ is None:
+            return None
+        times = 0.5 * np.arange(1, len(sample.future_occ) + 1)
+        return build_costmaps(np.asarray(sample.future_occ), np.asarray(sample.future_poses),
+                              GT_MAP_CONFIG, times)  # fmt: skip
+
+    def add(self, sample, row: RowRecord, gt_maps) -> None:
+        self.planning.add_sample(row.traj_lidar, sample)
+        self.quality.add_sample(row.traj_lidar, sample, gt_maps, heading_ego=row.heading_ego)
+        if row.solve_time is not None:
+            self.solves += 1
+            self.solve_times.append(row.solve_time)
+            self.limit_hits += int(row.limit_hit)
+            self.slack_positive += int((row.slack_max or 0.0) > 1e-6)
+            self.fallbacks += int(row.fallback is not None)
+
+    def summary(self) -> dict[str, float]:
+        out = self.planning.summary() | self.quality.summary()
+        if self.solves:
+            times = 1000.0 * np.asarray(self.solve_times)
+            out["solve.time_median_ms"] = float(np.median(times))
+            out["solve.time_p95_ms"] = float(np.percentile(times, 95))
+            out["solve.limit_or_fail_rate"] = 100.0 * self.limit_hits / self.solves
+            out["solve.slack_rate"] = 100.0 * self.slack_positive / self.solves
+            out["solve.fallback_rate"] = 100.0 * self.fallbacks / self.solves
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return self.planning.counts() | {"solve.count": self.solves}
+
+
+def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
+    a.planning.merge(b.planning)
+    a.quality.merge(b.quality)
+    a.solve_times += b.solve_times
+    a.limit_hits += b.limit_hits
+    a.slack_positive += b.slack_positive
+    a.fallbacks += b.fallbacks
+    a.solves += b.solves
+    return a
+
+
+def split_row_name(name: str) -> tuple[str, str]:
+    """'osqp/forecast' -> ('osqp', 'forecast'); 'learned' / 'cv' / 'gt' -> (name, '-')."""
+    controller, _, source = name.partition("/")
+    return controller, source or "-"
+
+
+def summarize(scorers, settings) -> EvalResults:
+    """EvalResults of merged scorers, rows in the settings' order, with metadata."""
+    import dataclasses
+
+    results = EvalResults(metadata={
+        "settings": dataclasses.asdict(settings), "samples": scorers.samples,
+        "command": "given" if settings.use_command else "withheld (mode chosen by cost)",
+    })  # fmt: skip
+    for name, scorer in scorers.rows.items():
+        controller, source = split_row_name(name)
+        results.add_row(controller, source, scorer.summary(), scorer.counts())
+    return results

@@ -1,0 +1,375 @@
+"""The planning API: world model -> cost maps -> MPC, one call.
+
+>>> planner = Planner.from_pretrained("occworld-tiny-synth", controller="osqp")
+>>> result = planner.plan(history_occ, history_disp, command=None)
+>>> result.optimized_lidar      # (6, 2) the refined plan, lidar-origin waypoints
+
+Frames (``shared/spec/data-format.md``): occupancy is in each frame's own EGO
+frame (x forward, y left); trajectories in and out of the planner are
+lidar-origin waypoints in the current LIDAR frame (x right, y forward), 6 steps
+at 0.5 s, cumulative, as the info pickle and the published metrics use them.
+The MPC works on rear-axle poses in the current ego frame; the conversions live
+in :mod:`controllers.reference`.
+
+Occupancy source for the cost maps (``occupancy=``):
+
+* ``"forecast"``: the world model's forecast; frame k is placed in the planning
+  frame with the pose of step k of the selected learned plan;
+* ``"gt"``: the oracle future (evaluation only): GT occupancy and GT poses;
+* ``"copy"``: the current frame repeated (static-world baseline), identity poses.
+
+Mode choice without a command (documented rule): each of the three decoded
+modes is scored on the cost maps of the chosen source: for every step k and
+footprint disc, ``max(0, margin - sdf)`` (clearance shortfall, metres) plus
+``offroad_weight * max(0, offroad_dist)`` of the disc centres, summed over the
+horizon; the lowest score wins, ties going to the mode of the default command
+(straight). With a command, its mode is used (the published behaviour).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from controllers import MPCConfig, MPCResult, build_controller
+from controllers.reference import (
+    estimate_initial_state,
+    lidar_waypoints_to_rear_axle,
+    rear_axle_to_lidar_waypoints,
+)
+from controllers.vehicle import VehicleLimits, footprint_discs
+from occplan.constants import (
+    CMD_STRAIGHT,
+    GRID_SHAPE,
+    KEYFRAME_DT,
+    NUM_CLASSES,
+    NUM_FUTURE,
+    NUM_HISTORY,
+)
+from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
+from occplan.errors import CheckpointError, DataError
+from occplan.geometry import lidar2ego_matrix, se2
+from worldmodel import Forecaster, load_checkpoint
+
+OccupancySource = Literal["forecast", "gt", "copy"]
+OCCUPANCY_SOURCES: tuple[str, ...] = ("forecast", "gt", "copy")
+CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
+CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """How the planner turns a forecast into a plan."""
+
+    costmap: CostMapConfig = field(default_factory=CostMapConfig)
+    """Cost-map construction (class grouping, grid, time rule)."""
+    mode_margin: float = 1.0
+    """[m] clearance below which a disc is penalised when modes are scored by cost."""
+    mode_offroad_weight: float = 1.0
+    """[1] weight of the off-road distance of the disc centres in the mode score."""
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Everything one ``plan()`` call produced. Trajectories: current lidar frame [m]."""
+
+    learned_modes_lidar: np.ndarray
+    """(3, 6, 2) the world model's plan of each command mode [right, left, straight]."""
+    selected_mode: int
+    """Index of the mode used as the learned plan and the MPC reference."""
+    mode_selection: str
+    """'command' (given) or 'cost' (scored on the cost maps, module docstring)."""
+    learned_lidar: np.ndarray
+    """(6, 2) the selected learned plan."""
+    optimized_lidar: np.ndarray | None
+    """(6, 2) the MPC plan (None without a controller)."""
+    optimized_poses_ego: np.ndarray | None
+    """(6, 3) rear-axle (x, y, yaw) of the MPC plan, current ego frame."""
+    mpc: MPCResult | None
+    """The controller's full result (status, states, controls, slack, fallback, timings)."""
+    forecast_occ: np.ndarray | None
+    """(6, X, Y, Z) uint8 forecast occupancy (each frame in its own ego frame)."""
+    costmaps: CostMaps
+    """The cost maps the plan was optimised on (planning frame)."""
+    occupancy: str
+    """Occupancy source of the cost maps."""
+    timings: dict[str, float]
+    """[s] per stage: forecast, costmaps, mode_selection, mpc, total."""
+
+    @property
+    def plan_lidar(self) -> np.ndarray:
+        """The plan to drive: the MPC's where there is one, else the learned plan."""
+        return self.learned_lidar if self.optimized_lidar is None else self.optimized_lidar
+
+    @property
+    def fallback(self) -> str | None:
+        return None if self.mpc is None else self.mpc.fallback
+
+
+def cumulative_waypoints(disp: np.ndarray) -> np.ndarray:
+    """Per-step displacements (..., 6, 2) -> cumulative waypoints (..., 6, 2) (reference rule)."""
+    return np.cumsum(np.asarray(disp, dtype=np.float64), axis=-2)
+
+
+def poses_from_waypoints(traj_lidar: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
+    """(6, 4, 4) T_plan <- ego_k of the ego frames along a lidar-origin plan (6, 2)."""
+    rear = lidar_waypoints_to_rear_axle(traj_lidar, lidar2ego)  # (6, 3)
+    planar = se2(rear[:, 0], rear[:, 1], rear[:, 2])  # (6, 3, 3)
+    poses = np.tile(np.eye(4), (len(rear), 1, 1))
+    poses[:, :2, :2] = planar[:, :2, :2]
+    poses[:, :2, 3] = planar[:, :2, 2]
+    return poses
+
+
+def constant_velocity_lidar(history_disp: np.ndarray, steps: int = NUM_FUTURE) -> np.ndarray:
+    """Constant-velocity baseline (steps, 2): the displacement into the current frame repeated."""
+    last = np.asarray(history_disp, dtype=np.float64)[-1]
+    return last[None] * np.arange(1, steps + 1)[:, None]
+
+
+def _check_history(history_occ, history_disp, command, history_command):
+    occ = np.asarray(history_occ)
+    if occ.shape != (NUM_HISTORY, *GRID_SHAPE):
+        raise DataError(f"history_occ: expected shape {(NUM_HISTORY, *GRID_SHAPE)}, "
+                        f"got {occ.shape}")
+    if not np.issubdtype(occ.dtype, np.integer):
+        raise DataError(f"history_occ: expected integer class ids, got dtype {occ.dtype}")
+    if occ.min() < 0 or occ.max() >= NUM_CLASSES:
+        raise DataError(f"history_occ: class ids must be in 0..{NUM_CLASSES - 1}, "
+                        f"got {occ.min()}..{occ.max()}")  # fmt: skip
+    disp = np.asarray(history_disp, dtype=np.float64)
+    if disp.shape != (NUM_HISTORY, 2) or not np.all(np.isfinite(disp)):
+        raise DataError(f"history_disp: expected finite (5, 2) [m], got shape {disp.shape}")
+    cmd_hist = None
+    if command is not None:
+        cmd = np.asarray(command, dtype=np.float32)
+        if cmd.shape != (3,) or not (np.isin(cmd, (0, 1)).all() and cmd.sum() == 1):
+            raise DataError(f"command: expected a (3,) one-hot [right, left, straight], got {cmd}")
+        cmd_hist = np.tile(cmd, (NUM_HISTORY, 1))
+        if history_command is not None:
+            cmd_hist = np.asarray(history_command, dtype=np.float32)
+            if cmd_hist.shape != (NUM_HISTORY, 3):
+                raise DataError(f"history_command: expected (5, 3), got {cmd_hist.shape}")
+            cmd_hist = cmd_hist.copy()
+            cmd_hist[-1] = cmd
+    return occ.astype(np.uint8), disp, cmd_hist
+
+
+class Planner:
+    """World model + cost-map builder + controller, with numpy in and out.
+
+    forecaster: a :class:`worldmodel.Forecaster` (may be None when only the
+    ``gt`` / ``copy`` occupancy sources are used, e.g. controller tests).
+    controller: an MPC back end from :func:`controllers.build_controller`, or None
+    for the raw learned plan.
+    """
+
+    def __init__(self, forecaster: Forecaster | None, controller=None,
+                 config: PlannerConfig | None = None, limits: VehicleLimits | None = None,
+                 lidar2ego: np.ndarray | None = None):  # fmt: skip
+        self.forecaster = forecaster
+        self.controller = controller
+        self.config = config or PlannerConfig()
+        self.limits = limits or (controller.config.limits if controller is not None
+                                 else VehicleLimits())  # fmt: skip
+        self.footprint = footprint_discs(self.limits)
+        self.lidar2ego = lidar2ego_matrix() if lidar2ego is None else np.asarray(lidar2ego)
+
+    # --- construction -----------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, name_or_path: str | Path = "occworld-tiny-synth",
+                        controller: str = "osqp", device: str | torch.device = "cpu",
+                        mpc_config: MPCConfig | None = None,
+                        config: PlannerConfig | None = None) -> Planner:  # fmt: skip
+        """A planner from a shipped checkpoint name or a checkpoint path.
+
+        controller: 'osqp', 'casadi' or 'none' (the raw learned plan).
+        """
+        path = resolve_checkpoint(name_or_path)
+        model, _, _ = load_checkpoint(path, map_location=device)
+        model.to(device)
+        return cls(Forecaster(model), make_controller(controller, mpc_config), config)
+
+    # --- planning ---------------------------------------------------------------------
+    def forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                 history_command: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 and mode plans (3, 6, 2)."""
+        if self.forecaster is None:
+            raise DataError("occupancy='forecast' needs a world model: this Planner has none")
+        dev = self.forecaster.device
+        occ_t = torch.from_numpy(np.ascontiguousarray(history_occ))[None].to(dev)
+        disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
+        cmd_t = None if history_command is None else torch.from_numpy(history_command)[None]
+        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE)
+        occ = out.occ[0].cpu().numpy()
+        modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
+        return occ, cumulative_waypoints(modes)
+
+    def plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
+             command: np.ndarray | None = None, *, history_command: np.ndarray | None = None,
+             occupancy: OccupancySource = "forecast", future_occ: np.ndarray | None = None,
+             future_poses: np.ndarray | None = None, yaw_change: float | None = None,
+             learned_modes_lidar: np.ndarray | None = None,
+             forecast_occ: np.ndarray | None = None) -> PlanResult:  # fmt: skip
+        """Plan from 5 history frames.
+
+        history_occ: (5, 200, 200, 16) class ids, each frame in its own ego frame.
+        history_disp: (5, 2) [m] ego displacement into each history frame, lidar frame.
+        command: (3,) one-hot [right, left, straight] or None (the planner picks by cost).
+        history_command: (5, 3) commands of the history frames (default: ``command`` tiled).
+        occupancy: cost-map source; ``gt`` needs ``future_occ`` (6, X, Y, Z) and
+            ``future_poses`` (6, 4, 4) T_ego_now <- ego_k.
+        yaw_change: [rad] heading change over the last history step (initial steering).
+        learned_modes_lidar: (3, 6, 2) precomputed learned plans and
+        forecast_occ: (6, X, Y, Z) the precomputed forecast: with the plans, the world model
+            is not run again (the evaluator forecasts once per sample for all sources).
+        """
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        occ_hist, disp, cmd_hist = _check_history(history_occ, history_disp, command,
+                                                  history_command)  # fmt: skip
+        if occupancy not in OCCUPANCY_SOURCES:
+            raise DataError(f"occupancy: {occupancy!r} is not one of {OCCUPANCY_SOURCES}")
+
+        need_forecast = learned_modes_lidar is None or (occupancy == "forecast"
+                                                         and forecast_occ is None)
+        if need_forecast:
+            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
+            timings["forecast"] = time.perf_counter() - t0
+        else:
+            modes = np.asarray(learned_modes_lidar, dtype=np.float64)
+            if modes.shape != (3, NUM_FUTURE, 2) or not np.all(np.isfinite(modes)):
+                raise DataError(f"learned_modes_lidar: expected finite (3, 6, 2), "
+                                f"got {modes.shape}")
+
+        # The mode the cost maps are warped with (forecast): the command's, else the default.
+        default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
+        t1 = time.perf_counter()
+        costmaps = self.costmaps_for(occupancy, occ_hist[-1], forecast_occ, modes[default_mode],
+                                     future_occ, future_poses)  # fmt: skip
+        timings["costmaps"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        if command is not None:
+            mode, selection = default_mode, "command"
+        else:
+            mode, selection = self.select_mode(modes, costmaps), "cost"
+        timings["mode_selection"] = time.perf_counter() - t2
+        learned = modes[mode]
+
+        optimized = optimized_poses = mpc = None
+        if self.controller is not None:
+            t3 = time.perf_counter()
+            optimized, optimized_poses, mpc = self.refine(learned, disp, costmaps, yaw_change)
+            timings["mpc"] = time.perf_counter() - t3
+        timings["total"] = time.perf_counter() - t0
+        return PlanResult(
+            learned_modes_lidar=modes, selected_mode=mode, mode_selection=selection,
+            learned_lidar=learned, optimized_lidar=optimized,
+            optimized_poses_ego=optimized_poses, mpc=mpc, forecast_occ=forecast_occ,
+            costmaps=costmaps, occupancy=occupancy, timings=timings,
+        )  # fmt: skip
+
+    def plan_sample(self, sample, occupancy: OccupancySource = "forecast",
+                    use_command: bool = True, **kwargs) -> PlanResult:  # fmt: skip
+        """Plan for a :class:`occplan.data.dataset.PlanningSample` (evaluation helper)."""
+        return self.plan(
+            sample.history_occ, sample.history_disp,
+            command=sample.command if use_command else None,
+            history_command=sample.history_command if use_command else None,
+            occupancy=occupancy, future_occ=sample.future_occ,
+            future_poses=sample.future_poses, yaw_change=history_yaw_change(sample),
+            **kwargs,
+        )  # fmt: skip
+
+    # --- parts ------------------------------------------------------------------------
+    def refine(self, learned_lidar: np.ndarray, history_disp: np.ndarray, costmaps: CostMaps,
+               yaw_change: float | None = None) -> tuple[np.ndarray, np.ndarray, MPCResult]:
+        """MPC refinement of a learned plan (6, 2) on cost maps.
+
+        Returns the optimized lidar-origin waypoints (6, 2), its rear-axle poses (6, 3) in
+        the ego frame, and the controller's result (never NaN: a failed solve falls back,
+        flagged in ``MPCResult.fallback``).
+        """
+        if self.controller is None:
+            raise DataError("refine: this Planner has no controller")
+        state = estimate_initial_state(history_disp, self.limits, yaw_change=yaw_change,
+                                       lidar2ego=self.lidar2ego)  # fmt: skip
+        reference = lidar_waypoints_to_rear_axle(learned_lidar, self.lidar2ego)
+        mpc = self.controller.solve(state, reference, costmaps)
+        optimized = rear_axle_to_lidar_waypoints(mpc.waypoints, self.lidar2ego)
+        return optimized, mpc.waypoints, mpc
+
+    def costmaps_for(self, occupancy: str, current_occ: np.ndarray,
+                     forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray,
+                     future_occ: np.ndarray | None, future_poses: np.ndarray | None
+                     ) -> CostMaps:  # fmt: skip
+        """Cost maps (6 steps at 0.5 .. 3.0 s) of one occupancy source, planning frame."""
+        times = KEYFRAME_DT * np.arange(1, NUM_FUTURE + 1)
+        if occupancy == "forecast":
+            poses = poses_from_waypoints(warp_plan_lidar, self.lidar2ego)
+            return build_costmaps(forecast_occ, poses, self.config.costmap, times)
+        if occupancy == "gt":
+            if future_occ is None or future_poses is None:
+                raise DataError("occupancy='gt' needs future_occ (6, X, Y, Z) and future_poses "
+                                "(6, 4, 4)")  # fmt: skip
+            return build_costmaps(np.asarray(future_occ), np.asarray(future_poses),
+                                  self.config.costmap, times)  # fmt: skip
+        occ = np.broadcast_to(current_occ, (NUM_FUTURE, *current_occ.shape))
+        poses = np.tile(np.eye(4), (NUM_FUTURE, 1, 1))
+        return build_costmaps(np.ascontiguousarray(occ), poses, self.config.costmap, times)
+
+    def mode_costs(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> np.ndarray:
+        """(3,) score of each mode plan on the cost maps (module docstring)."""
+        k = modes_lidar.shape[1]
+        rear = np.stack([lidar_waypoints_to_rear_axle(m, self.lidar2ego) for m in modes_lidar])
+        centers = self.footprint.centers(rear)  # (3, 6, D, 2)
+        d = centers.shape[2]
+        times = np.broadcast_to(costmaps.times[:k][None, :, None], centers.shape[:3])
+        sdf, _ = costmaps.lookup(times.reshape(-1), centers.reshape(-1, 2))
+        shortfall = np.maximum(0.0, self.config.mode_margin + self.footprint.radius
+                               - sdf.reshape(3, k, d))  # fmt: skip
+        off = costmaps.offroad(times.reshape(-1), centers.reshape(-1, 2))
+        off = np.maximum(0.0, np.asarray(off, dtype=np.float64)).reshape(3, k, d)
+        return shortfall.sum((1, 2)) + self.config.mode_offroad_weight * off.sum((1, 2))
+
+    def select_mode(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> int:
+        costs = self.mode_costs(modes_lidar, costmaps)
+        best = np.flatnonzero(costs <= costs.min() + 1e-9)
+        return CMD_STRAIGHT if CMD_STRAIGHT in best else int(best[0])
+
+
+def history_yaw_change(sample) -> float:
+    """Heading change [rad] over the last history step, from the GT ego poses."""
+    poses = np.asarray(sample.history_poses)
+    prev = poses[-2]  # T_now <- ego_{t-1}
+    return float(-np.arctan2(prev[1, 0], prev[0, 0]))
+
+
+def make_controller(name: str, mpc_config: MPCConfig | None = None):
+    """'osqp' / 'casadi' -> a set-up MPC back end; 'none' -> None."""
+    if name == "none":
+        return None
+    if name not in CONTROLLERS:
+        raise DataError(f"controller: {name!r} is not one of {CONTROLLERS}")
+    return build_controller(mpc_config or MPCConfig(), backend=name)
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A shipped checkpoint name (``occplan/checkpoints/<name>.*``) or a path -> existing path."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    for suffix in ("", *CHECKPOINT_SUFFIXES):
+        candidate = CHECKPOINT_DIR / f"{name_or_path}{suffix}"
+        if candidate.is_file():
+            return candidate
+    shipped = sorted(p.stem for p in CHECKPOINT_DIR.glob("*") if p.suffix in CHECKPOINT_SUFFIXES)
+    raise CheckpointError(f"checkpoint {str(name_or_path)!r} not found (not a file, and not a "
+                          f"shipped name; shipped: {shipped or 'none'})")  # fmt: skip
