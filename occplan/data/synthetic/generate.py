@@ -1,0 +1,379 @@
+"""Generate synthetic scenes and write them in the real Occ3D / VAD info format.
+
+``generate_scene`` draws one scene (deterministic in ``seed``, ``split`` and the
+scene index), simulates it with the expert ego (re-drawing from the next
+deterministic attempt seed if an expert check fails) and renders its frames.
+``generate_dataset`` writes ``<out>/gts/<scene>/<token>/labels.npz`` for every
+frame and ``<out>/nuscenes_infos_{split}_temporal_v3_scene.pkl``. Each scene
+directory is written atomically, with a per-scene record under
+``<out>/.synth/``; re-running with the same arguments skips complete scenes and
+rewrites the same bytes otherwise (idempotent).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import pickle
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from occplan.atomic import atomic_dir, atomic_path
+from occplan.constants import (
+    DETECTION_NAME_TO_LIDARSEG,
+    KEYFRAME_DT,
+    LIDAR2EGO_TRANSLATION,
+    LIDAR2EGO_YAW,
+    NUM_FUTURE,
+)
+from occplan.data.formats import (
+    OccLabels,
+    command_from_traj,
+    infos_path,
+    labels_path,
+    save_infos,
+    save_labels,
+)
+from occplan.data.synthetic.config import SCENARIO_KINDS, SynthConfig
+from occplan.data.synthetic.render import FrameRenderer, build_static_map
+from occplan.data.synthetic.sim import ExpertCheckError, SimResult, simulate
+from occplan.data.synthetic.world import SceneLayout, build_scene
+from occplan.errors import DataError
+from occplan.geometry import invert_se3, lidar2ego_matrix, se3, wrap_angle, yaw_to_quat
+
+GENERATOR_VERSION = "occplan-synthetic-1"
+DEFAULT_CONFIG = SynthConfig()
+ANNOTATION_RANGE = 50.0  # [m] |x|, |y| bound (lidar frame) of annotated agents
+POINTS_PER_VOXEL = 4  # num_lidar_pts = visible voxels of the box x this
+STATIC_GOAL = 9  # gt_agent_fut_goal of an agent that moves < 1 m over the horizon
+SPLIT_IDS = {"train": 0, "val": 1}
+MIN_FRAMES = 2
+BASE_TIMESTAMP = 1_533_000_000_000_000  # [us]
+
+
+@dataclass
+class GeneratedScene:
+    """One scene in memory: its info samples and Occ3D frames (time order)."""
+
+    name: str
+    kind: str
+    layout: str
+    attempts: int  # number of draws until every expert check passed
+    infos: list[dict]
+    labels: list[OccLabels]
+    sim: SimResult
+
+
+def scene_name(split: str, seed: int, index: int) -> str:
+    return f"synth-{split}-s{seed}-{index:04d}"
+
+
+def _token(name: str, frame: int) -> str:
+    return hashlib.sha1(f"{name}/{frame}".encode()).hexdigest()[:32]
+
+
+def generate_scene(
+    index: int, seed: int, split: str, num_frames: int, cfg: SynthConfig = DEFAULT_CONFIG
+) -> GeneratedScene:
+    """Draw, simulate and render scene ``index`` of a dataset (kind = SCENARIO_KINDS[index % 6])."""
+    if split not in SPLIT_IDS:
+        raise DataError(f"split must be one of {sorted(SPLIT_IDS)}, got {split!r}")
+    if num_frames < MIN_FRAMES:
+        raise DataError(f"num_frames must be >= {MIN_FRAMES}, got {num_frames}")
+    kind = SCENARIO_KINDS[index % len(SCENARIO_KINDS)]
+    name = scene_name(split, seed, index)
+    duration = (num_frames - 1) * KEYFRAME_DT
+    errors = []
+    for attempt in range(cfg.max_attempts):
+        rng = np.random.default_rng([seed, SPLIT_IDS[split], index, attempt])
+        sc = build_scene(kind, rng, cfg, duration)
+        try:
+            sim = simulate(sc, cfg, num_frames)
+        except ExpertCheckError as err:
+            errors.append(str(err))
+            continue
+        infos, labels = _render_scene(sc, sim, name, rng)
+        return GeneratedScene(name, kind, sc.layout, attempt + 1, infos, labels, sim)
+    raise RuntimeError(
+        f"scene {name}: every one of {cfg.max_attempts} draws failed an expert check: {errors}"
+    )
+
+
+def _render_scene(
+    sc: SceneLayout, sim: SimResult, name: str, rng: np.random.Generator
+) -> tuple[list[dict], list[OccLabels]]:
+    num_frames = len(sim.ego)
+    smap = build_static_map(sc, sim.ego[:, :2])
+    renderer = FrameRenderer(smap)
+    # world -> global offset (random, per scene)
+    g_yaw = float(rng.uniform(-np.pi, np.pi))
+    g_t = np.array([rng.uniform(300.0, 2000.0), rng.uniform(300.0, 2000.0), 0.0])
+    T_global_world = se3(_rot_z(g_yaw), g_t)
+    T_world_ego = np.stack([se3(_rot_z(yaw), np.array([x, y, 0.0])) for x, y, yaw, _ in sim.ego])
+    T_ego_lidar = lidar2ego_matrix()
+    T_world_lidar = T_world_ego @ T_ego_lidar
+    T_lidar_world = invert_se3(T_world_lidar)
+    lidar_origin_world = T_world_lidar[:, :3, 3]  # (F, 3)
+    agents = sim.agents
+    dims = np.array([[a.l, a.w, a.h] for a in agents]).reshape(-1, 3)
+    cls = np.array([a.cls for a in agents], dtype=np.uint8)
+    lidarseg = np.array([DETECTION_NAME_TO_LIDARSEG[a.name] for a in agents], dtype=np.int64)
+    names = np.array([a.name for a in agents], dtype=str)
+    agent_world = np.concatenate(  # (F, A, 3) box centres, z = h / 2
+        [
+            sim.agent_pose[..., :2],
+            np.broadcast_to(dims[None, :, 2:3] / 2, sim.agent_pose.shape[:2] + (1,)),
+        ],
+        axis=-1,
+    )
+    infos, labels = [], []
+    for t in range(num_frames):
+        # --- occupancy
+        R_ew = T_world_ego[t, :2, :2].T
+        rel = (sim.agent_pose[t, :, :2] - T_world_ego[t, :2, 3]) @ R_ew.T
+        yaw_e = wrap_angle(sim.agent_pose[t, :, 2] - sim.ego[t, 2])
+        boxes_ego = (
+            np.concatenate([rel, yaw_e[:, None], dims], axis=1) if len(agents) else np.zeros((0, 6))
+        )
+        sem, inst = renderer.render(tuple(sim.ego[t, :3]), boxes_ego, cls)
+        mask_lidar, mask_camera = renderer.visibility(sem)
+        labels.append(OccLabels(sem, mask_lidar, mask_camera))
+        # --- ego future (lidar origin) in this lidar frame
+        cum = np.zeros((NUM_FUTURE, 2))
+        mask = np.zeros(NUM_FUTURE, dtype=np.float32)
+        for k in range(1, NUM_FUTURE + 1):
+            if t + k < num_frames:
+                p = T_lidar_world[t, :3, :3] @ lidar_origin_world[t + k] + T_lidar_world[t, :3, 3]
+                cum[k - 1] = p[:2]
+                mask[k - 1] = 1.0
+            else:
+                cum[k - 1] = cum[k - 2] if k > 1 else 0.0
+        disp = np.diff(np.concatenate([np.zeros((1, 2)), cum]), axis=0) * mask[:, None]
+        # --- agents in this lidar frame
+        p_l = agent_world[t] @ T_lidar_world[t, :3, :3].T + T_lidar_world[t, :3, 3]
+        keep = (np.abs(p_l[:, 0]) <= ANNOTATION_RANGE) & (np.abs(p_l[:, 1]) <= ANNOTATION_RANGE)
+        idx = np.flatnonzero(keep)
+        lidar_yaw_world = sim.ego[t, 2] + LIDAR2EGO_YAW
+        yaw_l = wrap_angle(sim.agent_pose[t, idx, 2] - lidar_yaw_world)
+        vel = np.concatenate([sim.agent_vel[t, idx], np.zeros((len(idx), 1))], axis=1)
+        vel_l = (vel @ T_lidar_world[t, :3, :3].T)[:, :2]
+        fut = np.zeros((len(idx), NUM_FUTURE, 2))
+        fut_mask = np.zeros((len(idx), NUM_FUTURE), dtype=np.float32)
+        fut_yaw = np.zeros((len(idx), NUM_FUTURE))
+        prev_xy, prev_yaw = p_l[idx, :2], sim.agent_pose[t, idx, 2]
+        for k in range(1, NUM_FUTURE + 1):
+            if t + k >= num_frames:
+                break
+            q = agent_world[t + k, idx] @ T_lidar_world[t, :3, :3].T + T_lidar_world[t, :3, 3]
+            fut[:, k - 1] = q[:, :2] - prev_xy
+            fut_yaw[:, k - 1] = wrap_angle(sim.agent_pose[t + k, idx, 2] - prev_yaw)
+            fut_mask[:, k - 1] = 1.0
+            prev_xy, prev_yaw = q[:, :2], sim.agent_pose[t + k, idx, 2]
+        total = fut.sum(axis=1)
+        goal = np.where(
+            np.linalg.norm(total, axis=1) < 1.0,
+            STATIC_GOAL,
+            (np.floor((np.arctan2(total[:, 1], total[:, 0]) + np.pi) / (np.pi / 4)) % 8),
+        )
+        vis_vox = np.zeros(len(agents))
+        if len(agents):
+            col_vis = mask_lidar[:, :, 3:].sum(axis=-1)
+            np.add.at(vis_vox, inst[inst >= 0], col_vis[inst >= 0])
+        n_pts = (vis_vox[idx] * POINTS_PER_VOXEL).astype(np.int64)
+        w, l, h = dims[idx, 1], dims[idx, 0], dims[idx, 2]
+        gt_boxes = np.stack(
+            [p_l[idx, 0], p_l[idx, 1], p_l[idx, 2], w, l, h, -yaw_l - np.pi / 2], axis=1
+        )
+        ego_q = _quat_global(T_global_world @ T_world_ego[t])
+        infos.append(
+            {
+                "token": _token(name, t),
+                "scene_token": hashlib.sha1(name.encode()).hexdigest()[:32],
+                "scene_name": name,
+                "frame_idx": t,
+                "timestamp": BASE_TIMESTAMP + int(round(t * KEYFRAME_DT * 1e6)),
+                "gt_ego_fut_trajs": disp.astype(np.float32),
+                "gt_ego_fut_masks": mask,
+                "pose_mode": command_from_traj(np.cumsum(disp, axis=0)),
+                "gt_boxes": gt_boxes.astype(np.float64),
+                "gt_names": np.array(names[idx].tolist(), dtype=str),
+                "valid_flag": n_pts > 0,
+                "num_lidar_pts": n_pts,
+                "gt_velocity": vel_l.astype(np.float64),
+                "gt_agent_fut_trajs": fut.reshape(len(idx), 2 * NUM_FUTURE).astype(np.float32),
+                "gt_agent_fut_masks": fut_mask,
+                "gt_agent_fut_yaw": fut_yaw.astype(np.float32),
+                "gt_agent_fut_goal": goal.astype(np.float64),
+                "gt_agent_lcf_feat": np.concatenate(
+                    [
+                        p_l[idx, :2],
+                        yaw_l[:, None],
+                        vel_l,
+                        w[:, None],
+                        l[:, None],
+                        h[:, None],
+                        lidarseg[idx, None].astype(np.float64),
+                    ],
+                    axis=1,
+                ).astype(np.float32),
+                "ego2global_translation": (T_global_world @ T_world_ego[t])[:3, 3].tolist(),
+                "ego2global_rotation": ego_q,
+                "lidar2ego_translation": list(LIDAR2EGO_TRANSLATION),
+                "lidar2ego_rotation": yaw_to_quat(LIDAR2EGO_YAW).tolist(),
+                "cams": {},
+            }
+        )
+    return infos, labels
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _quat_global(T: np.ndarray) -> list[float]:
+    return yaw_to_quat(float(np.arctan2(T[1, 0], T[0, 0]))).tolist()
+
+
+# --- writing ------------------------------------------------------------------------
+
+
+def _scene_record_path(out_dir: Path, name: str) -> Path:
+    return out_dir / ".synth" / f"{name}.pkl"
+
+
+def write_scene(out_dir: Path, scene: GeneratedScene, params: dict) -> None:
+    """Write the scene's frames (one atomic directory) and then its record."""
+    with atomic_dir(out_dir / "gts" / scene.name) as tmp:
+        for info, lab in zip(scene.infos, scene.labels, strict=True):
+            save_labels(tmp / info["token"] / "labels.npz", lab)
+    record = {
+        "params": params,
+        "kind": scene.kind,
+        "layout": scene.layout,
+        "attempts": scene.attempts,
+        "infos": scene.infos,
+    }
+    with atomic_path(_scene_record_path(out_dir, scene.name)) as tmp:
+        tmp.write_bytes(pickle.dumps(record, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _load_record(out_dir: Path, name: str, params: dict) -> dict | None:
+    path = _scene_record_path(out_dir, name)
+    if not path.is_file() or not (out_dir / "gts" / name).is_dir():
+        return None
+    try:
+        record = pickle.loads(path.read_bytes())
+    except Exception:  # noqa: BLE001 - a damaged record is regenerated
+        return None
+    if record.get("params") != params:
+        return None
+    if not all(
+        (out_dir / "gts" / name / s["token"] / "labels.npz").is_file() for s in record["infos"]
+    ):
+        return None
+    return record
+
+
+def generate_dataset(
+    out_dir: str | os.PathLike,
+    num_scenes: int,
+    num_frames: int,
+    seed: int,
+    split: str,
+    cfg: SynthConfig = DEFAULT_CONFIG,
+    progress: Callable[[int], None] | None = None,
+) -> Path:
+    """Write a synthetic dataset; return the info pickle path.
+
+    Writes ``<out_dir>/gts/<scene>/<token>/labels.npz`` and
+    ``<out_dir>/nuscenes_infos_{split}_temporal_v3_scene.pkl``. Scenes already
+    complete with the same arguments are kept. ``progress(n)`` is called after
+    each scene with the number of scenes done.
+    """
+    if num_scenes < 1:
+        raise DataError(f"num_scenes must be >= 1, got {num_scenes}")
+    if num_frames < MIN_FRAMES:
+        raise DataError(f"num_frames must be >= {MIN_FRAMES}, got {num_frames}")
+    if split not in SPLIT_IDS:
+        raise DataError(f"split must be one of {sorted(SPLIT_IDS)}, got {split!r}")
+    out = Path(out_dir)
+    params = {
+        "version": GENERATOR_VERSION,
+        "seed": int(seed),
+        "split": split,
+        "num_frames": int(num_frames),
+        "config": dataclasses.asdict(cfg),
+    }
+    path = infos_path(out, split)
+    previous = _previous_dataset(path, params)
+    infos: dict[str, list[dict]] = {}
+    scenarios: dict[str, str] = {}
+    layouts: dict[str, str] = {}
+    attempts: dict[str, int] = {}
+    for i in range(num_scenes):
+        name = scene_name(split, seed, i)
+        record = previous.get(name) or _load_record(out, name, params)
+        if record is None:
+            scene = generate_scene(i, seed, split, num_frames, cfg)
+            write_scene(out, scene, params)
+            record = {
+                "kind": scene.kind,
+                "layout": scene.layout,
+                "attempts": scene.attempts,
+                "infos": scene.infos,
+            }
+        infos[name] = record["infos"]
+        scenarios[name] = record["kind"]
+        layouts[name] = record["layout"]
+        attempts[name] = record["attempts"]
+        if progress is not None:
+            progress(i + 1)
+    metadata = {
+        "version": GENERATOR_VERSION,
+        "generator": params,
+        "num_scenes": num_scenes,
+        "scenarios": scenarios,
+        "layouts": layouts,
+        "attempts": attempts,
+    }
+    save_infos(path, infos, metadata=metadata)
+    # the info pickle now records every scene: drop the per-scene records
+    for name in infos:
+        _scene_record_path(out, name).unlink(missing_ok=True)
+    try:
+        (out / ".synth").rmdir()
+    except OSError:
+        pass
+    return path
+
+
+def _previous_dataset(path: Path, params: dict) -> dict[str, dict]:
+    """Scenes of an existing info pickle written with ``params`` whose frames are all on disk."""
+    if not path.is_file():
+        return {}
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)
+        meta = data["metadata"]
+        if meta.get("generator") != params:
+            return {}
+        out = {}
+        for name, samples in data["infos"].items():
+            if all(labels_path(path.parent, name, s["token"]).is_file() for s in samples):
+                out[name] = {
+                    "kind": meta["scenarios"][name],
+                    "layout": meta["layouts"][name],
+                    "attempts": meta["attempts"][name],
+                    "infos": samples,
+                }
+        return out
+    except Exception:  # noqa: BLE001 - an unreadable or foreign pickle is simply regenerated
+        return {}
+
+
+__all__ = ["GeneratedScene", "generate_dataset", "generate_scene", "scene_name", "write_scene"]

@@ -1,0 +1,437 @@
+"""Traffic simulation and the expert ego driver.
+
+Vehicles follow their lane path with the Intelligent Driver Model (IDM)
+against the nearest vehicle ahead on the same path whose lateral extent
+overlaps theirs; pedestrians walk on the sidewalks or cross at a crosswalk.
+The expert ego follows its route (road or turn path) with IDM against every
+obstacle that is, or within a short constant-velocity prediction will be,
+inside its corridor; it changes lanes around static blockages when the target
+lane is free, slows for curves, yields to pedestrians and follows leaders.
+
+After every simulation step the ego is checked: its footprint must not
+overlap any agent box and must lie inside the drivable area; accelerations
+must respect the limits. A violation raises :class:`ExpertCheckError` (the
+generator then re-draws the scene from the next deterministic seed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, KEYFRAME_DT
+from occplan.data.synthetic.config import SynthConfig
+from occplan.data.synthetic.world import Agent, SceneLayout, box_corners
+
+EGO_FRONT = EGO_REAR_AXLE_TO_CENTER + EGO_LENGTH / 2  # [m] rear axle -> front bumper
+CORRIDOR_MARGIN = 0.45  # [m] lateral clearance the expert keeps to obstacles
+IDM_HEADWAY = 1.3  # [s]
+IDM_MIN_GAP = 2.5  # [m]
+STATIC_STOP_GAP = 9.0  # [m] standstill gap to a static blockage when a lane change may follow
+LAT_ACCEL_CHECK = 4.0  # [m/s^2] asserted bound on the ego's lateral acceleration
+MAX_SPEED_CHECK = 16.0  # [m/s]
+VEHICLE_GROUPS = (0, 1, 2, 3, 10)
+
+
+class ExpertCheckError(RuntimeError):
+    """The expert ego collided, left the drivable area or broke a kinematic limit."""
+
+
+@dataclass
+class SimResult:
+    """Keyframe states, world frame (x east, y north) [m], [rad], [m/s].
+
+    ego: (F, 4) rear-axle x, y, yaw, speed.
+    agent_pose: (F, A, 3) box-centre x, y, yaw of the visible agents ``agents``.
+    agent_vel: (F, A, 2) world-frame velocity.
+    """
+
+    ego: np.ndarray
+    agent_pose: np.ndarray
+    agent_vel: np.ndarray
+    agents: list[Agent]
+    max_decel: float
+    max_lat_accel: float
+    min_clearance: float
+
+
+def blend(u: np.ndarray | float) -> np.ndarray:
+    """Smooth 0 -> 1 step (half cosine) of u in [0, 1]; its slope is pi/2 at u = 0.5."""
+    u = np.clip(u, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * u)
+
+
+def blend_slope(u: float) -> float:
+    return 0.5 * np.pi * np.sin(np.pi * np.clip(u, 0.0, 1.0)) if 0.0 < u < 1.0 else 0.0
+
+
+def idm(v: float, v0: float, gap: float, dv: float, a_max: float, b: float, s0: float) -> float:
+    """IDM acceleration [m/s^2] at speed v, desired v0, bumper gap [m], closing speed dv [m/s]."""
+    if v0 < 0.1:
+        free = -b if v > 0.05 else 0.0
+    else:
+        free = a_max * (1.0 - (max(v, 0.0) / v0) ** 4)
+    if not np.isfinite(gap):
+        return free
+    s_star = s0 + max(0.0, v * IDM_HEADWAY + v * dv / (2.0 * np.sqrt(a_max * b)))
+    return free - a_max * (s_star / max(gap, 0.1)) ** 2
+
+
+def _lateral(a: Agent) -> tuple[float, float]:
+    """Half extents (along, across) [m] of an agent's footprint w.r.t. its path."""
+    if a.params.get("along"):
+        return a.w / 2, a.l / 2
+    return a.l / 2, a.w / 2
+
+
+def _agent_d_and_slope(a: Agent) -> tuple[float, float]:
+    lc = a.params.get("lc")
+    if lc is None:
+        return a.d, 0.0
+    s_start, ds, d0, d1 = lc
+    u = (a.s - s_start) / ds
+    return d0 + (d1 - d0) * float(blend(u)), (d1 - d0) * blend_slope(u) / ds
+
+
+def _all_poses(agents: list[Agent]) -> np.ndarray:
+    """(A, 5) world x, y, yaw, vx, vy of every agent's box centre, vectorised per path."""
+    out = np.zeros((len(agents), 5))
+    by_path: dict[int, list[int]] = {}
+    ds = np.zeros(len(agents))
+    slopes = np.zeros(len(agents))
+    for i, a in enumerate(agents):
+        if a.path is None:
+            out[i, :3] = (a.x, a.y, a.yaw)
+            continue
+        ds[i], slopes[i] = _agent_d_and_slope(a)
+        by_path.setdefault(id(a.path), []).append(i)
+    for idx in by_path.values():
+        path = agents[idx[0]].path
+        s = np.array([agents[i].s for i in idx])
+        x, y, yaw = path.pose(s, ds[idx])
+        out[idx, 0], out[idx, 1] = x, y
+        out[idx, 2] = yaw + np.arctan(slopes[idx])
+    for i, a in enumerate(agents):
+        if a.path is None:
+            continue
+        heading = out[i, 2]
+        if a.behaviour == "walk" and a.params.get("dir", 1.0) < 0:
+            out[i, 2] += np.pi
+            heading += np.pi
+        if a.params.get("along"):
+            out[i, 2] += np.pi / 2
+        speed = abs(a.v)
+        out[i, 3], out[i, 4] = speed * np.cos(heading), speed * np.sin(heading)
+    return out
+
+
+def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
+    """Run ``num_frames`` keyframes (0.5 s apart); raise ExpertCheckError on a fault."""
+    dt = cfg.sim_dt
+    sub = int(round(KEYFRAME_DT / dt))
+    n_steps = (num_frames - 1) * sub
+    path = sc.ego_path
+    shapely.prepare(sc.drivable)
+    # curve speed limit along the ego path, with a braking-distance look-ahead
+    kappa = np.abs(path.curvature)
+    v_curve = np.sqrt(cfg.max_lat_accel / np.maximum(kappa, 1e-4))
+    v_lim = v_curve.copy()
+    ds = np.diff(path.s)
+    for i in range(len(v_lim) - 2, -1, -1):
+        v_lim[i] = min(v_lim[i], np.sqrt(v_lim[i + 1] ** 2 + 2 * 1.5 * ds[i]))
+
+    agents = sc.agents
+    for a in agents:
+        if a.behaviour == "walk":
+            a.params["dir"] = 1.0 if a.v >= 0 else -1.0
+            a.v = abs(a.v)
+    visible = [a for a in agents if a.visible]
+    vis_idx = np.array([i for i, a in enumerate(agents) if a.visible], dtype=np.int64)
+    lengths = np.array([a.l for a in visible])
+    widths = np.array([a.w for a in visible])
+    crossers_idx = [i for i, a in enumerate(agents) if a.behaviour == "crossing"]
+    ego_group = 0 if sc.turn == "none" else 10
+    ego_s, ego_v, ego_a = sc.ego_s0, sc.ego_v0, 0.0
+    ego_d = sc.ego_d0
+    lc = None  # (s_start, ds, d0, d1)
+    lc_done = False
+    s0_static = STATIC_STOP_GAP if sc.ego_lanes else IDM_MIN_GAP + 1.0
+
+    def ego_d_at(s: np.ndarray | float) -> np.ndarray:
+        if lc is None:
+            return np.full(np.shape(s), ego_d)
+        s_start, dss, d0, d1 = lc
+        return d0 + (d1 - d0) * blend((np.asarray(s) - s_start) / dss)
+
+    def ego_pose() -> tuple[float, float, float]:
+        d = float(ego_d_at(ego_s))
+        slope = 0.0
+        if lc is not None:
+            s_start, dss, d0, d1 = lc
+            slope = (d1 - d0) * blend_slope((ego_s - s_start) / dss) / dss
+        x, y, yaw = path.pose(ego_s, d)
+        return float(x), float(y), float(yaw) + float(np.arctan(slope))
+
+    ego_rec = np.zeros((num_frames, 4))
+    pose_rec = np.zeros((num_frames, len(visible), 3))
+    vel_rec = np.zeros((num_frames, len(visible), 2))
+    max_decel = 0.0
+    max_lat = 0.0
+    min_clear = np.inf
+    prev_yaw = None
+    for step in range(n_steps + 1):
+        t = step * dt
+        ex, ey, eyaw = ego_pose()
+        all_pose = _all_poses(agents)
+        vis_pose = all_pose[vis_idx]
+        if step % sub == 0:
+            k = step // sub
+            ego_rec[k] = (ex, ey, eyaw, ego_v)
+            pose_rec[k] = vis_pose[:, :3]
+            vel_rec[k] = vis_pose[:, 3:5]
+        # --- checks on the current state
+        ego_poly = shapely.Polygon(
+            box_corners(
+                ex + EGO_REAR_AXLE_TO_CENTER * np.cos(eyaw),
+                ey + EGO_REAR_AXLE_TO_CENTER * np.sin(eyaw),
+                eyaw,
+                EGO_LENGTH,
+                EGO_WIDTH,
+            )
+        )
+        poses = vis_pose
+        if len(visible):
+            near = np.hypot(poses[:, 0] - ex, poses[:, 1] - ey) < 30.0
+            if near.any():
+                corners = box_corners(
+                    poses[near, 0], poses[near, 1], poses[near, 2], lengths[near], widths[near]
+                )
+                polys = shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
+                dist = shapely.distance(ego_poly, polys)
+                min_clear = min(min_clear, float(dist.min()))
+                if np.any(dist <= 0.0):
+                    hit = [visible[i].name for i in np.flatnonzero(near)[dist <= 0.0]]
+                    raise ExpertCheckError(f"t={t:.1f}s: ego footprint overlaps {hit}")
+        if not sc.drivable.contains(ego_poly):
+            raise ExpertCheckError(f"t={t:.1f}s: ego footprint leaves the drivable area")
+        if prev_yaw is not None and ego_v > 0.5:
+            yaw_rate = float(np.angle(np.exp(1j * (eyaw - prev_yaw)))) / dt
+            max_lat = max(max_lat, abs(yaw_rate * ego_v))
+        prev_yaw = eyaw
+        if step == n_steps:
+            break
+
+        # --- scenario behaviours
+        ego_front_s = ego_s + EGO_FRONT
+        for a in agents:
+            if a.behaviour == "varying":
+                base, amp, per = a.params["base"], a.params["amp"], a.params["period"]
+                a.v_des = max(1.0, base + amp * np.sin(2 * np.pi * t / per))
+                if a.params["brake_t"] <= t < a.params["brake_t"] + 2.0:
+                    a.v_des = 0.0
+            elif a.behaviour == "stop_then_go" and t >= a.params["t_go"]:
+                a.behaviour, a.v_des = "cruise", a.params["v_go"]
+            elif a.behaviour == "cut_in" and "lc" not in a.params:
+                if a.s - a.l / 2 >= ego_front_s + a.params["gap"]:
+                    a.params["lc"] = (a.s, a.params["len"], a.d, a.params["d_to"])
+                    a.params["slow_from"] = a.s + a.params["len"]
+            elif a.behaviour == "cut_in" and a.s >= a.params.get("slow_from", np.inf):
+                a.v_des = max(2.0, ego_v - a.params["slow"])
+                a.params["slow_from"] = np.inf
+                lc_ = a.params["lc"]
+                a.d, a.params["lc"] = lc_[3], None
+                a.behaviour = "cruise"
+            elif a.behaviour == "crossing" and "go" not in a.params:
+                if a.params["s_cross"] - ego_front_s < a.params["trigger"]:
+                    a.params["go"] = t + a.params["wait"]
+
+        # --- accelerations of path vehicles (same-group IDM)
+        acc: dict[int, float] = {}
+        groups: dict[int, list] = {}
+        for i, a in enumerate(agents):
+            if a.group in VEHICLE_GROUPS:
+                d, _ = _agent_d_and_slope(a)
+                lc_ = a.params.get("lc")
+                d_lo, d_hi = (min(lc_[2], lc_[3]), max(lc_[2], lc_[3])) if lc_ else (d, d)
+                along, across = _lateral(a)
+                groups.setdefault(a.group, []).append(
+                    (a.s, d_lo - across, d_hi + across, along, a.v, i)
+                )
+        if ego_group in groups or ego_group == 0:
+            d_now = float(ego_d_at(ego_s))
+            d_lo, d_hi = (min(lc[2], lc[3]), max(lc[2], lc[3])) if lc else (d_now, d_now)
+            s_c = ego_s + EGO_REAR_AXLE_TO_CENTER
+            groups.setdefault(ego_group, []).append(
+                (s_c, d_lo - EGO_WIDTH / 2, d_hi + EGO_WIDTH / 2, EGO_LENGTH / 2, ego_v, -1)
+            )
+        walking = [
+            ci
+            for ci in crossers_idx
+            if agents[ci].params.get("go") is not None
+            and t >= agents[ci].params["go"]
+            and agents[ci].v > 0
+        ]
+        walk_proj: dict[int, tuple] = {}
+        if walking:
+            walk_xy = np.concatenate(
+                [all_pose[walking, :2], all_pose[walking, :2] + 1.5 * all_pose[walking, 3:5]]
+            )
+        for _g, members in groups.items():
+            members.sort(key=lambda m: m[0])
+            for idx, (s_i, lo_i, hi_i, al_i, _v_i, i) in enumerate(members):
+                if i < 0:
+                    continue
+                a = agents[i]
+                if a.behaviour in ("static", "virtual", "stop_then_go"):
+                    continue
+                gap, v_lead = np.inf, 0.0
+                for s_j, lo_j, hi_j, al_j, v_j, _j in members[idx + 1 :]:
+                    if lo_j < hi_i + 0.3 and hi_j > lo_i - 0.3:
+                        gap, v_lead = s_j - s_i - al_i - al_j, v_j
+                        break
+                if walking:
+                    sp, dp = walk_proj.get(id(a.path), (None, None))
+                    if sp is None:
+                        sp, dp, _ = a.path.project(walk_xy)
+                        walk_proj[id(a.path)] = (sp, dp)
+                    d_i = 0.5 * (lo_i + hi_i)
+                    for sj, dj in zip(sp, dp, strict=True):
+                        if abs(dj - d_i) < (hi_i - lo_i) / 2 + 1.2 and sj > s_i:
+                            gap_p = sj - s_i - al_i - 0.5
+                            if gap_p < gap:
+                                gap, v_lead = gap_p, 0.0
+                acc[i] = float(
+                    np.clip(
+                        idm(a.v, a.v_des, gap, a.v - v_lead, a.a_max, a.b_comf, IDM_MIN_GAP),
+                        -7.0,
+                        a.a_max,
+                    )
+                )
+
+        # --- expert ego
+        obstacles = _ego_obstacles(sc, agents, all_pose, ego_s, ego_x=ex, ego_y=ey)
+        d_plan_fn = ego_d_at
+        a_ego, lead_static, lead_gap = _ego_accel(
+            obstacles, ego_s, ego_v, d_plan_fn, v_lim, path, sc.ego_v_des, cfg, s0_static
+        )
+        if sc.ego_lanes and lc is None and not lc_done and lead_static and lead_gap < 60.0:
+            d_cur = float(ego_d_at(ego_s))
+            for d_t in sc.ego_lanes:
+                if abs(abs(d_t - d_cur) - cfg.lane_width) > 0.2:
+                    continue
+                if _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap):
+                    dss = float(np.clip(2.2 * ego_v, 12.0, 30.0))
+                    lc = (ego_s, dss, d_cur, d_t)
+                    break
+        max_decel = max(max_decel, -a_ego)
+
+        # --- integrate
+        ego_v_new = max(0.0, ego_v + a_ego * dt)
+        ego_s += 0.5 * (ego_v + ego_v_new) * dt
+        ego_v, ego_a = ego_v_new, a_ego
+        if lc is not None and ego_s >= lc[0] + lc[1]:
+            ego_d, lc, lc_done = lc[3], None, True
+        for i, a in enumerate(agents):
+            if i in acc:
+                v_new = max(0.0, a.v + acc[i] * dt)
+                a.s += 0.5 * (a.v + v_new) * dt
+                a.v = v_new
+            elif a.behaviour == "walk":
+                a.s += a.params["dir"] * a.v * dt
+                if a.s > a.params["hi"] or a.s < a.params["lo"]:
+                    a.params["dir"] *= -1.0
+            elif a.behaviour == "crossing":
+                go = a.params.get("go")
+                if go is not None and t >= go and a.s < a.path.length - 0.3:
+                    a.v = a.v_des
+                    a.s += a.v * dt
+                else:
+                    a.v = 0.0
+        if ego_v > MAX_SPEED_CHECK:
+            raise ExpertCheckError(f"t={t:.1f}s: ego speed {ego_v:.1f} m/s above {MAX_SPEED_CHECK}")
+    if max_decel > cfg.max_decel + 1e-6:
+        raise ExpertCheckError(f"ego deceleration {max_decel:.2f} m/s^2 above {cfg.max_decel}")
+    if max_lat > LAT_ACCEL_CHECK:
+        raise ExpertCheckError(
+            f"ego lateral acceleration {max_lat:.2f} m/s^2 above {LAT_ACCEL_CHECK}"
+        )
+    del ego_a
+    return SimResult(ego_rec, pose_rec, vel_rec, visible, max_decel, max_lat, float(min_clear))
+
+
+def _ego_obstacles(
+    sc: SceneLayout,
+    agents: list[Agent],
+    all_pose: np.ndarray,
+    ego_s: float,
+    ego_x: float,
+    ego_y: float,
+) -> list[tuple]:
+    """Obstacles projected onto the ego path: (s, d, along, across, v_along, static, pedestrian).
+
+    Each agent near the ego contributes its current position and constant-velocity
+    predictions (pedestrians up to 3 s, vehicles up to 1 s ahead).
+    """
+    pts, meta = [], []
+    near = np.hypot(all_pose[:, 0] - ego_x, all_pose[:, 1] - ego_y) <= 90.0
+    for i in np.flatnonzero(near):
+        a = agents[i]
+        if not a.visible or a.behaviour == "walk":
+            continue
+        x, y, yaw, vx, vy = all_pose[i]
+        is_ped = a.name == "pedestrian"
+        horizons = (0.0, 1.0, 2.0, 3.0) if is_ped else ((0.0, 0.5, 1.0) if a.v > 0.2 else (0.0,))
+        static = a.behaviour in ("static", "stop_then_go") and a.v < 0.5
+        for h in horizons:
+            pts.append((x + vx * h, y + vy * h))
+            meta.append((a, yaw, np.hypot(vx, vy), static, is_ped))
+    if not pts:
+        return []
+    s, d, pyaw = sc.ego_path.project(np.array(pts), s_min=ego_s - 20.0, s_max=ego_s + 110.0)
+    out = []
+    for k, (a, yaw, speed, static, is_ped) in enumerate(meta):
+        rel = yaw - pyaw[k]
+        hw, hl = a.w / 2, a.l / 2
+        along = abs(hl * np.cos(rel)) + abs(hw * np.sin(rel))
+        across = abs(hl * np.sin(rel)) + abs(hw * np.cos(rel))
+        v_along = speed * np.cos(rel - (np.pi / 2 if a.params.get("along") else 0.0))
+        out.append((float(s[k]), float(d[k]), along, across, float(v_along), static, is_ped))
+    return out
+
+
+def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_static):
+    """Expert acceleration [m/s^2], whether the binding leader is static, and its gap [m]."""
+    v0 = min(v_des, float(np.interp(ego_s, path.s, v_lim)))
+    a = idm(ego_v, v0, np.inf, 0.0, cfg.max_accel, 2.5, IDM_MIN_GAP)
+    front = ego_s + EGO_FRONT
+    lead_static, lead_gap = False, np.inf
+    for s_o, d_o, along, across, v_o, static, is_ped in obstacles:
+        if s_o + along < front - 0.5:
+            continue
+        if abs(d_o - float(d_plan(s_o))) >= across + EGO_WIDTH / 2 + CORRIDOR_MARGIN:
+            continue
+        gap = s_o - along - front
+        s0 = s0_static if static else IDM_MIN_GAP
+        v_lead = 0.0 if is_ped else max(0.0, v_o)
+        a_o = idm(ego_v, v0, gap, ego_v - v_lead, cfg.max_accel, 2.5, s0)
+        if gap < 0.3:
+            a_o = -cfg.max_decel
+        if a_o < a:
+            a = a_o
+        if gap < lead_gap:
+            lead_gap, lead_static = gap, static
+    return float(np.clip(a, -cfg.max_decel, cfg.max_accel)), lead_static, lead_gap
+
+
+def _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap) -> bool:
+    """Whether the lane at offset d_t is free around the ego for a lane change."""
+    front = ego_s + EGO_FRONT
+    for s_o, d_o, _along, across, v_o, _static, _ped in obstacles:
+        if abs(d_o - d_t) >= across + EGO_WIDTH / 2 + CORRIDOR_MARGIN + 0.3:
+            continue
+        closing = max(0.0, v_o - ego_v)
+        if front - EGO_LENGTH - 20.0 - 4.0 * closing < s_o < front + max(lead_gap, 12.0) + 35.0:
+            return False
+    return True

@@ -1,0 +1,36 @@
+"""Shared pytest fixtures.
+
+``synthetic_data``: a tiny synthetic val split (3 scenes x 14 frames, seed 0)
+generated once per test session into a temporary directory, in the real
+Occ3D / VAD info format. Scene kinds: stopped_vehicle, cut_in,
+crossing_pedestrian (``occplan.data.synthetic.SCENARIO_KINDS`` order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+SYNTH_SCENES = 3
+SYNTH_FRAMES = 14
+SYNTH_SEED = 0
+
+
+@dataclass(frozen=True)
+class SyntheticData:
+    data_root: Path  # holds gts/<scene>/<token>/labels.npz
+    infos_path: Path  # nuscenes_infos_val_temporal_v3_scene.pkl
+    num_scenes: int
+    num_frames: int
+    seed: int
+
+
+@pytest.fixture(scope="session")
+def synthetic_data(tmp_path_factory: pytest.TempPathFactory) -> SyntheticData:
+    from occplan.data.synthetic import generate_dataset
+
+    root = tmp_path_factory.mktemp("synthetic_val")
+    infos = generate_dataset(root, SYNTH_SCENES, SYNTH_FRAMES, seed=SYNTH_SEED, split="val")
+    return SyntheticData(root, infos, SYNTH_SCENES, SYNTH_FRAMES, SYNTH_SEED)
