@@ -1,21 +1,92 @@
-"""``occplan data`` sub-commands: ``synth`` (generate) and ``check`` (validate)."""
+"""``occplan data`` sub-commands: ``synth`` (generate a synthetic dataset) and ``check``."""
 
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
 
-from occplan.errors import DataError
+from tqdm import tqdm
+
+from occplan.data.formats import SPLITS
 
 
-def _not_ready(args: argparse.Namespace) -> int:
-    raise DataError(f"'occplan data {args.data_command}' is not available yet")
+def _synth(args: argparse.Namespace) -> int:
+    from occplan.data.synthetic import generate_dataset
+
+    t0 = time.perf_counter()
+    with tqdm(total=args.scenes, unit="scene", disable=args.quiet) as bar:
+        path = generate_dataset(
+            args.out,
+            args.scenes,
+            args.frames,
+            seed=args.seed,
+            split=args.split,
+            progress=lambda n: bar.update(n - bar.n),
+        )
+    dt = time.perf_counter() - t0
+    print(f"wrote {path} ({args.scenes} scenes x {args.frames} frames) in {dt:.1f} s")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from occplan.data.check import check_dataset, format_summary
+    from occplan.data.formats import load_infos_file
+
+    infos = args.infos
+    if infos is None:
+        found = sorted(Path(args.data_root).glob("nuscenes_infos_*_temporal_v3_scene.pkl"))
+        if len(found) != 1:
+            from occplan.errors import DataError
+
+            raise DataError(
+                f"{args.data_root}: pass --infos (found {len(found)} info pickles: "
+                f"{[p.name for p in found]})"
+            )
+        infos = found[0]
+    total = sum(len(v) for v in load_infos_file(infos)["infos"].values())
+    with tqdm(total=total, unit="frame", disable=args.quiet) as bar:
+        summary = check_dataset(
+            args.data_root, infos, every=args.every, progress=lambda n: bar.update(n - bar.n)
+        )
+    print(f"{infos}: OK")
+    print(format_summary(summary))
+    return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``data`` command and its sub-commands to ``subparsers``."""
+    """Add ``occplan data synth`` and ``occplan data check``."""
     parser = subparsers.add_parser("data", help="generate and validate datasets")
     sub = parser.add_subparsers(dest="data_command", required=True, metavar="ACTION")
-    synth = sub.add_parser("synth", help="generate a synthetic dataset")
-    synth.set_defaults(func=_not_ready)
-    check = sub.add_parser("check", help="validate a dataset")
-    check.set_defaults(func=_not_ready)
+    synth = sub.add_parser(
+        "synth",
+        help="generate a synthetic dataset in the Occ3D / VAD info format",
+        description="Generate a deterministic synthetic driving dataset (gts/ + info pickle). "
+        "Re-running with the same arguments keeps complete scenes.",
+    )
+    synth.add_argument("--out", required=True, type=Path, help="output data root directory")
+    synth.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    synth.add_argument(
+        "--frames", type=int, default=40, help="keyframes per scene, 2 Hz (default 40)"
+    )
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument(
+        "--split", choices=SPLITS, default="train", help="split name (default train)"
+    )
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(func=_synth)
+    check = sub.add_parser(
+        "check",
+        help="validate a dataset and print a summary",
+        description="Validate the info pickle and the labels.npz files; print scenes, samples, "
+        "class / command / scenario histograms. Exit status 2 on the first fault.",
+    )
+    check.add_argument("data_root", type=Path, help="data root holding gts/")
+    check.add_argument(
+        "--infos", type=Path, default=None, help="info pickle (default: the one in DIR)"
+    )
+    check.add_argument(
+        "--every", type=int, default=1, help="read every N-th labels file (default 1)"
+    )
+    check.add_argument("--quiet", action="store_true", help="no progress bar")
+    check.set_defaults(func=_check)
