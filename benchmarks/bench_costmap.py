@@ -3,6 +3,8 @@
 
 Target (issue 6): under 10 ms per call on one core. Pin the process to one core for
 a fair figure, e.g. ``taskset -c 0 .venv/bin/python benchmarks/bench_costmap.py``.
+Prints wall-clock and thread CPU time (median / p95 / min / max); ``--stages`` adds a
+per-stage breakdown (wall).
 
 Scenes are drawn procedurally (seeded): a road along x (driveable_surface) with
 sidewalk and terrain beside it, buildings and trees beyond, parked and moving cars,
@@ -103,19 +105,23 @@ def main(argv: list[str] | None = None) -> int:
     scenes = [draw_scene(rng) for _ in range(args.scenes)]
     for occ, poses in scenes:  # warm-up (imports, allocator)
         build_costmaps(occ, poses, cfg)
-    total = []
+    total, cpu = [], []
     for occ, poses in scenes:
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             build_costmaps(occ, poses, cfg)
             total.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
     total_ms = 1e3 * np.asarray(total)
     occ, poses = scenes[0]
     maps = build_costmaps(occ, poses, cfg)
     print(f"cost maps: K={NUM_STEPS} steps, grid {GRID}x{GRID}x{LAYERS} -> {maps.shape[1:]} BEV, "
           f"clip {cfg.sdf_clip} m, {args.scenes} scenes x {args.repeats} builds")  # fmt: skip
     print(f"obstacle share {maps.obstacle.mean():.3f}, drivable share {maps.drivable.mean():.3f}")
-    print(f"build_costmaps (all {NUM_STEPS} steps)  {stats(total_ms)}")
+    print(f"build_costmaps (all {NUM_STEPS} steps)  wall {stats(total_ms)}")
+    # On a shared machine wall time includes waits for the CPU; thread CPU time does not
+    # (it still includes cache misses caused by neighbours).
+    print(f"build_costmaps (all {NUM_STEPS} steps)  cpu  {stats(1e3 * np.asarray(cpu))}")
     if args.stages:
         names = ("masks", "warp", "fields", "gradients")
         stage_times: dict[str, list[float]] = {n: [] for n in names}
