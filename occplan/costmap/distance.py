@@ -89,33 +89,44 @@ def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) 
 def capped_squared_distance(targets: np.ndarray, r: int) -> np.ndarray:
     """Squared Euclidean distance [cells^2] from each cell centre to the nearest True
     cell of its map, for maps (N, H, W) bool; exact where <= r^2, otherwise some value
-    in (r^2, (r + 1)^2]. Returns uint8 (N, H, W). Needs 1 <= r <= MAX_FAST_RADIUS."""
+    in (r^2, (r + 1)^2]. Returns uint8 (N, H, W). Needs 1 <= r <= MAX_FAST_RADIUS.
+
+    Works on a padded copy (N, H + r, W + r) whose pad cells hold the cap r + 1, read
+    as one flat array: a shift by s cells (phase 1) or by s rows (phase 2) is then one
+    contiguous slice, and nothing travels from one row or map into the next within r.
+    """
     if not 1 <= r <= MAX_FAST_RADIUS:
         raise ValueError(f"capped_squared_distance: r = {r} outside 1..{MAX_FAST_RADIUS}")
-    n = targets.shape[0]
+    n, h, w = targets.shape
     cap = np.uint8(r + 1)
-    out = np.empty(targets.shape, dtype=np.uint8)
-    shifted = np.empty((min(_CHUNK_MAPS, n),) + targets.shape[1:], dtype=np.uint8)
-    squared = np.empty_like(shifted)
+    hp, wp = h + r, w + r
+    out = np.empty((n, h, w), dtype=np.uint8)
+    padded = np.empty((min(_CHUNK_MAPS, n), hp, wp), dtype=np.uint8)
+    shifted = np.empty_like(padded)
+    squared = np.empty_like(padded)
     for c0 in range(0, n, _CHUNK_MAPS):
-        g = out[c0 : c0 + _CHUNK_MAPS]  # (n_c, H, W)
-        m = g.shape[0]
-        a, g2 = shifted[:m], squared[:m]
-        # 1. 1D distance along axis 2 (y), capped at r + 1, by doubling.
-        np.multiply(~targets[c0 : c0 + m], cap, out=g, dtype=np.uint8, casting="unsafe")
+        t = targets[c0 : c0 + _CHUNK_MAPS]
+        m = t.shape[0]
+        g = padded[:m]
+        g[...] = cap
+        np.multiply(~t, cap, out=g[:, :h, :w], dtype=np.uint8, casting="unsafe")
+        gf, af, sq = g.reshape(-1), shifted[:m].reshape(-1), squared[:m].reshape(-1)
+        # 1. 1D distance along axis 2 (y), capped at r + 1, by doubling the shift.
         s = 1
         while s <= r:
-            np.add(g, np.uint8(s), out=a)
-            np.minimum(g[..., s:], a[..., :-s], out=g[..., s:])
-            np.minimum(g[..., :-s], a[..., s:], out=g[..., :-s])
+            np.add(gf, np.uint8(s), out=af)
+            np.minimum(gf[s:], af[:-s], out=gf[s:])
+            np.minimum(gf[:-s], af[s:], out=gf[:-s])
             s *= 2
-        # 2. min over offsets along axis 1 (x) of g^2 + di^2.
-        np.multiply(g, g, out=g2)
-        g[...] = g2
+        # 2. min over row offsets di (axis 1, x) of g^2 + di^2.
+        np.multiply(gf, gf, out=sq)
+        gf[...] = sq
         for di in range(1, r + 1):
-            np.add(g2, np.uint8(di * di), out=a)
-            np.minimum(g[:, di:], a[:, :-di], out=g[:, di:])
-            np.minimum(g[:, :-di], a[:, di:], out=g[:, :-di])
+            rows = di * wp
+            np.add(sq, np.uint8(di * di), out=af)
+            np.minimum(gf[rows:], af[:-rows], out=gf[rows:])
+            np.minimum(gf[:-rows], af[rows:], out=gf[:-rows])
+        out[c0 : c0 + m] = g[:, :h, :w]
     return out
 
 
