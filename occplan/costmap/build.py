@@ -5,10 +5,11 @@ Pipeline (all vectorised over the K frames):
 1. **Column masks** (:func:`bev_masks`), in each frame's own ego frame: a column is
    *obstacle* if a voxel of an obstacle class has its centre in the height band
    [z_min, z_max], *drivable* if a voxel of a drivable class does. The fast path
-   compares uint8 class ids against runs of class ids and reduces over height by
-   reading 8 bool layers as one uint64 (no table look-up per voxel, no reduction
-   over a short axis); :func:`bev_masks_reference` is the plain numpy formulation
-   it is tested against.
+   copies the 8-layer groups that touch the band out contiguously, compares the
+   uint8 class ids against runs of class ids and reduces over height by reading 8
+   bool layers as one uint64 (no table look-up per voxel, no reduction over a short
+   axis); :func:`bev_masks_reference` is the plain numpy formulation it is tested
+   against.
 2. **Warp** (:func:`warp_bev`): nearest-neighbour inverse mapping. Each output cell
    centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
    (x, y, yaw only) and takes the column it falls in; the affine index map is
@@ -93,10 +94,11 @@ def bev_masks(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.nd
 def bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
     """(K, X, Y) uint8: bit 0 obstacle column, bit 1 drivable column.
 
-    Fast path (Z a multiple of 8): per frame (so the working set stays in cache),
-    one or two uint8 comparisons per run of consecutive class ids, then the bool
-    layers are read 8 at a time as uint64 words, masked to the height band and
-    tested for non-zero. Otherwise :func:`bev_masks_reference`.
+    Fast path (Z a multiple of 8): per frame and per group of 8 layers touching the
+    height band, the group is copied out as one contiguous uint64 per column, compared
+    (as uint8 class ids) against runs of class ids, masked to the band, and each
+    column's 8 bool results are tested at once as one uint64. Otherwise
+    :func:`bev_masks_reference`.
     """
     k, nx, ny, nz = occ.shape
     z_lo, z_hi = height_band(nz, config)
@@ -105,38 +107,53 @@ def bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
         return obstacle.view(np.uint8) | (drivable.view(np.uint8) << 1)
     band = np.zeros(nz, dtype=bool)
     band[z_lo:z_hi] = True
-    band_words = band.view(np.uint64)  # (Z / 8,) 0x01 bytes on band layers
+    band_words = band.view(np.uint64)  # (Z / 8,): 0x01 bytes on band layers
+    full_word = np.ones(_LAYERS_PER_WORD, dtype=bool).view(np.uint64)[0]
     used = np.flatnonzero(band_words)
-    out = np.empty((k, nx, ny), dtype=np.uint8)
-    hit = np.empty((nx, ny, nz), dtype=bool)
+    words = np.ascontiguousarray(occ).view(np.uint64)  # (K, X, Y, Z / 8)
+    group = np.empty((nx, ny), dtype=np.uint64)  # 8 layers of one frame, contiguous
+    layers = group.view(np.uint8).reshape(nx, ny, _LAYERS_PER_WORD)
+    hit = np.empty((nx, ny, _LAYERS_PER_WORD), dtype=bool)
     tmp = np.empty_like(hit)
+    hit_words = hit.view(np.uint64).reshape(nx, ny)
+    # np.empty, not np.zeros: every element is written, and calloc's lazily mapped zero
+    # pages would page-fault on that first write.
+    masks = np.empty((2, k, nx, ny), dtype=bool)  # obstacle, drivable
+    column = np.empty((nx, ny), dtype=bool)
+    runs_of = [_class_runs(c) for c in (config.obstacle_classes, config.drivable_classes)]
+    partial = [band_words[w] != full_word for w in used]
     for f in range(k):
-        code = out[f]
-        code[...] = 0
-        for bit, classes in ((_OBSTACLE_BIT, config.obstacle_classes),
-                             (_DRIVABLE_BIT, config.drivable_classes)):  # fmt: skip
-            if not classes:
-                continue
-            _in_classes(occ[f], classes, hit, tmp)
-            words = hit.view(np.uint64)  # (X, Y, Z / 8)
-            acc = None
-            for w in used:
-                x = words[..., w] & band_words[w]
-                acc = x if acc is None else acc | x
-            code |= (acc != 0).view(np.uint8) * bit
-    return out
+        for n, (w, part) in enumerate(zip(used, partial, strict=True)):
+            group[...] = words[f, :, :, w]
+            for m, runs in enumerate(runs_of):
+                if not runs:
+                    masks[m, f] = False
+                    continue
+                _in_runs(layers, runs, hit, tmp)
+                if part:
+                    hit_words &= band_words[w]
+                if n == 0:
+                    np.not_equal(hit_words, 0, out=masks[m, f])
+                else:
+                    np.not_equal(hit_words, 0, out=column)
+                    masks[m, f] |= column
+    code = np.empty((k, nx, ny), dtype=np.uint8)
+    np.add(masks[1].view(np.uint8), masks[1].view(np.uint8), out=code)  # drivable -> bit 1
+    code |= masks[0].view(np.uint8)
+    return code
 
 
-def _in_classes(occ_f: np.ndarray, classes: tuple[int, ...], out: np.ndarray, tmp: np.ndarray):
-    """out (X, Y, Z) bool = occ_f in classes, one or two comparisons per run of ids."""
-    for n, (first, last) in enumerate(_class_runs(classes)):
+def _in_runs(ids: np.ndarray, runs: list[tuple[int, int]], out: np.ndarray, tmp: np.ndarray):
+    """out = ids in the class-id runs [(first, last), ...] (same shape, bool), one or two
+    comparisons per run."""
+    for n, (first, last) in enumerate(runs):
         dst = out if n == 0 else tmp
         if first == last:
-            np.equal(occ_f, first, out=dst)
+            np.equal(ids, first, out=dst)
         elif first == 0:
-            np.less_equal(occ_f, last, out=dst)
-        else:  # (occ - first) mod 256 <= last - first
-            np.less_equal(occ_f - np.uint8(first), np.uint8(last - first), out=dst)
+            np.less_equal(ids, last, out=dst)
+        else:  # (ids - first) mod 256 <= last - first
+            np.less_equal(ids - np.uint8(first), np.uint8(last - first), out=dst)
         if n:
             out |= tmp
 
