@@ -283,6 +283,16 @@ def test_time_rule_nearest_and_union():
     np.testing.assert_array_equal(grid_sdf[0], np.minimum(near.sdf[0], near.sdf[1]))
 
 
+def test_single_map_and_maps_at_nearest():
+    near = two_frame_maps("nearest")
+    sdf, grad = near.maps_at(np.array([0.2, 0.9]))
+    np.testing.assert_array_equal(sdf, near.sdf)
+    np.testing.assert_array_equal(grad, near.grad)
+    one = CostMaps.from_masks([1.0], near.obstacle[:1], near.drivable[:1], (0.0, 0.0), RES)
+    k0, k1 = one.frame_indices(np.array([0.0, 1.0, 7.0]))
+    assert k0.tolist() == k1.tolist() == [0, 0, 0]
+
+
 def test_lookup_bilinear_and_outside():
     maps = two_frame_maps("nearest")
     x, y = maps.cell_centers()

@@ -54,7 +54,7 @@ from occplan.costmap.distance import grid_gradient, signed_distance
 from occplan.errors import DataError
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: compare fields explicitly, hash by identity
 class CostMaps:
     """K cost maps in the planning frame (module docstring for frames, values, time).
 

@@ -13,7 +13,6 @@ window origin as an NLP parameter and ``values`` as its coefficients.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +21,7 @@ from occplan.costmap.maps import CostMaps, _as_array
 from occplan.errors import DataError
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SdfGrid:
     """SDF samples on a regular node grid, planning frame.
 
@@ -116,8 +115,3 @@ def sdf_grid(
     values, _ = maps.lookup(t, np.tile(xy, (m, 1)))
     return SdfGrid(times=times, origin=origin, spacing=float(spacing),
                    values=values.reshape(m, nx, ny))  # fmt: skip
-
-
-def nodes_for(extent_m: float, spacing: float) -> int:
-    """Nodes needed to span ``extent_m`` [m] at ``spacing`` [m] (inclusive ends)."""
-    return max(2, math.ceil(extent_m / spacing - 1e-9) + 1)
