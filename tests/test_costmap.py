@@ -237,6 +237,20 @@ def test_warp_moving_box_lands_at_true_positions(time_rule):
     assert maps.drivable.all() and maps.offroad(times, np.zeros((k, 2))).max() < 0
 
 
+def test_warp_fine_source_grid_far_pose_uses_wide_indices():
+    """A 0.02 m source grid with a pose 990 m away overflows 32-bit fixed point; the
+    warp must switch to 64 bits and still land the obstacle where it belongs."""
+    cfg = CostMapConfig(source_voxel_size=0.02, source_grid_min=(-2.0, -2.0, -1.0),
+                        x_range=(985.0, 995.0), y_range=(-5.0, 5.0))  # fmt: skip
+    occ = np.full((1, 200, 200, 8), FREE, dtype=np.uint8)
+    occ[0, 100:150, 100:125, 2] = CAR  # x in [0, 1), y in [0, 0.5) m of the ego frame
+    maps = build_costmaps(occ, se3_from_se2(990.0, 0.0, 0.0)[None], cfg)
+    x, y = maps.cell_centers()
+    i, j = np.nonzero(maps.obstacle[0])
+    assert i.size > 0
+    assert np.all((x[i] > 990.0 - 1e-6) & (x[i] < 991.0)) and np.all(np.abs(y[j]) < 0.5)
+
+
 def test_warp_identity_pose_is_a_copy():
     cfg = CostMapConfig()
     occ = np.full((1, 200, 200, 16), FREE, dtype=np.uint8)
@@ -372,6 +386,7 @@ def good_inputs(k=2):
         (lambda o, p: (np.where(o == FREE, 18, o).astype(np.uint8), p), "class id 18"),
         (lambda o, p: (o, p[:1]), "shape"),
         (lambda o, p: (o, p * 1.1), "rigid"),
+        (lambda o, p: (o, p @ np.diag([1.0, -1.0, 1.0, 1.0])), "rigid"),  # a reflection
         (lambda o, p: (o, np.where(np.eye(4, dtype=bool), p, np.nan)), "NaN"),
         (lambda o, p: (o, p + np.eye(4)[3] * 0), None),
     ],

@@ -210,19 +210,25 @@ def warp_bev(
     dy = y[None, :] - poses[:, 1, 3][:, None]  # (K, W)
     # p_ego_k = R_k^T (p_plan - t_k): source index = (p_ego_k - grid_min) / voxel, the
     # sum of a term in i and a term in j, each rounded to fixed point.
-    u_i = np.rint((c * dx - config.source_grid_min[0]) * scale).astype(np.int32)  # (K, H)
-    u_j = np.rint(s * dy * scale).astype(np.int32)  # (K, W)
-    v_i = np.rint((-s * dx - config.source_grid_min[1]) * scale).astype(np.int32)
-    v_j = np.rint(c * dy * scale).astype(np.int32)
+    terms = [np.rint((c * dx - config.source_grid_min[0]) * scale),  # u_i (K, H)
+             np.rint(s * dy * scale),  # u_j (K, W)
+             np.rint((-s * dx - config.source_grid_min[1]) * scale),  # v_i (K, H)
+             np.rint(c * dy * scale)]  # v_j (K, W)  # fmt: skip
+    # int32 unless a fine source grid with far poses could overflow the sums
+    bound = max(np.abs(terms[0]).max() + np.abs(terms[1]).max(),
+                np.abs(terms[2]).max() + np.abs(terms[3]).max())  # fmt: skip
+    itype = np.int32 if bound < 2**31 - 1 else np.int64
+    u_i, u_j, v_i, v_j = (a.astype(itype) for a in terms)
     ix = u_i[:, :, None] + u_j[:, None, :]  # (K, H, W) fixed point
     ix >>= _FIXED_BITS  # arithmetic shift = floor
     iy = v_i[:, :, None] + v_j[:, None, :]
     iy >>= _FIXED_BITS
-    valid = ix.view(np.uint32) < nx  # negative indices wrap to huge unsigned values
-    valid &= iy.view(np.uint32) < ny
+    utype = np.uint32 if itype is np.int32 else np.uint64
+    valid = ix.view(utype) < nx  # negative indices wrap to huge unsigned values
+    valid &= iy.view(utype) < ny
     ix *= ny
     ix += iy
-    ix += (np.arange(k, dtype=np.int32) * (nx * ny))[:, None, None]
+    ix += (np.arange(k, dtype=itype) * (nx * ny))[:, None, None]
     sentinel = k * nx * ny  # one extra cell: outside the source grid
     np.copyto(ix, sentinel, where=~valid)
     table = np.empty(sentinel + 1, dtype=np.uint8)

@@ -20,7 +20,7 @@ Values
   On the grid it is computed from the exact Euclidean distance between cell
   centres, shifted by half a cell, so that the bilinear interpolant crosses zero
   on the cell boundary between an obstacle cell and a free one (exact for
-  grid-aligned edges, within half a cell otherwise).
+  grid-aligned edges, within half a cell diagonal otherwise).
 * ``grad`` [1]: d sdf / d(x, y) by central differences on the grid (one-sided at
   the border); about unit length within ``sdf_clip`` of an obstacle, zero where
   the SDF is saturated.
@@ -202,8 +202,10 @@ class CostMaps:
     def maps_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Whole-grid SDF (M, H, W) float32 [m] and gradient (M, H, W, 2) at times t (M,) [s].
 
-        Applies ``time_rule`` on the grid (the union is the pointwise minimum), for
-        example to fit one smooth interpolant per MPC step.
+        Applies ``time_rule`` on the grid (the union is the pointwise minimum of the
+        grids; :meth:`lookup` takes the minimum of the two interpolated values, which
+        differs from interpolating this grid only within cells where the two maps
+        cross), for example to fit one smooth interpolant per MPC step.
         """
         k0, k1 = self.frame_indices(t)
         s0, s1 = self.sdf[k0], self.sdf[k1]
