@@ -1,0 +1,178 @@
+"""Autoregressive occupancy + ego forecasts from an :class:`OccWorld` model.
+
+The :class:`Forecaster` encodes only the history frames, computes the key/value
+path of each frame once (:class:`worldmodel.transformer.KVCache`) and runs the
+query path of one frame per step, feeding back the argmax code of every latent
+position and the displacement of the selected command mode, as the published
+evaluation does. ``use_cache=False`` recomputes every frame at every step (the
+reference's procedure); both give the same outputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from occplan.errors import DataError
+from worldmodel.config import DISP_DIM, NUM_COMMANDS
+from worldmodel.model import OccWorld
+from worldmodel.transformer import DEFAULT_COMMAND, check_ego_inputs, default_command
+
+
+@dataclass
+class Forecast:
+    """Forecast of ``S`` future frames (0.5 s apart) for a batch of ``B`` samples.
+
+    occ: (B, S, X, Y, Z) uint8 class ids, ego frame of the current sample.
+    disp: (B, S, 2) [m] per-step ego displacement of the selected mode, each in its own
+        frame's lidar frame (cumsum gives the trajectory as the reference evaluates it).
+    disp_modes: (B, S, 3, 2) [m] displacement of every command mode [right, left, straight].
+    mode: (B,) long, the command mode selected for ``disp`` (the given command of the last
+        history frame, or DEFAULT_COMMAND = straight when the command is None).
+    logits: (B, S, C, X, Y, Z) class logits, only with ``return_logits=True``.
+    code_logits: (B, S, H, W, K) latent code logits, only with ``return_logits=True``.
+    code_indices: (B, S, H, W) long, the argmax codes fed back.
+    """
+
+    occ: Tensor
+    disp: Tensor | None
+    disp_modes: Tensor | None
+    mode: Tensor
+    code_indices: Tensor
+    logits: Tensor | None = None
+    code_logits: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        b, s = self.occ.shape[:2]
+        if self.occ.dtype != torch.uint8 or self.occ.dim() != 5:
+            raise DataError(f"Forecast.occ: expected (B, S, X, Y, Z) uint8, got "
+                            f"{tuple(self.occ.shape)} {self.occ.dtype}")
+        if self.disp is not None and tuple(self.disp.shape) != (b, s, DISP_DIM):
+            raise DataError(f"Forecast.disp: expected ({b}, {s}, 2), got {tuple(self.disp.shape)}")
+        if self.disp_modes is not None and tuple(self.disp_modes.shape) != (
+                b, s, NUM_COMMANDS, DISP_DIM):
+            raise DataError(f"Forecast.disp_modes: expected ({b}, {s}, 3, 2), got "
+                            f"{tuple(self.disp_modes.shape)}")
+        if tuple(self.mode.shape) != (b,):
+            raise DataError(f"Forecast.mode: expected ({b},), got {tuple(self.mode.shape)}")
+
+
+class Forecaster:
+    """Thin stateful wrapper: validates inputs, runs the cached rollout under no_grad.
+
+    Device and dtype come from the model's parameters; inputs are moved there.
+    """
+
+    def __init__(self, model: OccWorld, use_cache: bool = True):
+        self.model = model.eval()
+        self.use_cache = use_cache
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def check_inputs(self, history_occ: Tensor, history_disp: Tensor,
+                     command: Tensor | None, steps: int) -> None:
+        cfg = self.model.config
+        tok = self.model.tokenizer
+        n_hist = cfg.num_history
+        if not isinstance(history_occ, Tensor) or history_occ.dim() != 5:
+            shape = tuple(history_occ.shape) if isinstance(history_occ, Tensor) else None
+            raise DataError(f"history_occ: expected (B, {n_hist}, X, Y, Z), got {shape}")
+        if history_occ.shape[1] != n_hist:
+            raise DataError(f"history_occ: expected {n_hist} history frames, got "
+                            f"{history_occ.shape[1]} (shape {tuple(history_occ.shape)})")
+        tok.check_occupancy(history_occ, "history_occ")
+        b = history_occ.shape[0]
+        if cfg.transformer.use_ego or history_disp is not None:
+            check_ego_inputs(history_disp, command, b, n_hist, what="history_")
+        if not isinstance(steps, int) or steps < 1:
+            raise DataError(f"steps: expected a positive int, got {steps!r}")
+        if n_hist + steps - 1 > cfg.transformer.max_frames:
+            raise DataError(f"steps={steps}: history {n_hist} + steps - 1 exceeds max_frames "
+                            f"{cfg.transformer.max_frames}")
+
+    @torch.no_grad()
+    def forecast(self, history_occ: Tensor, history_disp: Tensor | None,
+                 command: Tensor | None = None, steps: int | None = None,
+                 return_logits: bool = False) -> Forecast:
+        """Forecast ``steps`` (default num_future = 6) frames after the history.
+
+        history_occ: (B, 5, X, Y, Z) integer class ids, oldest first, current frame last.
+        history_disp: (B, 5, 2) [m] ego displacement of each history frame (lidar frame;
+            see docs/worldmodel.md for the two protocols).
+        command: (B, 5, 3) one-hot [right, left, straight] or None. Future frames are
+            conditioned on the command of the last history frame and feed back the
+            displacement of that mode. None: all three modes are still returned in
+            ``disp_modes``; conditioning and feedback use DEFAULT_COMMAND (straight).
+        """
+        steps = self.model.config.num_future if steps is None else steps
+        self.check_inputs(history_occ, history_disp, command, steps)
+        model = self.model
+        dev = self.device
+        dtype = next(model.parameters()).dtype
+        occ = history_occ.to(dev)
+        b, t_hist = occ.shape[:2]
+        tr = model.transformer
+        use_ego = tr.config.use_ego
+        if use_ego:
+            disp = history_disp.to(dev, dtype)
+            cmd = command.to(dev, dtype) if command is not None else default_command(
+                (b, t_hist), disp)
+            mode = cmd[:, -1].argmax(-1)  # (B,)
+            future_cmd = cmd[:, -1:]  # (B, 1, 3)
+        else:
+            mode = torch.full((b,), DEFAULT_COMMAND, dtype=torch.long, device=dev)
+
+        idx_hist, _ = model.tokenizer.encode(occ.flatten(0, 1).long())
+        idx_hist = idx_hist.view(b, t_hist, *idx_hist.shape[1:])  # (B, T, H, W)
+        codes = tr.lookup(idx_hist)  # (B, T, C, H, W)
+        ego = tr.encode_ego(disp, cmd) if use_ego else None
+
+        step_logits, step_idx, step_modes = [], [], []
+        cache = tr.kv_path(codes, ego, 0) if self.use_cache else None
+        q_codes, q_ego = codes[:, -1:], (ego[:, -1:] if use_ego else None)
+        for step in range(steps):
+            t = t_hist - 1 + step  # absolute index of the query frame
+            if self.use_cache:
+                logits, ego_out = tr.query_path(q_codes, q_ego, t, cache)
+            else:
+                logits, ego_out = tr.forward_codes(codes, ego)
+                logits, ego_out = logits[:, -1:], (ego_out[:, -1:] if use_ego else None)
+            idx = logits.argmax(2)  # (B, 1, H, W)
+            step_logits.append(logits)
+            step_idx.append(idx)
+            new_codes = tr.lookup(idx)
+            new_ego = None
+            if use_ego:
+                modes = tr.decode_ego(ego_out)  # (B, 1, 3, 2)
+                step_modes.append(modes)
+                sel = modes[torch.arange(b, device=dev), :, mode]  # (B, 1, 2)
+                new_ego = tr.encode_ego(sel, future_cmd)
+            if step == steps - 1:
+                break
+            if self.use_cache:
+                cache = cache.extend(tr.kv_path(new_codes, new_ego, t + 1))
+            else:
+                codes = torch.cat([codes, new_codes], 1)
+                ego = torch.cat([ego, new_ego], 1) if use_ego else None
+            q_codes, q_ego = new_codes, new_ego
+
+        code_idx = torch.cat(step_idx, 1)  # (B, S, H, W)
+        class_logits = model.tokenizer.decode(code_idx.flatten(0, 1))  # (B*S, C, X, Y, Z)
+        occ_out = class_logits.argmax(1).to(torch.uint8).view(b, steps, *class_logits.shape[2:])
+        disp_modes = torch.cat(step_modes, 1) if use_ego else None
+        disp_sel = disp_modes[torch.arange(b, device=dev), :, mode] if use_ego else None
+        return Forecast(
+            occ=occ_out,
+            disp=disp_sel,
+            disp_modes=disp_modes,
+            mode=mode,
+            code_indices=code_idx,
+            logits=class_logits.view(b, steps, *class_logits.shape[1:]) if return_logits
+            else None,
+            code_logits=torch.cat(step_logits, 1).permute(0, 1, 3, 4, 2) if return_logits
+            else None,
+        )

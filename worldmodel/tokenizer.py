@@ -1,0 +1,300 @@
+"""Scene tokenizer: a VQ-VAE over BEV-folded 3-D occupancy (OccWorld, Sec. 3.2).
+
+occ (B, X, Y, Z) class ids -> class embedding (B, X, Y, Z, E) -> BEV
+(B, Z*E, X, Y) -> 2-D ResNet encoder -> latent (B, D, H, W) -> nearest code
+(B, H, W) -> decoder -> (B, Z*E, X, Y) -> dot product with the class-embedding
+table -> class logits (B, C, X, Y, Z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import Tensor, nn
+
+from occplan.errors import DataError
+from worldmodel.config import TokenizerConfig
+
+
+def group_norm(channels: int, config: TokenizerConfig) -> nn.GroupNorm:
+    """GroupNorm as in the reference: channels // 4 groups up to 32 channels, else norm_groups."""
+    groups = channels // 4 if channels <= 32 else config.norm_groups
+    return nn.GroupNorm(groups, channels, eps=config.norm_eps, affine=True)
+
+
+class ResBlock(nn.Module):
+    """GroupNorm-swish-conv3x3 twice, with a 1x1 shortcut when the width changes."""
+
+    def __init__(self, c_in: int, c_out: int, config: TokenizerConfig):
+        super().__init__()
+        self.norm1 = group_norm(c_in, config)
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, 1, 1)
+        self.norm2 = group_norm(c_out, config)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1)
+        self.shortcut = nn.Conv2d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: Tensor) -> Tensor:  # (N, C_in, H, W) -> (N, C_out, H, W)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = self.conv2(F.silu(self.norm2(h)))
+        return self.shortcut(x) + h
+
+
+class SelfAttention2d(nn.Module):
+    """Single-head self-attention over all H*W positions (1x1-conv projections)."""
+
+    def __init__(self, channels: int, config: TokenizerConfig):
+        super().__init__()
+        self.norm = group_norm(channels, config)
+        self.q = nn.Conv2d(channels, channels, 1)
+        self.k = nn.Conv2d(channels, channels, 1)
+        self.v = nn.Conv2d(channels, channels, 1)
+        self.proj = nn.Conv2d(channels, channels, 1)
+
+    def forward(self, x: Tensor) -> Tensor:  # (N, C, H, W)
+        n, c, h, w = x.shape
+        y = self.norm(x)
+        q, k, v = (rearrange(f(y), "n c h w -> n 1 (h w) c") for f in (self.q, self.k, self.v))
+        out = F.scaled_dot_product_attention(q, k, v)  # (N, 1, HW, C)
+        out = rearrange(out, "n 1 (h w) c -> n c h w", h=h, w=w)
+        return x + self.proj(out)
+
+
+class Level(nn.Module):
+    """One resolution level: residual blocks, optional attention after each, optional resample."""
+
+    def __init__(self, c_in: int, c_out: int, attn: bool, config: TokenizerConfig):
+        super().__init__()
+        widths = [c_in] + [c_out] * config.num_res_blocks
+        self.blocks = nn.ModuleList(
+            ResBlock(a, b, config) for a, b in zip(widths[:-1], widths[1:], strict=True))
+        self.attns = nn.ModuleList(
+            SelfAttention2d(c_out, config) for _ in range(config.num_res_blocks) if attn)
+        self.resample: nn.Module | None = None
+
+    def run_blocks(self, x: Tensor) -> Tensor:
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if len(self.attns):
+                x = self.attns[i](x)
+        return x
+
+
+class MidBlock(nn.Module):
+    """ResBlock, self-attention, ResBlock at the latent resolution."""
+
+    def __init__(self, channels: int, config: TokenizerConfig):
+        super().__init__()
+        self.block1 = ResBlock(channels, channels, config)
+        self.attn = SelfAttention2d(channels, config)
+        self.block2 = ResBlock(channels, channels, config)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.block2(self.attn(self.block1(x)))
+
+
+class Encoder2d(nn.Module):
+    """BEV (N, Z*E, X, Y) -> latent (N, D, H, W); each level but the last halves X, Y."""
+
+    def __init__(self, config: TokenizerConfig):
+        super().__init__()
+        ch = config.base_channels
+        mults = config.channel_mult
+        self.conv_in = nn.Conv2d(config.bev_channels, ch, 3, 1, 1)
+        self.levels = nn.ModuleList()
+        c_in = ch
+        for i, mult in enumerate(mults):
+            last = i == len(mults) - 1
+            level = Level(c_in, ch * mult, attn=last and config.attn_at_latent, config=config)
+            if not last:
+                level.resample = nn.Conv2d(ch * mult, ch * mult, 3, 2, 1)
+            self.levels.append(level)
+            c_in = ch * mult
+        self.mid = MidBlock(c_in, config)
+        self.norm_out = group_norm(c_in, config)
+        self.conv_out = nn.Conv2d(c_in, config.latent_dim, 3, 1, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.conv_in(x)
+        for level in self.levels:
+            h = level.run_blocks(h)
+            if level.resample is not None:
+                h = level.resample(h)
+        h = self.mid(h)
+        return self.conv_out(F.silu(self.norm_out(h)))
+
+
+class Decoder2d(nn.Module):
+    """Latent (N, D, H, W) -> BEV features (N, Z*E, X, Y), mirroring :class:`Encoder2d`.
+
+    ``levels[i]`` holds the level of resolution i (0 = full), run from the last to the
+    first; each level but level 0 ends with nearest x2 upsampling, padding to the
+    encoder's size at that level and a 3x3 conv.
+    """
+
+    def __init__(self, config: TokenizerConfig):
+        super().__init__()
+        ch = config.base_channels
+        mults = config.channel_mult
+        c = ch * mults[-1]
+        self.conv_in = nn.Conv2d(config.latent_dim, c, 3, 1, 1)
+        self.mid = MidBlock(c, config)
+        levels: list[Level] = []
+        for i in reversed(range(len(mults))):
+            last = i == len(mults) - 1
+            level = Level(c, ch * mults[i], attn=last and config.attn_at_latent, config=config)
+            if i != 0:
+                level.resample = nn.Conv2d(ch * mults[i], ch * mults[i], 3, 1, 1)
+            levels.insert(0, level)
+            c = ch * mults[i]
+        self.levels = nn.ModuleList(levels)
+        self.norm_out = group_norm(c, config)
+        self.conv_out = nn.Conv2d(c, config.bev_channels, 3, 1, 1)
+        # (H, W) at each level i = 0 .. L-1 (level 0 = input grid), for the upsample padding
+        sizes = [tuple(config.grid_shape[:2])]
+        for _ in range(len(mults) - 1):
+            sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+        self.level_sizes: list[tuple[int, int]] = sizes
+
+    def forward(self, z: Tensor) -> Tensor:
+        h = self.mid(self.conv_in(z))
+        for i in reversed(range(len(self.levels))):
+            level = self.levels[i]
+            h = level.run_blocks(h)
+            if level.resample is not None:
+                h = F.interpolate(h, scale_factor=2.0, mode="nearest")
+                h = pad_to(h, self.level_sizes[i - 1])
+                h = level.resample(h)
+        return self.conv_out(F.silu(self.norm_out(h)))
+
+
+def pad_to(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """Zero-pad (N, C, H, W) to ``size`` (H', W') >= (H, W), centre split (extra cell last)."""
+    dh, dw = size[0] - x.shape[-2], size[1] - x.shape[-1]
+    if dh == 0 and dw == 0:
+        return x
+    return F.pad(x, [dw // 2, dw - dw // 2, dh // 2, dh - dh // 2])
+
+
+@dataclass
+class QuantizerOutput:
+    codes: Tensor  # (B, D, H, W) straight-through quantized latent
+    indices: Tensor  # (B, H, W) long code index
+    loss: Tensor  # () codebook + beta * commitment
+    perplexity: Tensor  # () exp(entropy) of the code histogram of this batch
+    usage: Tensor  # () fraction of the codebook used in this batch
+
+
+class VectorQuantizer(nn.Module):
+    """Nearest code by L2 distance, straight-through gradient, codebook + commitment loss."""
+
+    def __init__(self, codebook_size: int, dim: int, beta: float):
+        super().__init__()
+        self.codebook = nn.Embedding(codebook_size, dim)
+        nn.init.uniform_(self.codebook.weight, -1.0 / codebook_size, 1.0 / codebook_size)
+        self.beta = beta
+
+    def nearest(self, z: Tensor) -> Tensor:
+        """(B, D, H, W) latent -> (B, H, W) index of the nearest code (squared L2)."""
+        b, d, h, w = z.shape
+        flat = rearrange(z, "b d h w -> (b h w) d")
+        e = self.codebook.weight  # (K, D)
+        dist = (flat**2).sum(1, keepdim=True) + (e**2).sum(1) - 2.0 * flat @ e.t()
+        return dist.argmin(1).view(b, h, w)
+
+    def lookup(self, indices: Tensor) -> Tensor:
+        """(..., H, W) long indices -> (..., D, H, W) code vectors."""
+        return torch.movedim(self.codebook(indices), -1, -3)
+
+    def forward(self, z: Tensor) -> QuantizerOutput:
+        indices = self.nearest(z)
+        zq = self.lookup(indices)
+        # reference "legacy" form: beta weighs the codebook term
+        loss = F.mse_loss(zq.detach(), z) + self.beta * F.mse_loss(zq, z.detach())
+        codes = z + (zq - z).detach()
+        counts = torch.bincount(indices.flatten(), minlength=self.codebook.num_embeddings)
+        probs = counts.float() / indices.numel()
+        perplexity = torch.exp(-(probs * torch.log(probs.clamp_min(1e-10))).sum())
+        usage = (counts > 0).float().mean()
+        return QuantizerOutput(codes, indices, loss, perplexity, usage)
+
+
+@dataclass
+class TokenizerOutput:
+    """Result of :meth:`SceneTokenizer.forward` (training the tokenizer)."""
+
+    logits: Tensor  # (B, C, X, Y, Z) class logits
+    indices: Tensor  # (B, H, W) long code indices
+    vq_loss: Tensor  # () codebook + commitment loss
+    perplexity: Tensor  # () codebook perplexity of this batch
+    usage: Tensor  # () fraction of codes used in this batch
+
+
+class SceneTokenizer(nn.Module):
+    """VQ-VAE scene tokenizer. Tensor in, tensor out; device comes from the inputs."""
+
+    def __init__(self, config: TokenizerConfig):
+        super().__init__()
+        self.config = config
+        self.class_embed = nn.Embedding(config.num_classes, config.class_dim)
+        self.encoder = Encoder2d(config)
+        self.quant_conv = nn.Conv2d(config.latent_dim, config.latent_dim, 1)
+        self.quantizer = VectorQuantizer(config.codebook_size, config.latent_dim, config.beta)
+        self.post_quant_conv = nn.Conv2d(config.latent_dim, config.latent_dim, 1)
+        self.decoder = Decoder2d(config)
+
+    # --- validation ---------------------------------------------------------------------
+    def check_occupancy(self, occ: Tensor, name: str = "occ") -> None:
+        """Raise DataError unless ``occ`` is (..., X, Y, Z) integer class ids in [0, C)."""
+        grid = tuple(self.config.grid_shape)
+        if not isinstance(occ, Tensor):
+            raise DataError(f"{name}: expected a torch.Tensor, got {type(occ).__name__}")
+        if occ.dim() < 3 or tuple(occ.shape[-3:]) != grid:
+            raise DataError(f"{name}: expected shape (..., {grid[0]}, {grid[1]}, {grid[2]}) "
+                            f"(X, Y, Z), got {tuple(occ.shape)}")
+        if occ.dtype.is_floating_point or occ.dtype == torch.bool or occ.is_complex():
+            raise DataError(f"{name}: expected integer class ids, got dtype {occ.dtype}")
+        if occ.numel() and (int(occ.min()) < 0 or int(occ.max()) >= self.config.num_classes):
+            raise DataError(f"{name}: class ids must lie in [0, {self.config.num_classes - 1}], "
+                            f"got range [{int(occ.min())}, {int(occ.max())}]")
+
+    # --- encode ------------------------------------------------------------------------
+    def encode_latent(self, occ: Tensor) -> Tensor:
+        """(B, X, Y, Z) class ids -> (B, D, H, W) pre-quantization latent (after quant_conv)."""
+        self.check_occupancy(occ)
+        if occ.dim() != 4:
+            raise DataError(f"occ: expected (B, X, Y, Z), got {tuple(occ.shape)}")
+        x = self.class_embed(occ.long())  # (B, X, Y, Z, E)
+        x = rearrange(x, "b x y z e -> b (z e) x y")
+        return self.quant_conv(self.encoder(x))
+
+    def encode(self, occ: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, X, Y, Z) class ids -> (indices (B, H, W) long, codes (B, D, H, W) code vectors)."""
+        indices = self.quantizer.nearest(self.encode_latent(occ))
+        return indices, self.quantizer.lookup(indices)
+
+    # --- decode (the one decode path) ---------------------------------------------------
+    def decode(self, codes_or_indices: Tensor) -> Tensor:
+        """Codes (B, D, H, W) float or indices (B, H, W) long -> class logits (B, C, X, Y, Z)."""
+        x = codes_or_indices
+        if not x.dtype.is_floating_point:
+            if x.dim() != 3:
+                raise DataError(f"indices: expected (B, H, W), got {tuple(x.shape)}")
+            if x.numel() and (int(x.min()) < 0 or int(x.max()) >= self.config.codebook_size):
+                raise DataError(f"indices: must lie in [0, {self.config.codebook_size - 1}]")
+            x = self.quantizer.lookup(x.long())
+        if x.dim() != 4 or x.shape[1] != self.config.latent_dim:
+            raise DataError(f"codes: expected (B, {self.config.latent_dim}, H, W), "
+                            f"got {tuple(x.shape)}")
+        h = self.decoder(self.post_quant_conv(x))  # (B, Z*E, X, Y)
+        h = rearrange(h, "b (z e) x y -> b x y z e", e=self.config.class_dim)
+        logits = h @ self.class_embed.weight.t()  # (B, X, Y, Z, C)
+        return logits.permute(0, 4, 1, 2, 3)  # (B, C, X, Y, Z)
+
+    def forward(self, occ: Tensor) -> TokenizerOutput:
+        """Reconstruct ``occ`` (B, X, Y, Z) through the quantized latent (training step)."""
+        q = self.quantizer(self.encode_latent(occ))
+        logits = self.decode(q.codes)
+        return TokenizerOutput(logits, q.indices, q.loss, q.perplexity, q.usage)
