@@ -208,33 +208,32 @@ def warp_bev(
     c, s = np.cos(yaw), np.sin(yaw)
     dx = x[None, :] - poses[:, 0, 3][:, None]  # (K, H)
     dy = y[None, :] - poses[:, 1, 3][:, None]  # (K, W)
-    # p_ego_k = R_k^T (p_plan - t_k): source index = (p_ego_k - grid_min) / voxel, the
-    # sum of a term in i and a term in j, each rounded to fixed point.
-    terms = [np.rint((c * dx - config.source_grid_min[0]) * scale),  # u_i (K, H)
+    # p_ego_k = R_k^T (p_plan - t_k); index into the source grid padded by one ring of
+    # "unknown" cells = (p_ego_k - grid_min) / voxel + 1: the sum of a term in i and a
+    # term in j, each rounded to fixed point.
+    one = float(1 << _FIXED_BITS)
+    terms = [np.rint((c * dx - config.source_grid_min[0]) * scale) + one,  # u_i (K, H)
              np.rint(s * dy * scale),  # u_j (K, W)
-             np.rint((-s * dx - config.source_grid_min[1]) * scale),  # v_i (K, H)
+             np.rint((-s * dx - config.source_grid_min[1]) * scale) + one,  # v_i (K, H)
              np.rint(c * dy * scale)]  # v_j (K, W)  # fmt: skip
     # int32 unless a fine source grid with far poses could overflow the sums
     bound = max(np.abs(terms[0]).max() + np.abs(terms[1]).max(),
                 np.abs(terms[2]).max() + np.abs(terms[3]).max())  # fmt: skip
     itype = np.int32 if bound < 2**31 - 1 else np.int64
     u_i, u_j, v_i, v_j = (a.astype(itype) for a in terms)
+    px, py = nx + 2, ny + 2  # padded source grid
     ix = u_i[:, :, None] + u_j[:, None, :]  # (K, H, W) fixed point
     ix >>= _FIXED_BITS  # arithmetic shift = floor
+    np.clip(ix, 0, px - 1, out=ix)  # outside the grid -> the unknown ring
     iy = v_i[:, :, None] + v_j[:, None, :]
     iy >>= _FIXED_BITS
-    utype = np.uint32 if itype is np.int32 else np.uint64
-    valid = ix.view(utype) < nx  # negative indices wrap to huge unsigned values
-    valid &= iy.view(utype) < ny
-    ix *= ny
+    np.clip(iy, 0, py - 1, out=iy)
+    ix *= py
     ix += iy
-    ix += (np.arange(k, dtype=itype) * (nx * ny))[:, None, None]
-    sentinel = k * nx * ny  # one extra cell: outside the source grid
-    np.copyto(ix, sentinel, where=~valid)
-    table = np.empty(sentinel + 1, dtype=np.uint8)
-    table[:sentinel] = code_src.reshape(-1)
-    table[sentinel] = _DRIVABLE_BIT  # unknown: free and drivable
-    code = np.take(table, ix)
+    ix += (np.arange(k, dtype=itype) * (px * py))[:, None, None]
+    table = np.full((k, px, py), _DRIVABLE_BIT, dtype=np.uint8)  # unknown: free, drivable
+    table[:, 1:-1, 1:-1] = code_src
+    code = np.take(table.reshape(-1), ix)
     obstacle = (code & _OBSTACLE_BIT).view(bool)
     drivable = (code >> 1).view(bool)
     return obstacle, drivable
