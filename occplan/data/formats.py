@@ -178,7 +178,7 @@ def _array(sample: dict, key: str, where: str, shape: tuple, dtype_kind: str) ->
     if bad:
         want = tuple("N" if s is None else s for s in shape)
         raise DataError(f"{where}: key '{key}' has shape {arr.shape}, expected {want}")
-    if arr.dtype.kind not in dtype_kind:
+    if arr.dtype.kind not in dtype_kind and arr.size > 0:  # empty arrays may be float64
         raise DataError(f"{where}: key '{key}' has dtype {arr.dtype}, expected kind '{dtype_kind}'")
     return arr
 

@@ -30,7 +30,7 @@ class SynthConfig:
     sim_dt: float = 0.1  # [s] simulation step (5 per 0.5 s keyframe)
     max_accel: float = 2.5  # [m/s^2] ego acceleration limit
     max_decel: float = 6.0  # [m/s^2] ego braking limit
-    max_lat_accel: float = 3.0  # [m/s^2] ego lateral acceleration used for curve speeds
+    max_lat_accel: float = 2.5  # [m/s^2] ego lateral acceleration used for curve speeds
     background_vehicles: tuple[int, int] = (6, 14)  # moving vehicles per scene (range)
     sidewalk_pedestrians: tuple[int, int] = (4, 12)  # walking pedestrians per scene (range)
     parked_fraction: float = 0.35  # share of parking-strip slots holding a parked vehicle

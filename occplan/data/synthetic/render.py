@@ -14,7 +14,7 @@ cones and barriers fill layers 3 .. (layer of their height); buildings layers
 
 Visibility model (documented in docs/data.md):
 * a voxel is visible from a sensor if its column's range r from the sensor is
-  at most the nearest occluder range (+ one voxel) in its azimuth bin (1 deg)
+  at most the nearest occluder range (+ one voxel) in its azimuth bin (2 deg)
   over the layers between the voxel's layer and the sensor's layer; occluders
   are voxels of non-ground classes (layers >= 3);
 * voxels below the ground surface (layers 0-1) and the ego's own body are never
@@ -52,7 +52,7 @@ GROUND_LAYERS = (1, 2)  # layers filled by ground classes
 OBJECT_BOTTOM = 3  # lowest layer of agents standing on the ground
 MAP_RES = VOXEL_SIZE  # [m] cell size of the static world map
 MAP_MARGIN = 62.0  # [m] map extent around the ego path (> grid half-diagonal 56.6 m)
-AZIMUTH_BINS = 360
+AZIMUTH_BINS = 180
 NO_OBJECT = FREE
 EGO_BODY_X = (-1.0, 3.6)  # [m] ego frame x range of the ego body (never visible)
 EGO_BODY_Y = 1.0  # [m] |y| bound of the ego body

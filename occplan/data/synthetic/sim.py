@@ -33,6 +33,7 @@ STATIC_STOP_GAP = 9.0  # [m] standstill gap to a static blockage when a lane cha
 LAT_ACCEL_CHECK = 4.0  # [m/s^2] asserted bound on the ego's lateral acceleration
 MAX_SPEED_CHECK = 16.0  # [m/s]
 VEHICLE_GROUPS = (0, 1, 2, 3, 10)
+LANE_CHANGE_TIME = 3.5  # [s] nominal duration; the manoeuvre length is this x speed
 
 
 class ExpertCheckError(RuntimeError):
@@ -54,7 +55,8 @@ class SimResult:
     agents: list[Agent]
     max_decel: float
     max_lat_accel: float
-    min_clearance: float
+    min_clearance: float  # [m] smallest ego-footprint-to-agent-box distance seen
+    lane_changes: int
 
 
 def blend(u: np.ndarray | float) -> np.ndarray:
@@ -157,6 +159,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
     ego_d = sc.ego_d0
     lc = None  # (s_start, ds, d0, d1)
     lc_done = False
+    lane_changes = 0
     s0_static = STATIC_STOP_GAP if sc.ego_lanes else IDM_MIN_GAP + 1.0
 
     def ego_d_at(s: np.ndarray | float) -> np.ndarray:
@@ -322,8 +325,9 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                 if abs(abs(d_t - d_cur) - cfg.lane_width) > 0.2:
                     continue
                 if _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap):
-                    dss = float(np.clip(2.2 * ego_v, 12.0, 30.0))
+                    dss = float(np.clip(LANE_CHANGE_TIME * ego_v, 14.0, 45.0))
                     lc = (ego_s, dss, d_cur, d_t)
+                    lane_changes += 1
                     break
         max_decel = max(max_decel, -a_ego)
 
@@ -358,7 +362,9 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
             f"ego lateral acceleration {max_lat:.2f} m/s^2 above {LAT_ACCEL_CHECK}"
         )
     del ego_a
-    return SimResult(ego_rec, pose_rec, vel_rec, visible, max_decel, max_lat, float(min_clear))
+    return SimResult(
+        ego_rec, pose_rec, vel_rec, visible, max_decel, max_lat, float(min_clear), lane_changes
+    )
 
 
 def _ego_obstacles(
@@ -426,12 +432,26 @@ def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_stat
 
 
 def _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap) -> bool:
-    """Whether the lane at offset d_t is free around the ego for a lane change."""
+    """Whether the lane at offset d_t is free for a lane change of the ego.
+
+    Static obstacles block it up to 30 m beyond the current blockage; moving ones
+    ahead block it when closer than 8 m plus 3 s of closing speed; moving ones behind
+    when closer than 8 m plus 4 s of their closing speed.
+    """
     front = ego_s + EGO_FRONT
-    for s_o, d_o, _along, across, v_o, _static, _ped in obstacles:
+    rear = front - EGO_LENGTH
+    for s_o, d_o, along, across, v_o, static, _ped in obstacles:
         if abs(d_o - d_t) >= across + EGO_WIDTH / 2 + CORRIDOR_MARGIN + 0.3:
             continue
-        closing = max(0.0, v_o - ego_v)
-        if front - EGO_LENGTH - 20.0 - 4.0 * closing < s_o < front + max(lead_gap, 12.0) + 35.0:
+        if static or v_o < 0.5:
+            if rear - 10.0 < s_o < front + max(lead_gap, 12.0) + 30.0:
+                return False
+        elif s_o - along >= front:
+            if s_o - along - front < 8.0 + 3.0 * max(0.0, ego_v - v_o):
+                return False
+        elif s_o + along <= rear:
+            if rear - (s_o + along) < 8.0 + 4.0 * max(0.0, v_o - ego_v):
+                return False
+        else:
             return False
     return True

@@ -304,47 +304,46 @@ def build_scene(
                 front = float(rng.uniform(10.0, 28.0))
                 depth = float(rng.uniform(8.0, 20.0))
                 setback = float(rng.uniform(1.5, 8.0))
-                if rng.random() < 0.8:
+                building = rng.random() < 0.6
+                if building:
                     d_c = edge + side * (setback + depth / 2)
                     x, y, yaw = r.centre.pose(s + front / 2, d_c)
                     if region.contains(shapely.Point(float(x), float(y))):
                         rect = _rect(float(x), float(y), float(yaw), front, depth)
                         if not rect.intersects(keep_out) and not rect.intersects(other_flat):
+                            top = int(rng.integers(8, 16))
                             statics.append(
                                 StaticBlock(
-                                    MANMADE,
-                                    float(x),
-                                    float(y),
-                                    float(yaw),
-                                    front,
-                                    depth,
-                                    1,
-                                    int(rng.integers(8, 16)),
+                                    MANMADE, float(x), float(y), float(yaw), front, depth, 1, top
                                 )
                             )
-                # trees in the verge between sidewalk and buildings
-                if setback > 3.0 and rng.random() < 0.7:
-                    diam = float(rng.uniform(2.0, min(5.0, 2 * setback - 1.0)))
-                    x, y, _ = r.centre.pose(
-                        s + float(rng.uniform(0, front)), edge + side * (diam / 2 + 0.7)
-                    )
-                    disc = shapely.Point(float(x), float(y)).buffer(diam / 2)
-                    if not disc.intersects(keep_out):
-                        statics.append(
-                            StaticBlock(
-                                VEGETATION,
-                                float(x),
-                                float(y),
-                                0.0,
-                                diam,
-                                diam,
-                                int(rng.integers(5, 8)),
-                                int(rng.integers(9, 15)),
-                                disc=True,
-                                trunk_top=5,
-                            )
+                elif rng.random() < 0.6:  # a park: a cluster of trees where no building stands
+                    for _t in range(int(rng.integers(2, 6))):
+                        diam = float(rng.uniform(3.0, 7.0))
+                        off = setback + float(rng.uniform(0.0, depth))
+                        _add_tree(
+                            statics,
+                            r,
+                            s + float(rng.uniform(0, front)),
+                            edge + side * (off + diam / 2),
+                            diam,
+                            keep_out,
+                            rng,
                         )
-                elif setback > 2.0 and rng.random() < 0.3:  # hedge
+                # trees in the verge between sidewalk and buildings
+                if setback > 3.0 and rng.random() < 0.85:
+                    for _t in range(int(rng.integers(1, 3))):
+                        diam = float(rng.uniform(2.0, min(6.0, 2 * setback - 1.0)))
+                        _add_tree(
+                            statics,
+                            r,
+                            s + float(rng.uniform(0, front)),
+                            edge + side * (diam / 2 + 0.7),
+                            diam,
+                            keep_out,
+                            rng,
+                        )
+                elif setback > 2.0 and rng.random() < 0.5:  # hedge
                     x, y, yaw = r.centre.pose(s + front / 2, edge + side * 1.3)
                     rect = _rect(float(x), float(y), float(yaw), front * 0.8, 0.9)
                     if not rect.intersects(keep_out):
@@ -409,6 +408,28 @@ def build_scene(
     layout_obj.ego_v0 = layout_obj.ego_v_des * float(rng.uniform(0.6, 1.0))
     _spawn_agents(layout_obj, rng, cfg, ego_lane, x_int)
     return layout_obj
+
+
+def _add_tree(statics, road, s, d, diam, keep_out, rng) -> None:
+    """A tree (canopy disc over a trunk) at arc length s, offset d of ``road`` if clear."""
+    x, y, _ = road.centre.pose(s, d)
+    if shapely.Point(float(x), float(y)).buffer(diam / 2).intersects(keep_out):
+        return
+    bottom = int(rng.integers(5, 8))
+    statics.append(
+        StaticBlock(
+            VEGETATION,
+            float(x),
+            float(y),
+            0.0,
+            diam,
+            diam,
+            bottom,
+            int(rng.integers(bottom + 3, 15)),
+            disc=True,
+            trunk_top=bottom,
+        )
+    )
 
 
 def _rect(cx: float, cy: float, yaw: float, length: float, width: float) -> Polygon:
