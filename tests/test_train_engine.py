@@ -202,3 +202,30 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     assert moved  # the ranks trained, and stayed in lock step
     assert r0["metrics"] == r1["metrics"] and r0["metrics"]["val_frames"] == 3
     assert (tmp_path / "checkpoints" / "last.pt").is_file()
+
+
+def test_crop_training_shares_the_full_grid_weights():
+    from occplan.errors import ConfigError
+    from worldmodel.train.tokenizer_stage import crop_tokenizer, random_crop
+
+    seed_everything(1)
+    full = micro_tokenizer()
+    crop = crop_tokenizer(full, 4)
+    assert crop.config.grid_shape == (4, 4, 4)
+    frames = OccFrames(2, seed=3).frames
+    windows = random_crop(frames, 4)
+    assert windows.shape == (2, 4, 4, 4)
+    for n in range(2):  # each window is a sub-block of its own frame
+        hits = [(i, j) for i in range(5) for j in range(5)
+                if torch.equal(frames[n, i:i + 4, j:j + 4], windows[n])]
+        assert hits
+    objective = TokenizerObjective(crop, TokenizerStageConfig(crop_xy=4))
+    loss, _ = objective(frames)
+    loss.backward()
+    with torch.no_grad():
+        for p in crop.parameters():
+            p -= 0.1 * p.grad
+    full.load_state_dict(crop.state_dict())  # same names and shapes
+    assert torch.equal(full.encoder.conv_in.weight, crop.encoder.conv_in.weight)
+    with pytest.raises(ConfigError, match="multiple"):
+        crop_tokenizer(full, 3)

@@ -25,6 +25,7 @@ MICRO_TRAIN = """
 seed: 5
 tokenizer:
   lovasz_max_voxels: 2048
+  crop_xy: 96
   loop: {max_steps: 2, batch_size: 1, log_every: 1, checkpoint_every: 1, max_val_samples: 2}
 worldmodel:
   loop: {max_steps: 2, batch_size: 1, log_every: 1, checkpoint_every: 1, max_val_samples: 1}

@@ -79,6 +79,10 @@ class TokenizerStageConfig:
     lovasz_weight: float = 1.0  # weight of the Lovasz-softmax loss (OccWorld: 1)
     vq_weight: float = 1.0  # weight of the codebook + commitment loss (OccWorld: 1)
     lovasz_max_voxels: int = 0  # voxels per sample sampled for Lovasz (0 = all of them)
+    # Train on random (crop_xy, crop_xy) windows of the X-Y plane (all of Z) instead of whole
+    # frames (0 = whole frames). The tokenizer is convolutional, so the weights are those of
+    # the full-grid model; a crop must be a multiple of the total downsampling factor.
+    crop_xy: int = 0
 
     def __post_init__(self) -> None:
         for name in ("ce_weight", "lovasz_weight", "vq_weight"):
@@ -86,6 +90,8 @@ class TokenizerStageConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.lovasz_max_voxels < 0:
             raise ValueError(f"lovasz_max_voxels must be >= 0, got {self.lovasz_max_voxels}")
+        if self.crop_xy < 0:
+            raise ValueError(f"crop_xy must be >= 0, got {self.crop_xy}")
 
 
 @dataclass(frozen=True)

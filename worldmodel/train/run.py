@@ -37,7 +37,11 @@ from worldmodel.train.distributed import DistContext, init_distributed, shutdown
 from worldmodel.train.engine import Engine, seed_everything
 from worldmodel.train.frames import FrameDataset, check_frames_match, list_frames
 from worldmodel.train.token_cache import data_fingerprint, load_or_build_token_cache
-from worldmodel.train.tokenizer_stage import TokenizerObjective, evaluate_tokenizer
+from worldmodel.train.tokenizer_stage import (
+    TokenizerObjective,
+    crop_tokenizer,
+    evaluate_tokenizer,
+)
 from worldmodel.train.worldmodel_stage import (
     WindowOcc,
     WindowTokens,
@@ -128,15 +132,24 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         seed_everything(seed)  # identical initial weights on every rank
         model = build_occworld(model_cfg)
         seed_everything(seed + RANK_SEED_STRIDE * ctx.rank)
-        objective = TokenizerObjective(model.tokenizer, stage)
+        # crops train a same-weights tokenizer of the crop size; weights sync back to the model
+        trained = crop_tokenizer(model.tokenizer, stage.crop_xy) if stage.crop_xy else (
+            model.tokenizer)
+        objective = TokenizerObjective(trained, stage)
         engine = Engine(objective, stage.loop, out, ctx, seed, "tokenizer",
                         show_progress=args.progress, fingerprint={"data_sha256": data_sha})
 
+        def sync() -> None:
+            if trained is not model.tokenizer:
+                model.tokenizer.load_state_dict(trained.state_dict())
+
         def validate(step: int) -> dict[str, float]:
+            sync()
             return evaluate_tokenizer(model.tokenizer, val_set, ctx, stage.loop.max_val_samples)
 
         metrics = engine.fit(train_set, validate if val_set is not None else None,
                              resume=out if args.resume else None)
+        sync()
         wall = spent + time.perf_counter() - t0
         info = {"stage": "tokenizer", "steps": engine.step, "wall_s": wall,
                 "train_frames": len(train_set), "val": metrics,

@@ -9,10 +9,14 @@ the share of the codebook the split uses.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from occplan.errors import ConfigError
+from worldmodel.tokenizer import SceneTokenizer
 from worldmodel.train.config import TokenizerStageConfig
 from worldmodel.train.distributed import DistContext
 from worldmodel.train.losses import tokenizer_loss
@@ -21,8 +25,36 @@ from worldmodel.train.metrics import IoUCounts
 STAGE_NAME = "tokenizer"
 
 
+def crop_tokenizer(full: SceneTokenizer, crop_xy: int) -> SceneTokenizer:
+    """A tokenizer for (crop_xy, crop_xy, Z) inputs holding a copy of ``full``'s weights.
+
+    Every weight shape of the tokenizer is independent of the grid size, so weights
+    trained on crops load into the full-grid model unchanged (and vice versa).
+    """
+    cfg = full.config
+    factor = 2 ** (len(cfg.channel_mult) - 1)
+    x, y, z = cfg.grid_shape
+    if crop_xy % factor or crop_xy > min(x, y):
+        raise ConfigError(f"tokenizer.crop_xy={crop_xy} must be a multiple of the "
+                          f"downsampling factor {factor} and at most min(X, Y)={min(x, y)}")
+    crop = SceneTokenizer(dataclasses.replace(cfg, grid_shape=(crop_xy, crop_xy, z)))
+    crop.load_state_dict(full.state_dict())
+    return crop.to(next(full.parameters()).device)
+
+
+def random_crop(occ: torch.Tensor, size: int) -> torch.Tensor:
+    """Independent random (size, size) X-Y windows of (B, X, Y, Z), from the global RNG."""
+    b, x, y = occ.shape[:3]
+    i = torch.randint(0, x - size + 1, (b,)).tolist()
+    j = torch.randint(0, y - size + 1, (b,)).tolist()
+    return torch.stack([occ[n, i[n]:i[n] + size, j[n]:j[n] + size] for n in range(b)])
+
+
 class TokenizerObjective(nn.Module):
-    """``forward(occ (B, X, Y, Z) int64) -> (loss, parts)`` around a ``SceneTokenizer``."""
+    """``forward(occ (B, X, Y, Z) int64) -> (loss, parts)`` around a ``SceneTokenizer``.
+
+    With ``stage.crop_xy`` the frames are randomly cropped to the tokenizer's grid first.
+    """
 
     def __init__(self, tokenizer: nn.Module, stage: TokenizerStageConfig) -> None:
         super().__init__()
@@ -30,6 +62,9 @@ class TokenizerObjective(nn.Module):
         self.stage = stage
 
     def forward(self, occ: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        grid = tuple(self.tokenizer.config.grid_shape)
+        if self.stage.crop_xy and tuple(occ.shape[1:]) != grid:
+            occ = random_crop(occ, self.stage.crop_xy)
         out = self.tokenizer(occ)
         loss, parts = tokenizer_loss(
             out.logits, occ.long(), out.vq_loss,
