@@ -132,6 +132,12 @@ METRIC_FAMILIES: dict[str, MetricFamily] = _families(
         "solve.limit_or_fail_rate", "Solve limit/fail (%)", False,
         "solves that hit a time or iteration limit or failed (fallback used)",
     ),
+    MetricFamily(
+        "solve.slack_rate", "Solve slack > 0 (%)", False, "solves with a positive slack"
+    ),
+    MetricFamily(
+        "solve.fallback_rate", "Solve fallback (%)", False, "solves whose fallback plan was used"
+    ),
 )
 
 
