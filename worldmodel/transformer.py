@@ -210,6 +210,7 @@ class KVCache:
 
     ``scene[s][l]`` = (k, v), each (B*H_s*W_s, heads, length, c) for stage s (down stages,
     then up stages) and temporal layer l; ``ego[s][l]`` = (k, v), each (B, heads, length, c).
+    An entry is None where an ablation removed that attention.
     """
 
     scene: list[list[tuple[Tensor, Tensor]]] = field(default_factory=list)
@@ -221,9 +222,11 @@ class KVCache:
         if not self.scene:
             return other
 
+        def cat_kv(x, y):  # None where an ablation removed the attention
+            return None if x is None else (torch.cat([x[0], y[0]], 2), torch.cat([x[1], y[1]], 2))
+
         def cat(a, b):
-            return [[(torch.cat([ka, kb], 2), torch.cat([va, vb], 2))
-                     for (ka, va), (kb, vb) in zip(sa, sb, strict=True)]
+            return [[cat_kv(x, y) for x, y in zip(sa, sb, strict=True)]
                     for sa, sb in zip(a, b, strict=True)]
 
         return KVCache(cat(self.scene, other.scene), cat(self.ego, other.ego),

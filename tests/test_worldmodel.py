@@ -1,0 +1,186 @@
+"""World model: shapes, parameter count, causality, cache equivalence, bad inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from occplan.errors import DataError
+from worldmodel import (
+    Forecaster,
+    OccWorldConfig,
+    TokenizerConfig,
+    TransformerConfig,
+    build_occworld,
+    count_parameters,
+    load_occworld_config,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID = (16, 16, 4)
+
+
+def small_config(**transformer_overrides) -> OccWorldConfig:
+    tok = TokenizerConfig(grid_shape=GRID, class_dim=4, base_channels=8, channel_mult=(1, 2, 4),
+                          latent_dim=16, codebook_size=32)
+    tr = TransformerConfig(channels=(16, 32, 64), num_heads=2, temporal_layers=2, ego_layers=1,
+                           ego_dim=16, **transformer_overrides)
+    return OccWorldConfig(tokenizer=tok, transformer=tr)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_occworld(small_config()).eval()
+
+
+def inputs(b=2, t=5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.randint(0, 18, (b, t, *GRID), generator=g)
+    disp = torch.randn(b, t, 2, generator=g)
+    cmd = torch.nn.functional.one_hot(torch.randint(0, 3, (b,), generator=g), 3)
+    return occ, disp, cmd[:, None].expand(b, t, 3).float()
+
+
+def test_paper_config_parameter_count():
+    cfg = load_occworld_config(ROOT / "configs/worldmodel/occworld.yaml")
+    assert cfg == OccWorldConfig()  # the defaults are the paper's configuration
+    with torch.device("meta"):
+        m = build_occworld(cfg)
+    assert count_parameters(m) == 72_385_578
+    assert count_parameters(m.transformer) == 58_217_306  # trainable with the VAE frozen
+
+
+def test_tiny_config_fits_checkpoint_budget():
+    cfg = load_occworld_config(ROOT / "configs/worldmodel/tiny.yaml")
+    with torch.device("meta"):
+        m = build_occworld(cfg)
+    assert count_parameters(m) * 4 < 20e6
+    assert cfg.tokenizer.latent_shape == (50, 50)
+
+
+def test_tokenizer_shapes_and_single_decode_path(model):
+    occ, _, _ = inputs()
+    tok = model.tokenizer
+    out = tok(occ[:, 0])
+    assert out.logits.shape == (2, 18, *GRID)
+    assert out.indices.shape == (2, 4, 4) and out.indices.dtype == torch.long
+    assert out.vq_loss.ndim == 0 and 1.0 <= float(out.perplexity) <= 32
+    idx, codes = tok.encode(occ[:, 0])
+    assert torch.equal(idx, out.indices)
+    assert torch.allclose(tok.decode(idx), tok.decode(codes))
+    assert torch.allclose(tok.decode(idx), out.logits, atol=1e-5)  # straight-through value
+
+
+def test_quantizer_matches_brute_force_nearest(model):
+    q = model.tokenizer.quantizer
+    z = torch.randn(3, 16, 4, 5) * 0.01
+    flat = z.permute(0, 2, 3, 1).reshape(-1, 16)
+    ref = torch.cdist(flat.double(), q.codebook.weight.double()).argmin(1).view(3, 4, 5)
+    assert torch.equal(q.nearest(z), ref)
+
+
+def test_transformer_shapes_and_causality(model):
+    tr = model.transformer
+    g = torch.Generator().manual_seed(2)
+    idx = torch.randint(0, 32, (2, 6, 4, 4), generator=g)
+    disp = torch.randn(2, 6, 2, generator=g)
+    logits, modes = tr(idx, disp, None)
+    assert logits.shape == (2, 6, 4, 4, 32) and modes.shape == (2, 6, 3, 2)
+    idx2, disp2 = idx.clone(), disp.clone()
+    idx2[:, 4:] = (idx2[:, 4:] + 7) % 32  # change frames 4 and 5 only
+    disp2[:, 4:] += 3.0
+    logits2, modes2 = tr(idx2, disp2, None)
+    assert torch.allclose(logits[:, :4], logits2[:, :4], atol=1e-5)
+    assert torch.allclose(modes[:, :4], modes2[:, :4], atol=1e-5)
+    assert not torch.allclose(logits[:, 4:], logits2[:, 4:], atol=1e-3)
+
+
+def test_incremental_query_path_equals_teacher_forcing(model):
+    tr = model.transformer
+    g = torch.Generator().manual_seed(3)
+    codes = tr.lookup(torch.randint(0, 32, (1, 5, 4, 4), generator=g))
+    ego = tr.encode_ego(torch.randn(1, 5, 2, generator=g), None)
+    full_logits, full_ego = tr.forward_codes(codes, ego)
+    cache = tr.kv_path(codes[:, :1], ego[:, :1], 0)
+    for t in range(5):
+        if t:
+            cache = cache.extend(tr.kv_path(codes[:, t:t + 1], ego[:, t:t + 1], t))
+        logits, e = tr.query_path(codes[:, t:t + 1], ego[:, t:t + 1], t, cache)
+        assert torch.allclose(logits, full_logits[:, t:t + 1], atol=1e-5)
+        assert torch.allclose(e, full_ego[:, t:t + 1], atol=1e-5)
+
+
+@pytest.mark.parametrize("with_command", [True, False])
+def test_cached_forecast_equals_uncached(model, with_command):
+    occ, disp, cmd = inputs()
+    cmd = cmd if with_command else None
+    a = Forecaster(model).forecast(occ, disp, cmd, steps=4, return_logits=True)
+    b = Forecaster(model, use_cache=False).forecast(occ, disp, cmd, steps=4, return_logits=True)
+    assert a.occ.shape == (2, 4, *GRID) and a.occ.dtype == torch.uint8
+    assert torch.equal(a.code_indices, b.code_indices) and torch.equal(a.occ, b.occ)
+    assert torch.allclose(a.code_logits, b.code_logits, atol=1e-5)
+    assert torch.allclose(a.disp_modes, b.disp_modes, atol=1e-5)
+    assert torch.equal(a.occ, a.logits.argmax(2).to(torch.uint8))
+    expected_mode = cmd[:, -1].argmax(-1) if with_command else torch.full((2,), 2)
+    assert torch.equal(a.mode, expected_mode)
+    assert torch.equal(a.disp, a.disp_modes[torch.arange(2), :, a.mode])
+
+
+@pytest.mark.parametrize("override", [
+    {"spatial_mixing": False},
+    {"temporal_attention": False},
+    {"use_ego": False},
+    {"ego_temporal_attention": False},
+])
+def test_ablations_run(override):
+    torch.manual_seed(0)
+    m = build_occworld(small_config(**override))
+    occ, disp, cmd = inputs(b=1)
+    fc = Forecaster(m).forecast(occ, disp, cmd, steps=2)
+    ref = Forecaster(m, use_cache=False).forecast(occ, disp, cmd, steps=2)
+    assert fc.occ.shape == (1, 2, *GRID) and torch.equal(fc.occ, ref.occ)
+    assert (fc.disp is None) == (not m.config.transformer.use_ego)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("grid", "expected shape"),
+    ("class_range", "class ids must lie"),
+    ("float_occ", "integer class ids"),
+    ("frames", "history frames"),
+    ("nan_disp", "NaN"),
+    ("disp_shape", "disp: expected shape"),
+    ("command", "one-hot"),
+    ("steps", "exceeds max_frames"),
+])
+def test_bad_inputs_raise_clear_errors(model, case, match):
+    occ, disp, cmd = inputs(b=1)
+    steps = 2
+    if case == "grid":
+        occ = occ[..., :3]
+    elif case == "class_range":
+        occ[0, 0, 0, 0, 0] = 18
+    elif case == "float_occ":
+        occ = occ.float()
+    elif case == "frames":
+        occ = occ[:, :4]
+    elif case == "nan_disp":
+        disp[0, 2, 1] = float("nan")
+    elif case == "disp_shape":
+        disp = disp[:, :, :1]
+    elif case == "command":
+        cmd = cmd * 2
+    elif case == "steps":
+        steps = 20
+    with pytest.raises(DataError, match=match):
+        Forecaster(model).forecast(occ, disp, cmd, steps=steps)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="latent_dim"):
+        OccWorldConfig(tokenizer=TokenizerConfig(latent_dim=64))
+    with pytest.raises(ValueError, match="num_heads"):
+        dataclasses.replace(TransformerConfig(), num_heads=7)
