@@ -31,7 +31,6 @@ import math
 import numpy as np
 
 MAX_FAST_RADIUS = 10  # [cells] (r + 1)^2 + r^2 <= 255 and (r + 1)^2 < 128 keep uint8 exact
-_INSIDE_BIT = np.uint8(128)  # code bit marking a cell inside the region
 _CHUNK_MAPS = 8  # maps per block: keeps the uint8 working set in cache
 
 
@@ -43,27 +42,52 @@ def clip_radius(resolution: float, clip: float) -> tuple[int, int]:
     return max(1, math.isqrt(lim2)), lim2
 
 
-def signed_distance(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
+def signed_distance(
+    mask: np.ndarray, resolution: float, clip: float, out: np.ndarray | None = None
+) -> np.ndarray:
     """Signed distance [m] to the True region of masks (..., H, W) bool, > 0 outside.
 
     Module docstring for the convention; saturates at +-clip [m]. A map with no
     True cell is +clip everywhere, one with no False cell -clip. Returns float32
-    of the mask's shape.
+    of the mask's shape (written into ``out``, C-contiguous float32, if given).
     """
     mask = np.asarray(mask, dtype=bool)
+    result = _output(out, mask.shape, np.float32, "signed_distance")
     r, lim2 = clip_radius(resolution, clip)
     if r > MAX_FAST_RADIUS or mask.ndim < 2:
-        return signed_distance_reference(mask, resolution, clip)
+        result[...] = signed_distance_reference(mask, resolution, clip)
+        return result
     maps = np.ascontiguousarray(mask.reshape((-1,) + mask.shape[-2:]))  # (N, H, W)
-    n = maps.shape[0]
-    targets = np.empty((2 * n,) + maps.shape[1:], dtype=bool)
-    targets[:n] = maps  # distance to the region, for cells outside it
-    np.logical_not(maps, out=targets[n:])  # distance to the outside, for cells inside
-    d2 = capped_squared_distance(targets, r)
-    code = d2[:n]
-    code |= d2[n:]  # one of the two is 0 in every cell
-    code |= maps.view(np.uint8) * _INSIDE_BIT
-    return np.take(_code_table(resolution, clip, lim2), code).reshape(mask.shape)
+    n, h, w = maps.shape
+    table = _code_table(resolution, clip, lim2)
+    out = result.reshape(n, h, w)
+    per = max(1, _CHUNK_MAPS // 2)  # maps per block; each gives an outside and an inside map
+    work = _Workspace(min(2 * per, 2 * n), h, w, r)
+    code = np.empty((min(per, n), h, w), dtype=np.uint8)
+    cap = np.uint8(r + 1)
+    for c0 in range(0, n, per):
+        m = maps[c0 : c0 + per]
+        c = m.shape[0]
+        g = work.padded[: 2 * c]
+        g[...] = cap
+        # outside: distance to the region (targets = mask); inside: to its complement
+        np.multiply(~m, cap, out=g[:c, :h, :w], dtype=np.uint8, casting="unsafe")
+        np.multiply(m, cap, out=g[c:, :h, :w], dtype=np.uint8, casting="unsafe")
+        _squared_distance_inplace(g, r, work)
+        cd = code[:c]
+        np.bitwise_or(g[:c, :h, :w], g[c:, :h, :w], out=cd)  # one of the two is 0
+        cd |= m.view(np.uint8) << 7  # _INSIDE_BIT
+        np.take(table, cd, out=out[c0 : c0 + c])
+    return result
+
+
+def _output(out, shape, dtype, name) -> np.ndarray:
+    if out is None:
+        return np.empty(shape, dtype=dtype)
+    if out.shape != tuple(shape) or out.dtype != dtype or not out.flags.c_contiguous:
+        raise ValueError(f"{name}: out must be C-contiguous {np.dtype(dtype)} {tuple(shape)}, "
+                         f"got {out.dtype} {out.shape}")  # fmt: skip
+    return out
 
 
 def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) -> np.ndarray:
@@ -89,45 +113,59 @@ def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) 
 def capped_squared_distance(targets: np.ndarray, r: int) -> np.ndarray:
     """Squared Euclidean distance [cells^2] from each cell centre to the nearest True
     cell of its map, for maps (N, H, W) bool; exact where <= r^2, otherwise some value
-    in (r^2, (r + 1)^2]. Returns uint8 (N, H, W). Needs 1 <= r <= MAX_FAST_RADIUS.
-
-    Works on a padded copy (N, H + r, W + r) whose pad cells hold the cap r + 1, read
-    as one flat array: a shift by s cells (phase 1) or by s rows (phase 2) is then one
-    contiguous slice, and nothing travels from one row or map into the next within r.
-    """
+    in (r^2, (r + 1)^2]. Returns uint8 (N, H, W). Needs 1 <= r <= MAX_FAST_RADIUS."""
     if not 1 <= r <= MAX_FAST_RADIUS:
         raise ValueError(f"capped_squared_distance: r = {r} outside 1..{MAX_FAST_RADIUS}")
     n, h, w = targets.shape
     cap = np.uint8(r + 1)
-    hp, wp = h + r, w + r
     out = np.empty((n, h, w), dtype=np.uint8)
-    padded = np.empty((min(_CHUNK_MAPS, n), hp, wp), dtype=np.uint8)
-    shifted = np.empty_like(padded)
-    squared = np.empty_like(padded)
+    work = _Workspace(min(_CHUNK_MAPS, n), h, w, r)
     for c0 in range(0, n, _CHUNK_MAPS):
         t = targets[c0 : c0 + _CHUNK_MAPS]
-        m = t.shape[0]
-        g = padded[:m]
+        g = work.padded[: t.shape[0]]
         g[...] = cap
         np.multiply(~t, cap, out=g[:, :h, :w], dtype=np.uint8, casting="unsafe")
-        gf, af, sq = g.reshape(-1), shifted[:m].reshape(-1), squared[:m].reshape(-1)
-        # 1. 1D distance along axis 2 (y), capped at r + 1, by doubling the shift.
-        s = 1
-        while s <= r:
-            np.add(gf, np.uint8(s), out=af)
-            np.minimum(gf[s:], af[:-s], out=gf[s:])
-            np.minimum(gf[:-s], af[s:], out=gf[:-s])
-            s *= 2
-        # 2. min over row offsets di (axis 1, x) of g^2 + di^2.
-        np.multiply(gf, gf, out=sq)
-        gf[...] = sq
-        for di in range(1, r + 1):
-            rows = di * wp
-            np.add(sq, np.uint8(di * di), out=af)
-            np.minimum(gf[rows:], af[:-rows], out=gf[rows:])
-            np.minimum(gf[:-rows], af[rows:], out=gf[:-rows])
-        out[c0 : c0 + m] = g[:, :h, :w]
+        _squared_distance_inplace(g, r, work)
+        out[c0 : c0 + t.shape[0]] = g[:, :h, :w]
     return out
+
+
+class _Workspace:
+    """uint8 scratch of (n, H + r, W + r) padded maps for :func:`_squared_distance_inplace`."""
+
+    def __init__(self, n: int, h: int, w: int, r: int):
+        self.padded = np.empty((n, h + r, w + r), dtype=np.uint8)
+        self.shifted = np.empty_like(self.padded)
+        self.squared = np.empty_like(self.padded)
+
+
+def _squared_distance_inplace(g: np.ndarray, r: int, work: _Workspace) -> None:
+    """Padded maps g (n, H + r, W + r) uint8, 0 on target cells and r + 1 elsewhere
+    (pads included) -> squared distance [cells^2] to the nearest target, exact up to r^2.
+
+    The pad cells hold the cap r + 1 and the maps are read as one flat array: a shift
+    by s cells (phase 1) or by s rows (phase 2) is then one contiguous slice, and
+    nothing travels from one row or map into the next within r.
+    """
+    m, _, wp = g.shape
+    gf = g.reshape(-1)
+    af = work.shifted[:m].reshape(-1)
+    sq = work.squared[:m].reshape(-1)
+    # 1. 1D distance along axis 2 (y), capped at r + 1, by doubling the shift.
+    s = 1
+    while s <= r:
+        np.add(gf, np.uint8(s), out=af)
+        np.minimum(gf[s:], af[:-s], out=gf[s:])
+        np.minimum(gf[:-s], af[s:], out=gf[:-s])
+        s *= 2
+    # 2. min over row offsets di (axis 1, x) of g^2 + di^2.
+    np.multiply(gf, gf, out=sq)
+    gf[...] = sq
+    for di in range(1, r + 1):
+        rows = di * wp
+        np.add(sq, np.uint8(di * di), out=af)
+        np.minimum(gf[rows:], af[:-rows], out=gf[rows:])
+        np.minimum(gf[:-rows], af[rows:], out=gf[:-rows])
 
 
 def _code_table(resolution: float, clip: float, lim2: int) -> np.ndarray:
@@ -139,15 +177,18 @@ def _code_table(resolution: float, clip: float, lim2: int) -> np.ndarray:
     return np.where(inside, -dist, dist).astype(np.float32)
 
 
-def grid_gradient(field: np.ndarray, resolution: float) -> np.ndarray:
+def grid_gradient(
+    field: np.ndarray, resolution: float, out: np.ndarray | None = None
+) -> np.ndarray:
     """d field / d(x, y) of grids (..., H, W) on cells of ``resolution`` [m]: central
     differences inside, one-sided at the border (as ``np.gradient``). H, W >= 2.
-    Returns (..., H, W, 2) float32, [field unit / m]."""
+    Returns (..., H, W, 2) float32, [field unit / m] (into ``out`` if given)."""
     f = np.asarray(field, dtype=np.float32)
     if f.ndim < 2 or f.shape[-1] < 2 or f.shape[-2] < 2:
         raise ValueError(f"grid_gradient: need (..., H, W) with H, W >= 2, got {f.shape}")
+    result = _output(out, f.shape + (2,), np.float32, "grid_gradient")
     maps = f.reshape((-1,) + f.shape[-2:])
-    out = np.empty(maps.shape + (2,), dtype=np.float32)
+    out = result.reshape(maps.shape + (2,))
     half = np.float32(0.5 / resolution)
     for c0 in range(0, maps.shape[0], _CHUNK_MAPS):  # blocks of maps stay in cache
         m, o = maps[c0 : c0 + _CHUNK_MAPS], out[c0 : c0 + _CHUNK_MAPS]
@@ -163,4 +204,4 @@ def grid_gradient(field: np.ndarray, resolution: float) -> np.ndarray:
         gx[:, -1] *= 2
         gy[:, :, 0] *= 2
         gy[:, :, -1] *= 2
-    return out.reshape(f.shape + (2,))
+    return result
