@@ -1,0 +1,114 @@
+"""Synthetic-data generation speed (and, on a dataset, how beatable Copy & Paste is).
+
+Speed: generates ``--scenes`` x ``--frames`` (200 x 200 x 16 grid) into a
+temporary directory, ``--repeats`` times, and reports frames per second of
+generation + writing (wall clock and process CPU time, best repeat), with the
+split into simulation+rendering and writing. Pin it to one core, e.g.
+
+    taskset -c 0 .venv/bin/python benchmarks/bench_synth.py --scenes 4 --frames 40
+
+Target (issue 2): >= 10 frames/s on one core.
+
+Forecast baselines (``--data DIR --infos FILE``): mIoU / IoU at 1, 2, 3 s of
+Copy & Paste (the current frame repeated) against an ego-motion oracle (the
+current frame warped into each future ego frame with the GT poses), over clean
+windows. The gap between them is what a world model can learn from ego motion
+alone; moving agents add to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from occplan.data.dataset import WindowDataset
+from occplan.data.synthetic import generate_scene
+from occplan.data.synthetic.generate import write_scene
+from occplan.data.types import warp_occupancy
+from occplan.eval.occupancy import confusion_matrices, iou_from_confusion
+
+
+def bench_speed(scenes: int, frames: int, repeats: int, seed: int) -> None:
+    best = None
+    for rep in range(repeats):
+        tmp = Path(tempfile.mkdtemp(prefix="bench_synth_"))
+        try:
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            gen_wall = write_wall = 0.0
+            for i in range(scenes):
+                t0 = time.perf_counter()
+                scene = generate_scene(i, seed + rep, "train", frames)
+                t1 = time.perf_counter()
+                write_scene(tmp, scene, {"bench": True})
+                gen_wall += t1 - t0
+                write_wall += time.perf_counter() - t1
+            wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+            size = sum(f.stat().st_size for f in (tmp / "gts").rglob("labels.npz"))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        n = scenes * frames
+        row = (n / wall, n / cpu, 1e3 * gen_wall / n, 1e3 * write_wall / n, size / n)
+        print(
+            f"repeat {rep}: {row[0]:.1f} frames/s wall, {row[1]:.1f} frames/s CPU; "
+            f"sim+render {row[2]:.1f} ms/frame, write {row[3]:.1f} ms/frame; "
+            f"labels.npz {row[4] / 1e3:.1f} kB/frame"
+        )
+        if best is None or row[0] > best[0]:
+            best = row
+    print(
+        f"best: {best[0]:.1f} frames/s wall ({best[1]:.1f} frames/s of CPU time), "
+        f"{scenes} scenes x {frames} frames, 200x200x16"
+    )
+
+
+def bench_baselines(data: Path, infos: Path, max_windows: int) -> None:
+    ds = WindowDataset(data, infos, protocol="clean")
+    step = max(1, len(ds) // max_windows)
+    conf_cp = np.zeros((6, 18, 18), dtype=np.int64)
+    conf_warp = np.zeros((6, 18, 18), dtype=np.int64)
+    n = 0
+    for i in range(0, len(ds), step):
+        s = ds[i]
+        cur = s.history_occ[-1]
+        cp = np.broadcast_to(cur, s.future_occ.shape)
+        warp = np.stack([warp_occupancy(cur, s.future_poses[k]) for k in range(6)])
+        conf_cp += confusion_matrices(cp, s.future_occ)
+        conf_warp += confusion_matrices(warp, s.future_occ)
+        n += 1
+    print(f"forecast baselines over {n} clean windows of {infos}:")
+    for name, conf in (("copy & paste", conf_cp), ("ego-motion warp (oracle poses)", conf_warp)):
+        _, miou, iou = iou_from_confusion(conf, parity=False)
+        sel = [1, 3, 5]
+        print(
+            f"  {name:32s} mIoU 1/2/3 s: "
+            + " / ".join(f"{100 * miou[k]:.2f}" for k in sel)
+            + f" (avg {100 * np.mean(miou[sel]):.2f});  IoU: "
+            + " / ".join(f"{100 * iou[k]:.2f}" for k in sel)
+            + f" (avg {100 * np.mean(iou[sel]):.2f})"
+        )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenes", type=int, default=4, help="scenes per repeat (default 4)")
+    p.add_argument("--frames", type=int, default=40, help="frames per scene (default 40)")
+    p.add_argument("--repeats", type=int, default=2, help="repeats; the best is reported")
+    p.add_argument("--seed", type=int, default=100, help="seed of the first repeat")
+    p.add_argument("--data", type=Path, default=None, help="dataset root for the baselines")
+    p.add_argument("--infos", type=Path, default=None, help="info pickle for the baselines")
+    p.add_argument("--max-windows", type=int, default=200, help="windows for the baselines")
+    p.add_argument("--skip-speed", action="store_true", help="only the baselines")
+    args = p.parse_args()
+    if not args.skip_speed:
+        bench_speed(args.scenes, args.frames, args.repeats, args.seed)
+    if args.data is not None:
+        bench_baselines(args.data, args.infos, args.max_windows)
+
+
+if __name__ == "__main__":
+    main()
