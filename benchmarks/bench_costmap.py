@@ -4,7 +4,8 @@
 Target (issue 6): under 10 ms per call on one core. Pin the process to one core for
 a fair figure, e.g. ``taskset -c 0 .venv/bin/python benchmarks/bench_costmap.py``.
 Prints wall-clock and thread CPU time (median / p95 / min / max); ``--stages`` adds a
-per-stage breakdown (wall).
+per-stage breakdown (wall; outputs preallocated as the build does; the rest of the
+build is input validation and the container's checks).
 
 Scenes are drawn procedurally (seeded): a road along x (driveable_surface) with
 sidewalk and terrain beside it, buildings and trees beyond, parked and moving cars,
@@ -125,17 +126,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.stages:
         names = ("masks", "warp", "fields", "gradients")
         stage_times: dict[str, list[float]] = {n: [] for n in names}
+        h, w = cfg.shape
+        masks = np.empty((2, NUM_STEPS, h, w), dtype=bool)  # outputs reused, as in the build
+        fields = np.empty((2 * NUM_STEPS, h, w), dtype=np.float32)
+        grads = np.empty((2 * NUM_STEPS, h, w, 2), dtype=np.float32)
         for occ, poses in scenes:
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
                 code = bev_codes(occ, cfg)
                 t1 = time.perf_counter()
-                obstacle, drivable = warp_bev(code, poses, cfg)
+                warp_bev(code, poses, cfg, out=masks)
                 t2 = time.perf_counter()
-                fields = signed_distance(np.concatenate([obstacle, drivable]), cfg.resolution,
-                                         cfg.sdf_clip)  # fmt: skip
+                signed_distance(masks.reshape(2 * NUM_STEPS, h, w), cfg.resolution,
+                                cfg.sdf_clip, out=fields)  # fmt: skip
                 t3 = time.perf_counter()
-                grid_gradient(fields, cfg.resolution)
+                grid_gradient(fields, cfg.resolution, out=grads)
                 t4 = time.perf_counter()
                 for name, dt in zip(stage_times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                     stage_times[name].append(dt)
