@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     from worldmodel.train import cli as train_cli
 
     train_cli.register(sub)
+    from worldmodel import cli as worldmodel_cli
+
+    worldmodel_cli.register(sub)
     return parser
 
 
