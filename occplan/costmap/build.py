@@ -239,7 +239,7 @@ def warp_bev(
     ix += (np.arange(k, dtype=itype) * (px * py))[:, None, None]
     table = np.full((k, px, py), _DRIVABLE_BIT, dtype=np.uint8)  # unknown: free, drivable
     table[:, 1:-1, 1:-1] = code_src
-    code = np.take(table.reshape(-1), ix)
+    code = np.take(table.reshape(-1), ix, mode="wrap")  # indices clipped into range above
     if out is None:
         out = np.empty((2,) + code.shape, dtype=bool)
     np.bitwise_and(code, _OBSTACLE_BIT, out=out[0].view(np.uint8))

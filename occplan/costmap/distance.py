@@ -77,7 +77,9 @@ def signed_distance(
         cd = code[:c]
         np.bitwise_or(g[:c, :h, :w], g[c:, :h, :w], out=cd)  # one of the two is 0
         cd |= m.view(np.uint8) << 7  # _INSIDE_BIT
-        np.take(table, cd, out=out[c0 : c0 + c])
+        # codes < 256 always index the table: mode="wrap" skips numpy's bounds-checked,
+        # buffered path (about 40% faster here)
+        np.take(table, cd, out=out[c0 : c0 + c], mode="wrap")
     return result
 
 
