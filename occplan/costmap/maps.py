@@ -294,7 +294,7 @@ def _check_field(dist: np.ndarray, region: np.ndarray, clip: float, name: str, r
         raise DataError(
             f"CostMaps.{name}: sign disagrees with the {rname} mask ({name} < 0 <=> {rname})"
         )
-    worst = float(np.abs(dist).max())
+    worst = max(float(dist.max()), -float(dist.min()))
     if worst > clip * (1 + 1e-6):
         raise DataError(f"CostMaps.{name}: |value| reaches {worst:.3f} m > sdf_clip {clip} m")
 
@@ -313,7 +313,12 @@ def _as_array(value, name, dtype, ndim=None, shape=None) -> np.ndarray:
     if shape is not None and value.shape != tuple(shape):
         raise DataError(f"{name}: shape {value.shape}, expected {tuple(shape)}")
     value = value.astype(dtype, copy=False)
-    if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+    # min and max propagate NaN and expose inf, without a temporary mask array
+    if (
+        value.dtype.kind == "f"
+        and value.size
+        and not (np.isfinite(value.min()) and np.isfinite(value.max()))
+    ):
         raise DataError(f"{name}: holds NaN or inf")
     return value
 
