@@ -130,11 +130,11 @@ def test_tokenizer_steps_lower_the_loss(tmp_path):
     assert 0.0 <= metrics["recon_miou"] <= 1.0 and metrics["val_frames"] == 4
 
 
-def _train_toy(run_dir, fail_at=None, resume=None) -> dict[str, torch.Tensor]:
+def _train_toy(run_dir, fail_at=None, resume=None, stop_at=None) -> dict[str, torch.Tensor]:
     seed_everything(7)
     engine = Engine(NoisyRegression(), loop(), run_dir, CPU1, seed=7, stage="toy",
                     show_progress=False)
-    engine.fit(Pairs(fail_at=fail_at), resume=resume)
+    engine.fit(Pairs(fail_at=fail_at), resume=resume, stop_at=stop_at)
     return {k: v.clone() for k, v in engine.objective.state_dict().items()}
 
 
@@ -150,6 +150,11 @@ def test_resume_after_interruption_is_exact(tmp_path):
     steps = [json.loads(x)["step"] for x in (tmp_path / "b" / "metrics.jsonl").read_text()
              .splitlines() if json.loads(x)["split"] == "train"]
     assert steps == [2, 4, 6, 8]  # events past the checkpoint were dropped, then re-logged
+    # A run stopped early (schedule of 8 steps) and extended later is the same run too.
+    _train_toy(tmp_path / "c", stop_at=5)
+    extended = _train_toy(tmp_path / "c", resume=tmp_path / "c")
+    for key, value in reference.items():
+        assert torch.equal(value, extended[key]), key
 
 
 def test_resume_refuses_other_setup(tmp_path):

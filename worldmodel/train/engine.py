@@ -362,6 +362,7 @@ class Engine:
         dataset: Dataset,
         validate: Validator | None = None,
         resume: str | os.PathLike | None = None,
+        stop_at: int | None = None,
     ) -> dict[str, float]:
         """Train to ``loop.max_steps``; returns the last validation metrics (or {}).
 
@@ -370,30 +371,34 @@ class Engine:
             validate: ``validate(step) -> metrics``, called on every rank (it may
                 compute on rank 0 only) every ``val_every`` steps and at the end.
             resume: a checkpoint file or run directory to continue from.
+            stop_at: end after this many steps although the learning-rate schedule runs
+                to ``max_steps`` (a shortened run that a later ``resume`` can extend,
+                or that a rerun with the same ``stop_at`` reproduces exactly).
         """
         if resume is not None:
             self.load_checkpoint(resume)
         loop = self.loop
+        end = loop.max_steps if stop_at is None else min(stop_at, loop.max_steps)
         progress = None
         if self.show_progress and self.ctx.is_main:
             from tqdm import tqdm
 
-            progress = tqdm(total=loop.max_steps, initial=self.step, desc=self.stage,
+            progress = tqdm(total=end, initial=self.step, desc=self.stage,
                             unit="step", dynamic_ncols=True)
         window: dict[str, float] = {}
         window_n = 0
         window_t0 = time.perf_counter()
         val_metrics: dict[str, float] = {}
-        batches = iter(self._batches(dataset)) if self.step < loop.max_steps else iter(())
+        batches = iter(self._batches(dataset)) if self.step < end else iter(())
         try:
-            while self.step < loop.max_steps:
+            while self.step < end:
                 scalars = self.train_step(next(batches))
                 for k, v in scalars.items():
                     window[k] = window.get(k, 0.0) + v
                 window_n += 1
                 if progress is not None:
                     progress.update(1)
-                if self.step % loop.log_every == 0 or self.step == loop.max_steps:
+                if self.step % loop.log_every == 0 or self.step == end:
                     elapsed = time.perf_counter() - window_t0
                     mean = self.ctx.all_reduce_mean({k: v / window_n for k, v in window.items()})
                     rate = window_n * loop.batch_size * self.ctx.world_size / max(elapsed, 1e-9)
@@ -404,7 +409,7 @@ class Engine:
                     if progress is not None:
                         progress.set_postfix(loss=f"{mean['loss']:.4f}", sps=f"{rate:.2f}")
                     window, window_n, window_t0 = {}, 0, time.perf_counter()
-                last = self.step == loop.max_steps
+                last = self.step == end
                 if loop.checkpoint_every and self.step % loop.checkpoint_every == 0 and not last:
                     self.save_checkpoint()
                 if validate is not None and (

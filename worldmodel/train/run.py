@@ -70,6 +70,7 @@ class RunArgs:
     val_infos: str | None = None  # validation info pickle (None = no validation)
     tokenizer: str | None = None  # stage 2: the stage-1 checkpoint
     resume: bool = False  # continue from out/checkpoints/last.pt
+    stop_at: int | None = None  # end after this many steps (the schedule still spans max_steps)
     seed: int | None = None  # overrides the train config's seed
     device: str = "auto"  # auto / cpu / cuda
     threads: int = 0  # torch intra-op threads (0 = torch's default)
@@ -148,10 +149,11 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
             return evaluate_tokenizer(model.tokenizer, val_set, ctx, stage.loop.max_val_samples)
 
         metrics = engine.fit(train_set, validate if val_set is not None else None,
-                             resume=out if args.resume else None)
+                             resume=out if args.resume else None, stop_at=args.stop_at)
         sync()
         wall = spent + time.perf_counter() - t0
         info = {"stage": "tokenizer", "steps": engine.step, "wall_s": wall,
+                "max_steps": stage.loop.max_steps,
                 "train_frames": len(train_set), "val": metrics,
                 "tokenizer_parameters": count_parameters(model.tokenizer)}
         if ctx.is_main:
@@ -216,9 +218,10 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
             return evaluate_worldmodel(model, val_set, ctx, stage.loop.max_val_samples)
 
         metrics = engine.fit(train_set, validate if val_set is not None else None,
-                             resume=out if args.resume else None)
+                             resume=out if args.resume else None, stop_at=args.stop_at)
         wall = spent + time.perf_counter() - t0
         info = {"stage": "worldmodel", "steps": engine.step, "wall_s": wall,
+                "max_steps": stage.loop.max_steps,
                 "train_windows": len(train_set), "token_cache_rebuilt": rebuilt,
                 "token_cache_s": cache_s, "val": metrics,
                 "tokenizer_stage": {k: stage1.get(k) for k in ("steps", "wall_s", "val")},

@@ -1,0 +1,38 @@
+# Recipe of the shipped checkpoint occplan/checkpoints/occworld-tiny-synth.safetensors:
+# configs/worldmodel/tiny.yaml trained on a synthetic train split on a 2-core CPU.
+# Paper optimizer (AdamW, weight decay 0.01, cosine with warm-up, grad clip 35) with a
+# higher peak learning rate and short warm-up for the short schedule, and the tokenizer
+# trained on random 96 x 96 X-Y crops (same weights as the full-grid model, ~4x cheaper).
+# The exact commands and measured numbers: MODEL_CARD.md.
+seed: 1
+tokenizer:
+  ce_weight: 10.0
+  lovasz_weight: 1.0
+  vq_weight: 1.0
+  lovasz_max_voxels: 32768    # random voxels per crop for the Lovasz term (CE uses all)
+  crop_xy: 96
+  loop:
+    max_steps: 600
+    batch_size: 1
+    log_every: 10
+    checkpoint_every: 25
+    keep_checkpoints: 2
+    val_every: 0              # validate once, at the end (the whole val split)
+    amp: auto
+    optim: {lr: 0.002, weight_decay: 0.01, warmup_steps: 30, warmup_start_lr: 1.0e-5,
+            min_lr: 1.0e-5, grad_clip_norm: 35.0}
+worldmodel:
+  protocol: clean
+  code_weight: 1.0
+  disp_weight: 0.1
+  disp_all_modes: true
+  loop:
+    max_steps: 300
+    batch_size: 1
+    log_every: 5
+    checkpoint_every: 10
+    keep_checkpoints: 2
+    val_every: 0
+    amp: auto
+    optim: {lr: 0.002, weight_decay: 0.01, warmup_steps: 15, warmup_start_lr: 1.0e-5,
+            min_lr: 1.0e-5, grad_clip_norm: 35.0}
