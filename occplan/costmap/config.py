@@ -60,7 +60,7 @@ class CostMapConfig:
     gradient is zero. Keeps splines well conditioned and bounds the distance work;
     the default 2.0 m exceeds the ego disc radius (about 1.15 m) plus a margin, so the
     clearance constraint always sees a gradient where it can be active. Clip radii
-    above 10 cells (3.8 m at 0.4 m) fall back to scipy's EDT (about 10x slower)."""
+    above 10 cells (3.8 m at 0.4 m) fall back to scipy's EDT (about 18x slower)."""
     source_grid_min: tuple[float, float, float] = GRID_MIN
     """[m] lower corner (x, y, z) of the input occupancy grid in its own ego frame."""
     source_voxel_size: float = VOXEL_SIZE
