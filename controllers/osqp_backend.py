@@ -52,6 +52,7 @@ from controllers.problem import (
     initial_start_blocked,
     make_problem,
     reachable_bounds,
+    shifted_guess,
     track_reference,
 )
 from controllers.vehicle import (
@@ -80,10 +81,6 @@ _INF = np.inf
 # Trust radii never shrink below these (x, y [m]; yaw [rad]); a rejected step at the floor ends.
 _MIN_TRUST_POSITION = 0.05
 _MIN_TRUST_YAW = 0.01
-# Lateral shifts [m] tried for the first linearisation point of a path in conflict,
-# ramped in over _SHIFT_RAMP [s].
-_SHIFTS = (-3.0, -1.5, 1.5, 3.0)
-_SHIFT_RAMP = 1.0
 # [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
 # tolerance so that the rolled-out plan clears the true margin.
 _QP_MARGIN_PAD = 0.03
@@ -289,23 +286,6 @@ class OSQPController:
         q[xs + IV] = -2 * dt * w.speed * ref[:, 3]
         return q
 
-    def _best_shift(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, jbar: float
-                    ) -> np.ndarray:  # fmt: skip
-        """The lowest-cost of xbar and its copies shifted sideways (perpendicular to the
-        heading, ramped in over _SHIFT_RAMP s). States (N+1, 5); not dynamically consistent."""
-        t = self.config.dt * np.arange(self.n + 1)
-        ramp = np.minimum(t / _SHIFT_RAMP, 1.0)
-        normal = np.stack([-np.sin(xbar[:, IYAW]), np.cos(xbar[:, IYAW])], axis=-1)
-        best, best_j = xbar, jbar
-        for shift in _SHIFTS:
-            cand = xbar.copy()
-            cand[:, :2] += (shift * ramp)[:, None] * normal
-            terms, _ = evaluate_cost(pb, cand, ubar)
-            j = sum(terms.values())
-            if j < best_j:
-                best, best_j = cand, j
-        return best
-
     # --- solve ----------------------------------------------------------------------
 
     def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
@@ -329,7 +309,7 @@ class OSQPController:
         # centred on the path, where the SDF gradient has no lateral component).
         x_lin, u_lin = xbar, ubar
         if slack > 0.0:
-            x_lin = self._best_shift(pb, xbar, ubar, jbar)
+            x_lin = shifted_guess(pb, xbar, ubar, jbar)
         q = self._q(pb)
         self._solver.update(q=q)
         trust = (opts.trust_position, opts.trust_yaw)

@@ -55,6 +55,10 @@ from occplan.errors import ConfigError, DataError
 
 # Slack below this [m] counts as zero (solver round-off).
 SLACK_TOLERANCE = 1e-3
+# Lateral shifts [m] tried for the first linearisation point / initial guess of a path in
+# conflict, ramped in over SHIFT_RAMP [s].
+SHIFTS = (-3.0, -1.5, 1.5, 3.0)
+SHIFT_RAMP = 1.0
 # Status strings of MPCResult.
 STATUS_SOLVED = "solved"
 STATUS_MAX_ITERATIONS = "max_iterations"
@@ -113,10 +117,8 @@ class CasadiOptions:
     max_iterations: int = 60  # IPOPT max_iter; 0 forces the fallback
     time_limit: float = 0.2  # [s] IPOPT max_wall_time
     tolerance: float = 1e-4  # IPOPT tol (acceptable_tol is 10x)
-    spline_cells: tuple[int, int] = (48, 32)  # crop size (x, y) in spline cells (NLP parameters)
-    spline_resolution: float = 0.8  # [m] finest spline cell; grows if the crop must be larger
-    crop_margin: float = 5.0  # [m] crop margin around the reference (and start)
-    sdf_far: float = 10.0  # [m] SDF beyond which the map is not needed (clamp, outside map)
+    spline_cells: tuple[int, int] = (16, 16)  # nodes (x, y) of each step's spline window
+    spline_resolution: float = 0.8  # [m] node spacing (>= the cost-map resolution)
     exact_hessian: bool = True  # False: L-BFGS Hessian approximation
 
 
@@ -359,6 +361,29 @@ def track_reference(problem: Problem, braking: bool = False) -> tuple[np.ndarray
         controls[k] = (a, r)
         states[k + 1] = x
     return states, controls
+
+
+def shifted_guess(problem: Problem, states: np.ndarray, controls: np.ndarray, cost: float
+                  ) -> np.ndarray:  # fmt: skip
+    """The lowest-cost of ``states`` (N+1, 5) (cost ``cost``) and copies shifted sideways
+    by ``SHIFTS`` (perpendicular to the heading, ramped in over ``SHIFT_RAMP`` s).
+
+    Breaks the symmetry of an obstacle centred on the path, where the SDF gradient
+    has no lateral component. The shifted copies are not dynamically consistent:
+    they only serve as a linearisation point / initial guess.
+    """
+    t = problem.config.dt * np.arange(states.shape[0])
+    ramp = np.minimum(t / SHIFT_RAMP, 1.0)
+    normal = np.stack([-np.sin(states[:, IYAW]), np.cos(states[:, IYAW])], axis=-1)
+    best, best_cost = states, cost
+    for shift in SHIFTS:
+        cand = states.copy()
+        cand[:, :2] += (shift * ramp)[:, None] * normal
+        terms, _ = evaluate_cost(problem, cand, controls)
+        total = sum(terms.values())
+        if total < best_cost:
+            best, best_cost = cand, total
+    return best
 
 
 def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:

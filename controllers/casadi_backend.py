@@ -1,0 +1,278 @@
+"""CasADi back end: the MPC as one nonlinear program, solved by IPOPT.
+
+Decision variables: states X (N+1, 5), controls U (N, 2), clearance slacks
+S (N, D) >= 0. Constraints: the bicycle step (:func:`bicycle_step_casadi`,
+the same discretisation as every other part), the start state and the
+speed / steering / control bounds as variable bounds, and per disc
+``sdf(c_kj) + s_kj >= radius + safety_margin``. The cost is the one of
+:mod:`controllers.problem`, with the hinge terms written as ``fmax(0, .)^2``
+(continuous gradient).
+
+Smooth maps: a bilinear interpolant's gradient jumps at cell edges, which
+stalls IPOPT, so the SDF and the off-road distance are cubic tensor-product
+B-splines. Each step k has its own small window of ``spline_cells`` nodes
+(``spline_resolution`` apart) centred between the reference and the initial
+guess at that step; its node values are the cost-map samples at the step's
+time (``occplan.costmap.sdf_grid``, so the cost map's time rule applies
+as-is). Node values are used as the B-spline coefficients: a
+quasi-interpolant that reproduces linear functions, i.e. the SDF exactly where
+it is linear, and smooths its kinks. Coefficients and window origins are NLP
+parameters, so the NLP is built once (in ``setup``) and a solve only changes
+numbers. Small per-step windows keep IPOPT's derivative work small: the
+reverse sweep through a B-spline node touches all of its coefficients.
+Queries are clamped to the window's interior (nodes 1 .. n-2, where the
+spline is a partition of unity).
+
+``expand=True`` does not apply to the B-spline nodes (MX only), so the
+dynamics and the tracking cost are expanded SX functions mapped over the
+horizon, and the per-step map terms one MX function mapped over the horizon.
+Warm start: the previous result's states and controls, else the reference
+tracker's roll-out (laterally shifted when it is in conflict, as in the OSQP
+back end). IPOPT's ``max_iter`` and ``max_wall_time`` bound a solve.
+"""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+
+from controllers.problem import (
+    STATUS_INFEASIBLE_START,
+    STATUS_MAX_ITERATIONS,
+    STATUS_SOLVED,
+    STATUS_SOLVER_ERROR,
+    STATUS_TIME_LIMIT,
+    MPCConfig,
+    MPCResult,
+    Problem,
+    default_footprint,
+    evaluate_cost,
+    finalize,
+    initial_start_blocked,
+    make_problem,
+    reachable_bounds,
+    shifted_guess,
+    track_reference,
+)
+from controllers.vehicle import (
+    CONTROL_DIM,
+    ISTEER,
+    IV,
+    IX,
+    IY,
+    IYAW,
+    STATE_DIM,
+    VehicleState,
+    bicycle_step_casadi,
+)
+from occplan.errors import ConfigError
+
+# [m] added to the safety margin inside the NLP only: the spline of a convex obstacle's
+# SDF slightly overestimates it near corners (Jensen), and the reported slack uses the
+# bilinear map.
+_NLP_MARGIN_PAD = 0.05
+_IPOPT_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+_IPOPT_STATUS = {
+    "Maximum_Iterations_Exceeded": STATUS_MAX_ITERATIONS,
+    "Maximum_WallTime_Exceeded": STATUS_TIME_LIMIT,
+    "Maximum_CpuTime_Exceeded": STATUS_TIME_LIMIT,
+}
+
+
+def _spline_pair(px, py, ox, oy, spacing, block, coef_a, coef_b, cells):
+    """Two cubic B-splines (same windows) at points (px, py), elementwise MX matrices.
+
+    Point m lies in the window whose node (0, 0) is at (ox, oy) [m] with node
+    ``spacing`` [m]; ``block`` is the offset of that window's (cx * cy)
+    coefficients in the flat coefficient vectors (column-major, x index fastest).
+    Uniform cubic B-spline: on the cell [i0, i0 + 1] with fraction f the four
+    nodes i0 - 1 .. i0 + 2 weigh ``(1-f)^3/6, (3f^3 - 6f^2 + 4)/6,
+    (-3f^3 + 3f^2 + 3f + 1)/6, f^3/6``; the 16 coefficients are gathered with
+    symbolic indices (cost independent of the window size; the index is
+    piecewise constant, so derivatives flow through the weights only). Queries
+    are clamped to [1, n - 2], where the basis is a partition of unity.
+    """
+    cx, cy = cells
+
+    def axis(p, o, n):
+        u = ca.fmin(ca.fmax((p - o) / spacing, 1.0), n - 2.0)
+        i0 = ca.fmin(ca.floor(u), n - 3.0)
+        f = u - i0
+        f2, f3 = f * f, f * f * f
+        wts = [(1 - f) ** 3 / 6, (3 * f3 - 6 * f2 + 4) / 6, (-3 * f3 + 3 * f2 + 3 * f + 1) / 6,
+               f3 / 6]  # fmt: skip
+        return i0, wts
+
+    i0, wx = axis(px, ox, cx)
+    j0, wy = axis(py, oy, cy)
+    base = block + (i0 - 1) + cx * (j0 - 1)
+    val_a, val_b = 0, 0
+    for b in range(4):
+        for a in range(4):
+            idx = base + (a + cx * b)
+            wab = wx[a] * wy[b]
+            val_a += wab * coef_a[idx]
+            val_b += wab * coef_b[idx]
+    return val_a, val_b
+
+
+class CasadiController:
+    """MPC by IPOPT. ``setup`` builds the NLP once; ``solve`` per plan."""
+
+    backend = "casadi"
+
+    def __init__(self, config: MPCConfig):
+        self.setup(config)
+
+    def setup(self, config: MPCConfig) -> None:
+        """Build the NLP (symbolic graph, derivatives, IPOPT instance) for ``config``."""
+        self.config = config
+        self.footprint = fp = default_footprint(config)
+        self.n, self.d = n, d = config.num_steps, fp.offsets.shape[0]
+        w, lim, dt = config.weights, config.limits, config.dt
+        cx, cy = self.cells = tuple(int(c) for c in config.casadi.spline_cells)
+        if min(self.cells) < 4:
+            raise ConfigError(f"CasadiOptions.spline_cells: need >= 4 nodes, got {self.cells}")
+
+        # --- SX: dynamics and tracking/lateral stage cost, expanded -----------------
+        xs, us, rs = ca.SX.sym("x", STATE_DIM), ca.SX.sym("u", CONTROL_DIM), ca.SX.sym("r", 4)
+        f_dyn = ca.Function("f", [xs, us], [bicycle_step_casadi(xs, us, dt, lim.wheelbase)])
+        lat = xs[IV] ** 2 * ca.tan(xs[ISTEER]) / lim.wheelbase
+        stage = dt * (w.position * ((xs[IX] - rs[0]) ** 2 + (xs[IY] - rs[1]) ** 2)
+                      + w.yaw * (xs[IYAW] - rs[2]) ** 2 + w.speed * (xs[IV] - rs[3]) ** 2
+                      + w.lateral * (ca.fmax(0, lat - lim.max_lateral_accel) ** 2
+                                     + ca.fmax(0, -lat - lim.max_lateral_accel) ** 2))  # fmt: skip
+        f_stage = ca.Function("l", [xs, rs], [stage])
+
+        X = ca.MX.sym("X", STATE_DIM, n + 1)
+        U = ca.MX.sym("U", CONTROL_DIM, n)
+        S = ca.MX.sym("S", d, n)
+        P_ref = ca.MX.sym("ref", 4, n)
+        P_sdf = ca.MX.sym("coef_sdf", cx * cy * n)  # step k's window: block k, column-major
+        P_off = ca.MX.sym("coef_off", cx * cy * n)
+        P_org = ca.MX.sym("org", 2, n)
+        P_spc = ca.MX.sym("spc")
+
+        dyn = f_dyn.expand().map(n)(X[:, :n], U)
+        J = ca.sum2(f_stage.expand().map(n)(X[:, 1:], P_ref))
+        J += w.terminal * ((X[IX, n] - P_ref[0, n - 1]) ** 2 + (X[IY, n] - P_ref[1, n - 1]) ** 2)
+        J += dt * (w.accel * ca.sumsqr(U[0, :]) + w.steer_rate * ca.sumsqr(U[1, :]))
+        J += (w.jerk / dt) * ca.sumsqr(U[0, 1:] - U[0, :-1])
+        J += (w.steer_accel / dt) * ca.sumsqr(U[1, 1:] - U[1, :-1])
+        J += w.slack * ca.sum1(ca.sum2(S))
+
+        # --- map terms, vectorised over the (D, N) disc centres ------------------------
+        off_dn = ca.DM(np.repeat(fp.offsets[:, None], n, axis=1))  # (D, N) [m]
+        yaw = ca.repmat(X[IYAW, 1:], d, 1)
+        px = ca.repmat(X[IX, 1:], d, 1) + off_dn * ca.cos(yaw)
+        py = ca.repmat(X[IY, 1:], d, 1) + off_dn * ca.sin(yaw)
+        block = ca.DM(np.repeat((np.arange(n) * cx * cy)[None, :], d, axis=0))  # (D, N)
+        sdf, off = _spline_pair(px, py, ca.repmat(P_org[0, :], d, 1),
+                                ca.repmat(P_org[1, :], d, 1), P_spc, block, P_sdf, P_off,
+                                self.cells)  # fmt: skip
+        rad = fp.radius
+        short = ca.fmax(0, rad + config.clearance_buffer - sdf)
+        J += dt * w.clearance * ca.sum1(ca.sum2(short**2))
+        J += dt * w.offroad * ca.sum1(ca.sum2(ca.fmax(0, off) ** 2))
+        g = ca.vertcat(ca.vec(dyn - X[:, 1:]), ca.vec(sdf + S))
+        wvar = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
+        pvar = ca.vertcat(ca.vec(P_ref), P_sdf, P_off, ca.vec(P_org), P_spc)
+        opts = config.casadi
+        ipopt = {
+            "max_iter": int(opts.max_iterations), "max_wall_time": float(opts.time_limit),
+            "tol": float(opts.tolerance), "acceptable_tol": 10 * float(opts.tolerance),
+            "acceptable_iter": 3, "print_level": 0, "sb": "yes", "mu_strategy": "adaptive",
+            "hessian_approximation": "exact" if opts.exact_hessian else "limited-memory",
+        }  # fmt: skip
+        self._solver = ca.nlpsol(
+            "mpc", "ipopt", {"x": wvar, "p": pvar, "f": J, "g": g},
+            {"ipopt": ipopt, "print_time": False, "error_on_fail": False},
+        )  # fmt: skip
+        n_dyn = STATE_DIM * n
+        self._lbg = np.concatenate(
+            [np.zeros(n_dyn), np.full(n * d, rad + config.safety_margin + _NLP_MARGIN_PAD)]
+        )
+        self._ubg = np.concatenate([np.zeros(n_dyn), np.full(n * d, np.inf)])
+        self._nx, self._nu = STATE_DIM * (n + 1), CONTROL_DIM * n
+
+    # --- per solve ------------------------------------------------------------------
+
+    def _parameters(self, pb: Problem, guess: np.ndarray) -> np.ndarray:
+        """NLP parameter vector: reference, per-step spline coefficients and window origins.
+
+        Window of step k: centred on the midpoint of the box centre of the reference
+        pose and of the initial guess at that step, snapped to the node spacing.
+        """
+        cfg, fp = self.config, self.footprint
+        cx, cy = self.cells
+        spacing = float(cfg.casadi.spline_resolution)
+        mid = float(np.mean(fp.offsets))
+        ref_c = pb.ref[:, :2] + mid * np.stack([np.cos(pb.ref[:, 2]), np.sin(pb.ref[:, 2])], -1)
+        g = guess[1:]
+        guess_c = g[:, :2] + mid * np.stack([np.cos(g[:, IYAW]), np.sin(g[:, IYAW])], -1)
+        center = 0.5 * (ref_c + guess_c)  # (N, 2)
+        half = 0.5 * spacing * (np.asarray(self.cells) - 1)
+        origin = np.round((center - half) / spacing) * spacing  # (N, 2)
+        a = np.arange(cx) * spacing
+        b = np.arange(cy) * spacing
+        # column-major (x index fastest), the order of ca.vec of a (cx, cy) SX matrix
+        nodes = np.stack(np.meshgrid(a, b, indexing="xy"), -1).reshape(-1, 2)
+        pts = origin[:, None, :] + nodes[None]  # (N, cx * cy, 2), x index fastest
+        t = np.repeat(cfg.step_times, nodes.shape[0])
+        flat = pts.reshape(-1, 2)
+        sdf, _ = pb.costmaps.lookup(t, flat)
+        off, _ = pb.costmaps.offroad_lookup(t, flat)
+        return np.concatenate([pb.ref.ravel(), sdf, off, origin.ravel(), [spacing]])
+
+    def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
+              warm_start: MPCResult | None = None) -> MPCResult:  # fmt: skip
+        """Plan from ``initial_state`` along ``reference`` (6, 3) rear-axle poses (ego frame)
+        at 0.5 .. 3.0 s on ``costmaps``; see :class:`controllers.problem.MPCResult`."""
+        t0 = time.perf_counter()
+        cfg, lim = self.config, self.config.limits
+        n, d = self.n, self.d
+        pb = make_problem(cfg, self.footprint, initial_state, reference, costmaps)
+        if initial_start_blocked(pb):
+            return finalize(pb, STATUS_INFEASIBLE_START, None, 0, t0, False)
+
+        if warm_start is not None and warm_start.controls.shape == (n, CONTROL_DIM):
+            x_init, u_init = warm_start.states.copy(), warm_start.controls
+            x_init[0] = pb.x0
+        else:
+            x_init, u_init = track_reference(pb)
+            terms, slack = evaluate_cost(pb, x_init, u_init)
+            if slack > 0:
+                x_init = shifted_guess(pb, x_init, u_init, sum(terms.values()))
+        sdf, *_ = pb.fields(x_init)
+        s_init = np.maximum(0.0, self.footprint.radius + cfg.safety_margin - sdf)  # (N, D)
+        w0 = np.concatenate([x_init.ravel(), u_init.ravel(), s_init.ravel()])
+        p = self._parameters(pb, x_init)
+
+        blo, bhi = reachable_bounds(pb.x0, n, cfg.dt, lim)
+        xlo = np.full((n + 1, STATE_DIM), -np.inf)
+        xhi = np.full((n + 1, STATE_DIM), np.inf)
+        xlo[0] = xhi[0] = pb.x0
+        xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
+        xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
+        ulo = np.tile([lim.min_accel, -lim.max_steer_rate], n)
+        uhi = np.tile([lim.max_accel, lim.max_steer_rate], n)
+        lbx = np.concatenate([xlo.ravel(), ulo, np.zeros(n * d)])
+        ubx = np.concatenate([xhi.ravel(), uhi, np.full(n * d, np.inf)])
+        w0 = np.clip(w0, lbx, ubx)
+
+        try:
+            sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+            stats = self._solver.stats()
+        except RuntimeError:
+            return finalize(pb, STATUS_SOLVER_ERROR, None, 0, t0, False)
+        ret = stats.get("return_status", "")
+        iters = int(stats.get("iter_count", 0))
+        status = _IPOPT_STATUS.get(ret, STATUS_SOLVER_ERROR)
+        if ret in _IPOPT_SOLVED:
+            status = STATUS_SOLVED
+        wsol = np.asarray(sol["x"]).ravel()
+        u = wsol[self._nx : self._nx + self._nu].reshape(n, CONTROL_DIM)
+        ok = bool(np.all(np.isfinite(wsol))) and iters > 0
+        return finalize(pb, status, u if ok else None, iters, t0, ok)
