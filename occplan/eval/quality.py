@@ -102,7 +102,7 @@ class QualityConfig:
     feasibility: FeasibilityLimits = FeasibilityLimits()
     comfort: ComfortLimits = ComfortLimits()
     dt_s: float = KEYFRAME_DT  # [s] waypoint spacing
-    savgol_window: int = 5  # samples (2 s at 2 Hz; nuPlan: 8 samples at 10 Hz)
+    savgol_window: int = 3  # samples: 1 s at 2 Hz (nuPlan: 8 samples at 10 Hz, 0.7 s)
     savgol_polyorder: int = 2  # as nuPlan
     footprint_length_m: float = EGO_LENGTH  # [m]
     footprint_width_m: float = EGO_WIDTH  # [m]
@@ -132,16 +132,18 @@ def lidar_to_ego_xy(points_lidar: np.ndarray, lidar2ego: np.ndarray) -> np.ndarr
 
 
 def path_heading(points: np.ndarray, initial_heading: float = 0.0) -> np.ndarray:
-    """Heading [rad] (N,) of a path (N, 2) [m] by central differences; point 0 keeps
-    ``initial_heading``; where the path stands still the previous heading is held."""
+    """Heading [rad] (N,) of a path (N, 2) [m]: direction of ``np.gradient`` (second order,
+    also at the ends); point 0 keeps ``initial_heading``; where the path stands still
+    (step below ``MIN_STEP_M``) the previous heading is held."""
     n = len(points)
+    grad = np.gradient(points, axis=0, edge_order=2) if n >= 3 else np.diff(points, axis=0,
+                                                                          prepend=points[:1])
     out = np.empty(n)
     out[0] = initial_heading
     for k in range(1, n):
-        d = points[min(k + 1, n - 1)] - points[k - 1]
-        if np.hypot(d[0], d[1]) < MIN_STEP_M:
-            d = points[k] - points[k - 1]
-        out[k] = np.arctan2(d[1], d[0]) if np.hypot(d[0], d[1]) >= MIN_STEP_M else out[k - 1]
+        d = grad[k]
+        moving = np.hypot(*(points[k] - points[k - 1])) >= MIN_STEP_M
+        out[k] = np.arctan2(d[1], d[0]) if moving and np.hypot(*d) > 0 else out[k - 1]
     return np.unwrap(out)
 
 
