@@ -168,3 +168,22 @@ def test_data_that_does_not_fit_the_config(mini_split, tmp_path, capsys):
     assert "does not match the model config" in capsys.readouterr().err
     assert _cli("tokenizer", cfg, tcfg, root / "nowhere", infos, tmp_path / "r") == 2
     assert "directory not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("protocol", ["clean", "occworld"])
+def test_windows_agree_with_the_planning_dataset(synthetic_data, protocol):
+    """Stage-2 windows and ``WindowDataset`` (what the planner and eval read) must agree."""
+    from occplan.data.dataset import WindowDataset
+    from occplan.data.formats import load_infos
+
+    data = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path, protocol=protocol,
+                         load_future_occ=False)
+    windows = build_windows(load_infos(synthetic_data.infos_path), str(synthetic_data.data_root), 5, 6,
+                            protocol)
+    assert len(windows) == len(data)
+    for i in (0, len(data) // 2, len(data) - 1):
+        sample, w = data[i], windows[i]
+        assert w.keys[4] == f"{sample.scene}/{sample.token}"
+        assert np.allclose(w.disp[:5], sample.history_disp, atol=1e-5)
+        assert np.allclose(w.command[:5], sample.history_command)
+        assert np.allclose(w.traj, sample.gt_traj, atol=1e-5)
