@@ -1,0 +1,206 @@
+"""Vehicle model, footprint, limits and the frame conversions of controllers/."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controllers import (
+    VehicleLimits,
+    VehicleState,
+    estimate_initial_state,
+    footprint_discs,
+    lidar_waypoints_to_rear_axle,
+    limit_violation,
+    rear_axle_to_lidar_waypoints,
+    saturate_controls,
+    simulate,
+)
+from controllers.reference import interpolate_reference, path_headings, waypoint_times
+from controllers.vehicle import bicycle_step, bicycle_step_casadi, bicycle_step_jacobians
+from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, LIDAR2EGO_TRANSLATION
+from occplan.errors import ConfigError, DataError
+
+LIM = VehicleLimits()
+
+
+def _continuous(state, control, L):
+    x, y, yaw, v, s = state
+    return np.array([v * math.cos(yaw), v * math.sin(yaw), v * math.tan(s) / L, control[0],
+                     control[1]])  # fmt: skip
+
+
+def _rk4(state, control, dt, L, sub=200):
+    h = dt / sub
+    x = np.array(state, dtype=float)
+    for _ in range(sub):
+        k1 = _continuous(x, control, L)
+        k2 = _continuous(x + 0.5 * h * k1, control, L)
+        k3 = _continuous(x + 0.5 * h * k2, control, L)
+        k4 = _continuous(x + h * k3, control, L)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@pytest.mark.parametrize("num_discs", [3, 4, 6])
+def test_discs_cover_the_box(num_discs):
+    fp = footprint_discs(VehicleLimits(num_discs=num_discs))
+    # dense sample of the box (rear-axle body frame), boundary included
+    xs = np.linspace(EGO_REAR_AXLE_TO_CENTER - EGO_LENGTH / 2, EGO_REAR_AXLE_TO_CENTER
+                     + EGO_LENGTH / 2, 201)  # fmt: skip
+    ys = np.linspace(-EGO_WIDTH / 2, EGO_WIDTH / 2, 101)
+    px, py = np.meshgrid(xs, ys, indexing="ij")
+    d = np.hypot(px[..., None] - fp.offsets, py[..., None])  # (X, Y, D)
+    assert np.all(d.min(-1) <= fp.radius + 1e-9)
+    # the box corners lie on a circle: the radius cannot shrink
+    assert math.isclose(fp.radius, math.hypot(EGO_LENGTH / (2 * num_discs), EGO_WIDTH / 2))
+    assert fp.offsets.shape == (num_discs,)
+    assert math.isclose(fp.offsets.mean(), EGO_REAR_AXLE_TO_CENTER)
+
+
+def test_too_few_discs_rejected():
+    with pytest.raises(ConfigError, match="num_discs"):
+        VehicleLimits(num_discs=2)
+
+
+def test_step_matches_fine_integration():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v = rng.uniform(0, 20)
+        s_max = min(0.45, math.atan(6.0 * LIM.wheelbase / max(v, 1e-3) ** 2))  # |lat acc| <= 6
+        state = np.array([*rng.normal(size=2), rng.uniform(-3, 3), v, rng.uniform(-s_max, s_max)])
+        control = np.array([rng.uniform(-6, 2.5), rng.uniform(-0.5, 0.5)])
+        err = [
+            np.abs(bicycle_step(state, control, dt, LIM.wheelbase)
+                   - _rk4(state, control, dt, LIM.wheelbase)).max()
+            for dt in (0.1, 0.05)
+        ]  # fmt: skip
+        # second-order scheme: local error O(dt^3), under 1 cm at 0.1 s; halving dt gives ~1/8
+        assert err[0] < 1e-2
+        assert err[1] < err[0] / 6 + 1e-9
+
+
+def test_jacobians_match_finite_differences():
+    rng = np.random.default_rng(1)
+    states = np.column_stack([rng.normal(size=(8, 2)) * 5, rng.uniform(-3, 3, 8),
+                              rng.uniform(0, 20, 8), rng.uniform(-0.5, 0.5, 8)])  # fmt: skip
+    controls = np.column_stack([rng.uniform(-6, 2.5, 8), rng.uniform(-0.6, 0.6, 8)])
+    nxt, A, B = bicycle_step_jacobians(states, controls, 0.1, LIM.wheelbase)
+    np.testing.assert_allclose(nxt, bicycle_step(states, controls, 0.1, LIM.wheelbase))
+    eps = 1e-6
+    for j in range(5):
+        e = np.zeros(5)
+        e[j] = eps
+        fd = (bicycle_step(states + e, controls, 0.1, LIM.wheelbase)
+              - bicycle_step(states - e, controls, 0.1, LIM.wheelbase)) / (2 * eps)  # fmt: skip
+        np.testing.assert_allclose(A[:, :, j], fd, atol=1e-7)
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = eps
+        fd = (bicycle_step(states, controls + e, 0.1, LIM.wheelbase)
+              - bicycle_step(states, controls - e, 0.1, LIM.wheelbase)) / (2 * eps)  # fmt: skip
+        np.testing.assert_allclose(B[:, :, j], fd, atol=1e-7)
+
+
+def test_casadi_step_is_the_numpy_step():
+    import casadi as ca
+
+    xs, us = ca.SX.sym("x", 5), ca.SX.sym("u", 2)
+    f = ca.Function("f", [xs, us], [bicycle_step_casadi(xs, us, 0.1, LIM.wheelbase)])
+    state, control = np.array([1.0, -2.0, 0.3, 7.0, 0.2]), np.array([1.5, -0.4])
+    want = bicycle_step(state, control, 0.1, LIM.wheelbase)
+    np.testing.assert_allclose(np.asarray(f(state, control)).ravel(), want, atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(v0=st.floats(0, 25), s0=st.floats(-0.7, 0.7), seed=st.integers(0, 2**31 - 1))
+def test_saturated_controls_respect_limits(v0, s0, seed):
+    rng = np.random.default_rng(seed)
+    controls = rng.normal(size=(30, 2)) * [8.0, 2.0]
+    x0 = np.array([0.0, 0.0, 0.0, v0, s0])
+    u, x = saturate_controls(x0, controls, 0.1, LIM)
+    np.testing.assert_allclose(simulate(x0, u, 0.1), x, atol=1e-12)
+    assert np.all(np.isfinite(x))
+    # controls always inside their bounds; states once reachable (start may be outside)
+    assert np.all(u[:, 0] >= LIM.min_accel - 1e-12) and np.all(u[:, 0] <= LIM.max_accel + 1e-12)
+    assert np.all(np.abs(u[:, 1]) <= LIM.max_steer_rate + 1e-12)
+    if LIM.min_speed <= v0 <= LIM.max_speed and abs(s0) <= LIM.max_steer:
+        assert limit_violation(x, u, LIM) <= 1e-9
+
+
+def test_saturation_leaves_feasible_controls_alone():
+    controls = np.tile([0.5, 0.1], (20, 1))
+    x0 = np.array([0.0, 0.0, 0.0, 5.0, 0.0])
+    u, _ = saturate_controls(x0, controls, 0.1, LIM)
+    np.testing.assert_array_equal(u, controls)
+
+
+def test_lidar_waypoint_straight_line_known_values():
+    # 6 waypoints straight ahead at 2 m per step (lidar: y forward)
+    traj_lidar = np.stack([np.zeros(6), 2.0 * np.arange(1, 7)], -1)
+    poses = lidar_waypoints_to_rear_axle(traj_lidar)
+    np.testing.assert_allclose(poses[:, 0], 2.0 * np.arange(1, 7), atol=1e-12)
+    np.testing.assert_allclose(poses[:, 1:], 0.0, atol=1e-12)
+    # lateral: lidar x right = ego -y
+    poses = lidar_waypoints_to_rear_axle(np.array([[1.0, 0.0]] * 6))
+    np.testing.assert_allclose(poses[0, :2], [LIDAR2EGO_TRANSLATION[0] - math.cos(poses[0, 2])
+                                              * LIDAR2EGO_TRANSLATION[0],
+                                              -1.0 - math.sin(poses[0, 2])
+                                              * LIDAR2EGO_TRANSLATION[0]])  # fmt: skip
+
+
+def test_lidar_rear_axle_round_trip():
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        steps = rng.uniform(0.5, 6.0, size=6)
+        turn = rng.uniform(-0.15, 0.15)
+        ang = np.cumsum(np.full(6, turn))
+        traj_lidar = np.cumsum(np.stack([np.sin(ang) * steps, np.cos(ang) * steps], -1), axis=0)
+        poses = lidar_waypoints_to_rear_axle(traj_lidar)
+        back = rear_axle_to_lidar_waypoints(poses)
+        np.testing.assert_allclose(back, traj_lidar, atol=1e-9)
+
+
+def test_rear_axle_circle_converts_within_side_slip():
+    # rear axle on a circle of radius R; lidar point = rear + l (cos, sin)(yaw)
+    R, l = 30.0, LIDAR2EGO_TRANSLATION[0]
+    th = np.linspace(0.05, 0.6, 6)
+    poses = np.stack([R * np.sin(th), R * (1 - np.cos(th)), th], -1)
+    traj_lidar = rear_axle_to_lidar_waypoints(poses)
+    back = lidar_waypoints_to_rear_axle(traj_lidar)
+    # the estimated heading is the lidar point's path tangent: off by the side slip atan(l / R)
+    assert np.abs(back[1:-1, 2] - th[1:-1]).max() < math.atan(l / R) + 0.02
+    assert np.abs(back[:, :2] - poses[:, :2]).max() < 0.15
+
+
+def test_path_headings_keep_yaw_when_standing():
+    pts = np.array([[0.0, 0.0], [0.01, 0.0], [0.02, 0.0], [0.03, 0.0]])
+    np.testing.assert_allclose(path_headings(pts, 0.4), 0.4)
+
+
+def test_initial_state_from_history():
+    hist = np.array([[0.0, 4.0]] * 5)  # 4 m forward per 0.5 s, lidar frame
+    s = estimate_initial_state(hist)
+    assert s == VehicleState(0.0, 0.0, 0.0, 8.0, 0.0)
+    # yaw change 0.1 rad over the 4 m arc -> curvature 0.025 1/m
+    s = estimate_initial_state(hist, yaw_change=0.1)
+    assert math.isclose(s.steer, math.atan(LIM.wheelbase * 0.1 / 4.0))
+    assert estimate_initial_state(hist * 10).v == LIM.max_speed
+    with pytest.raises(DataError):
+        estimate_initial_state(np.zeros((5, 3)))
+
+
+def test_reference_interpolation_hits_the_waypoints():
+    ref = np.stack([np.arange(1, 7) * 4.0, np.arange(1, 7) * 0.2, np.arange(1, 7) * 0.01], -1)
+    out = interpolate_reference(VehicleState(v=8.0), ref, waypoint_times(), waypoint_times())
+    np.testing.assert_allclose(out[:, :3], ref, atol=1e-12)
+    np.testing.assert_allclose(out[1:-1, 3], np.hypot(4.0, 0.2) / 0.5, atol=1e-9)
+
+
+def test_vehicle_state_rejects_nan():
+    with pytest.raises(DataError, match="VehicleState.v"):
+        VehicleState(v=float("nan"))
