@@ -103,9 +103,10 @@ class WorldModelStageConfig:
     code_weight: float = 1.0  # weight of the next-frame code cross-entropy
     disp_weight: float = 0.1  # weight of the ego displacement L2 (OccWorld: 0.1)
     disp_all_modes: bool = True  # L2 on all 3 decoded modes (reference) vs the commanded one
+    max_train_scenes: int = 0  # train on the first N scenes of the split only (0 = all)
 
     def __post_init__(self) -> None:
-        for name in ("code_weight", "disp_weight"):
+        for name in ("code_weight", "disp_weight", "max_train_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 

@@ -48,6 +48,9 @@ CHECKPOINT_DIR = "checkpoints"
 LAST_CHECKPOINT = "last.pt"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_FORMAT = 1
+# LoopConfig fields that change the updates; the others (logging, checkpoint and
+# validation cadence, validation size, workers) may differ between a run and its resume.
+UPDATE_FIELDS: tuple[str, ...] = ("max_steps", "batch_size", "amp", "optim")
 
 Validator = Callable[[int], dict[str, float]]
 
@@ -282,12 +285,16 @@ class Engine:
             raise CheckpointError(f"{path}: cannot read checkpoint: {err}") from None
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointError(f"{path}: not an occplan training checkpoint")
+        now_loop = to_dict(self.loop)
         expect = {"stage": self.stage, "world_size": self.ctx.world_size, "seed": self.seed,
-                  "loop": to_dict(self.loop), "fingerprint": self.fingerprint}
+                  "fingerprint": self.fingerprint}
+        expect.update({f"loop.{k}": now_loop[k] for k in UPDATE_FIELDS})
+        saved = dict(state)
+        saved.update({f"loop.{k}": state["loop"].get(k) for k in UPDATE_FIELDS})
         for key, want in expect.items():
-            if state.get(key) != want:
+            if saved.get(key) != want:
                 raise CheckpointError(
-                    f"{path}: '{key}' is {state.get(key)!r} in the checkpoint but {want!r} now; "
+                    f"{path}: '{key}' is {saved.get(key)!r} in the checkpoint but {want!r} now; "
                     "an exact resume needs the same stage, process count, seed, loop config "
                     "and inputs (data, frozen tokenizer)"
                 )

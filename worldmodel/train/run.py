@@ -193,10 +193,13 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         model, stage1 = load_stage1(args.tokenizer, model_cfg, seed)
         model.to(ctx.device)
         seed_everything(seed + RANK_SEED_STRIDE * ctx.rank)
-        frames = _split_frames(args.data_root, args.infos, model_cfg)
+        infos = load_infos(args.infos)
+        if stage.max_train_scenes:
+            infos = dict(list(infos.items())[: stage.max_train_scenes])
+        frames = [f for f in _split_frames(args.data_root, args.infos, model_cfg)
+                  if f.scene in infos]
         keys = [f.key for f in frames]
-        windows = build_windows(load_infos(args.infos), args.data_root, n_hist, n_fut,
-                                stage.protocol)
+        windows = build_windows(infos, args.data_root, n_hist, n_fut, stage.protocol)
         t_cache = time.perf_counter()
         data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
         cache, rebuilt = load_or_build_token_cache(
@@ -222,7 +225,8 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         wall = spent + time.perf_counter() - t0
         info = {"stage": "worldmodel", "steps": engine.step, "wall_s": wall,
                 "max_steps": stage.loop.max_steps,
-                "train_windows": len(train_set), "token_cache_rebuilt": rebuilt,
+                "train_windows": len(train_set), "train_scenes": len(infos),
+                "train_frames": len(frames), "token_cache_rebuilt": rebuilt,
                 "token_cache_s": cache_s, "val": metrics,
                 "tokenizer_stage": {k: stage1.get(k) for k in ("steps", "wall_s", "val")},
                 "protocol": stage.protocol,
