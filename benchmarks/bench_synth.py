@@ -9,11 +9,15 @@ split into simulation+rendering and writing. Pin it to one core, e.g.
 
 Target (issue 2): >= 10 frames/s on one core.
 
-Forecast baselines (``--data DIR --infos FILE``): mIoU / IoU at 1, 2, 3 s of
-Copy & Paste (the current frame repeated) against an ego-motion oracle (the
-current frame warped into each future ego frame with the GT poses), over clean
-windows. The gap between them is what a world model can learn from ego motion
-alone; moving agents add to it.
+Baselines on a dataset (``--data DIR --infos FILE``), over clean windows:
+* mIoU / IoU at 1, 2, 3 s of Copy & Paste (the current frame repeated) against
+  an ego-motion oracle (the current frame warped into each future ego frame
+  with the GT poses): the gap is what a world model can learn from ego motion
+  alone; moving agents add to it;
+* the share of windows in which a naive plan (constant velocity from the last
+  history displacement) and the GT trajectory overlap a future agent box
+  (vehicles and pedestrians, the published ego box: 4.084 x 1.85 m,
+  axis-aligned, centred 0.5 m ahead of the waypoint): what an MPC must fix.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import shapely
 
+from occplan.constants import EGO_LENGTH, EGO_WIDTH, METRIC_EGO_BOX_OFFSET
 from occplan.data.dataset import WindowDataset
 from occplan.data.synthetic import generate_scene
 from occplan.data.synthetic.generate import write_scene
@@ -71,7 +77,7 @@ def bench_baselines(data: Path, infos: Path, max_windows: int) -> None:
     step = max(1, len(ds) // max_windows)
     conf_cp = np.zeros((6, 18, 18), dtype=np.int64)
     conf_warp = np.zeros((6, 18, 18), dtype=np.int64)
-    n = 0
+    n = hits_naive = hits_gt = 0
     for i in range(0, len(ds), step):
         s = ds[i]
         cur = s.history_occ[-1]
@@ -79,6 +85,9 @@ def bench_baselines(data: Path, infos: Path, max_windows: int) -> None:
         warp = np.stack([warp_occupancy(cur, s.future_poses[k]) for k in range(6)])
         conf_cp += confusion_matrices(cp, s.future_occ)
         conf_warp += confusion_matrices(warp, s.future_occ)
+        naive = np.cumsum(np.repeat(s.history_disp[-1:].astype(np.float64), 6, axis=0), axis=0)
+        hits_naive += _collides(naive, s.agents)
+        hits_gt += _collides(s.gt_traj, s.agents)
         n += 1
     print(f"forecast baselines over {n} clean windows of {infos}:")
     for name, conf in (("copy & paste", conf_cp), ("ego-motion warp (oracle poses)", conf_warp)):
@@ -91,6 +100,37 @@ def bench_baselines(data: Path, infos: Path, max_windows: int) -> None:
             + " / ".join(f"{100 * iou[k]:.2f}" for k in sel)
             + f" (avg {100 * np.mean(iou[sel]):.2f})"
         )
+    print(
+        f"  windows whose plan overlaps a future agent box within 3 s: naive constant velocity "
+        f"{100 * hits_naive / n:.1f}%, GT trajectory {100 * hits_gt / n:.1f}%"
+    )
+
+
+def _collides(traj_lidar: np.ndarray, agents) -> bool:
+    """Whether the published axis-aligned ego box at any waypoint (6, 2) overlaps an agent box."""
+    keep = agents.obstacle_mask()
+    centres, yaws = agents.future_centers()[keep], agents.future_yaw_lidar()[keep]
+    masks, wl = agents.fut_masks[keep], agents.boxes[keep][:, 3:5]
+    for k, (x, y) in enumerate(traj_lidar):
+        ego = shapely.box(
+            x - EGO_WIDTH / 2,
+            y + METRIC_EGO_BOX_OFFSET - EGO_LENGTH / 2,
+            x + EGO_WIDTH / 2,
+            y + METRIC_EGO_BOX_OFFSET + EGO_LENGTH / 2,
+        )
+        for (cx, cy), yaw, m, (w, ln) in zip(
+            centres[:, k], yaws[:, k], masks[:, k], wl, strict=True
+        ):
+            if m <= 0:
+                continue
+            c, si = np.cos(yaw), np.sin(yaw)
+            pts = [
+                (cx + c * a - si * b, cy + si * a + c * b)
+                for a, b in ((ln / 2, w / 2), (-ln / 2, w / 2), (-ln / 2, -w / 2), (ln / 2, -w / 2))
+            ]
+            if ego.intersects(shapely.Polygon(pts)):
+                return True
+    return False
 
 
 def main() -> None:
