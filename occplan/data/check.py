@@ -29,6 +29,7 @@ class DatasetSummary:
     agents: Counter = field(default_factory=Counter)  # annotated boxes per gt_name
     scenarios: Counter = field(default_factory=Counter)  # scenes per scenario kind (synthetic)
     layouts: Counter = field(default_factory=Counter)
+    attempts: Counter = field(default_factory=Counter)  # scenes per number of expert draws
     frames_checked: int = 0
     mask_lidar_share: float = 0.0  # mean share of voxels visible to the lidar
     mask_camera_share: float = 0.0
@@ -85,6 +86,7 @@ def check_dataset(
         agents=agents,
         scenarios=Counter((meta.get("scenarios") or {}).values()),
         layouts=Counter((meta.get("layouts") or {}).values()),
+        attempts=Counter((meta.get("attempts") or {}).values()),
         frames_checked=n_checked,
         mask_lidar_share=lidar_share / max(n_checked, 1),
         mask_camera_share=camera_share / max(n_checked, 1),
@@ -126,5 +128,10 @@ def format_summary(s: DatasetSummary) -> str:
         )
     if s.layouts:
         lines.append("layouts: " + "  ".join(f"{k} {v}" for k, v in sorted(s.layouts.items())))
+    if s.attempts:
+        lines.append(
+            "expert draws per scene (1 = first draw passed every check): "
+            + "  ".join(f"{k}: {v}" for k, v in sorted(s.attempts.items()))
+        )
     lines.append("annotated boxes: " + "  ".join(f"{k} {v}" for k, v in sorted(s.agents.items())))
     return "\n".join(lines)

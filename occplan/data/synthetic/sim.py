@@ -155,7 +155,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
     widths = np.array([a.w for a in visible])
     crossers_idx = [i for i, a in enumerate(agents) if a.behaviour == "crossing"]
     ego_group = 0 if sc.turn == "none" else 10
-    ego_s, ego_v, ego_a = sc.ego_s0, sc.ego_v0, 0.0
+    ego_s, ego_v = sc.ego_s0, sc.ego_v0
     ego_d = sc.ego_d0
     lc = None  # (s_start, ds, d0, d1)
     lc_done = False
@@ -315,9 +315,8 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
 
         # --- expert ego
         obstacles = _ego_obstacles(sc, agents, all_pose, ego_s, ego_x=ex, ego_y=ey)
-        d_plan_fn = ego_d_at
         a_ego, lead_static, lead_gap = _ego_accel(
-            obstacles, ego_s, ego_v, d_plan_fn, v_lim, path, sc.ego_v_des, cfg, s0_static
+            obstacles, ego_s, ego_v, ego_d_at, v_lim, path, sc.ego_v_des, cfg, s0_static
         )
         if sc.ego_lanes and lc is None and not lc_done and lead_static and lead_gap < 60.0:
             d_cur = float(ego_d_at(ego_s))
@@ -334,7 +333,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
         # --- integrate
         ego_v_new = max(0.0, ego_v + a_ego * dt)
         ego_s += 0.5 * (ego_v + ego_v_new) * dt
-        ego_v, ego_a = ego_v_new, a_ego
+        ego_v = ego_v_new
         if lc is not None and ego_s >= lc[0] + lc[1]:
             ego_d, lc, lc_done = lc[3], None, True
         for i, a in enumerate(agents):
@@ -361,7 +360,6 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
         raise ExpertCheckError(
             f"ego lateral acceleration {max_lat:.2f} m/s^2 above {LAT_ACCEL_CHECK}"
         )
-    del ego_a
     return SimResult(
         ego_rec, pose_rec, vel_rec, visible, max_decel, max_lat, float(min_clear), lane_changes
     )

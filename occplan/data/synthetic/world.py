@@ -136,7 +136,7 @@ class StaticBlock:
     bottom: int  # lowest occupied layer index
     top: int  # highest occupied layer index
     disc: bool = False
-    trunk_top: int = -1  # disc only: a one-cell trunk from the ground up to this layer
+    trunk_top: int = -1  # disc only: the trunk (centre cells) fills layers 3 .. this one
 
 
 @dataclass
