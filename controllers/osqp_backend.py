@@ -320,7 +320,7 @@ class OSQPController:
                 break
             Ax, lo, hi = self._linearise(pb, x_lin, u_lin, trust)
             self._solver.update(Ax=Ax, l=lo, u=hi)
-            res = self._solver.solve()
+            res = self._solver.solve(raise_error=False)
             it += 1
             if res.info.status not in _QP_OK or res.x is None or not np.all(np.isfinite(res.x)):
                 status = STATUS_SOLVER_ERROR

@@ -1,0 +1,272 @@
+"""MPC back ends (OSQP SQP, CasADi/IPOPT) on hand-made occupancy scenes (oracle cost maps).
+
+Scenes: 200 x 200 x 16 uint8 grids filled with FREE, a road of driveable surface
+and car boxes, turned into cost maps by ``occplan.costmap.build_costmaps``
+(identity poses: a static scene). Each back end is built once per module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from shapely.geometry import Polygon, box
+
+from controllers import (
+    CasadiOptions,
+    MPCConfig,
+    OSQPOptions,
+    VehicleState,
+    build_controller,
+    limit_violation,
+    simulate,
+)
+from controllers.lookup import DiscLookup
+from controllers.problem import (
+    FALLBACK_LAST_ITERATE,
+    FALLBACK_REFERENCE_BRAKING,
+    FALLBACK_REFERENCE_TRACKING,
+    STATUS_INFEASIBLE_START,
+    STATUS_SOLVED,
+)
+from occplan.config import load_config
+from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
+from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
+from occplan.errors import ConfigError, DataError
+
+CFG = MPCConfig()
+BACKENDS = ("osqp", "casadi")
+ROAD = (-8.0, 8.0)  # [m] lateral extent of the road (planning frame y)
+# hypothesis examples per back end (MPC_EXAMPLES=200 for a longer local search)
+N_EXAMPLES = {"osqp": int(os.environ.get("MPC_EXAMPLES", 12)),
+              "casadi": int(os.environ.get("MPC_EXAMPLES", 6))}  # fmt: skip
+ALL_FALLBACKS = (FALLBACK_LAST_ITERATE, FALLBACK_REFERENCE_TRACKING, FALLBACK_REFERENCE_BRAKING)
+
+
+def _cells(lo: float, hi: float, axis: int) -> slice:
+    return slice(int(round((lo - GRID_MIN[axis]) / VOXEL_SIZE)),
+                 int(round((hi - GRID_MIN[axis]) / VOXEL_SIZE)))  # fmt: skip
+
+
+def make_maps(boxes=(), road=ROAD, time_rule="nearest") -> CostMaps:
+    """Static scene: road |y| in road, car boxes (x0, x1, y0, y1) [m] in the ego frame."""
+    occ = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    occ[:, :, _cells(*road, 1), 2] = DRIVEABLE_SURFACE
+    for x0, x1, y0, y1 in boxes:
+        occ[:, _cells(x0, x1, 0), _cells(y0, y1, 1), 3:6] = CAR
+    poses = np.tile(np.eye(4), (6, 1, 1))
+    return build_costmaps(occ, poses, CostMapConfig(time_rule=time_rule))
+
+
+def straight_reference(v: float, y: float = 0.0) -> np.ndarray:
+    t = 0.5 * np.arange(1, 7)
+    return np.stack([v * t, np.full(6, y), np.zeros(6)], -1)
+
+
+def ego_polygon(state) -> Polygon:
+    """Collision box of a rear-axle state, independent of the disc footprint."""
+    lim = CFG.limits
+    c, s = np.cos(state[2]), np.sin(state[2])
+    cx = state[0] + lim.rear_axle_to_center * c
+    cy = state[1] + lim.rear_axle_to_center * s
+    hl, hw = lim.length / 2, lim.width / 2
+    pts = [(cx + a * hl * c - b * hw * s, cy + a * hl * s + b * hw * c)
+           for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))]  # fmt: skip
+    return Polygon(pts)
+
+
+def check_plan(res, x0: VehicleState):
+    """Invariants of every returned plan: finite, status set, limits, states = re-simulation."""
+    assert isinstance(res.status, str) and res.status
+    assert res.success == (res.status == STATUS_SOLVED)
+    assert res.fallback is None or res.fallback in ALL_FALLBACKS
+    if not res.success:
+        assert res.fallback is not None
+    for arr in (res.states, res.controls, res.waypoints):
+        assert np.all(np.isfinite(arr))
+    resim = simulate(x0, res.controls, CFG.dt)
+    np.testing.assert_allclose(resim, res.states, atol=1e-9)
+    assert limit_violation(resim, res.controls, CFG.limits) <= 1e-9
+    np.testing.assert_allclose(res.waypoints, res.states[5::5, :3], atol=1e-9)
+    assert np.isfinite(res.solve_time) and res.solve_time > 0
+    assert res.slack_max >= 0
+
+
+@pytest.fixture(scope="module")
+def controllers():
+    return {b: build_controller(CFG, b) for b in BACKENDS}
+
+
+@pytest.fixture(scope="module")
+def free_maps():
+    return make_maps()
+
+
+def test_yaml_defaults_equal_dataclass():
+    assert load_config(MPCConfig, "configs/mpc.yaml") == MPCConfig()
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="dt"):
+        MPCConfig(dt=0.05)
+    with pytest.raises(ConfigError, match="horizon"):
+        MPCConfig(dt=0.2, horizon=3.1)
+    with pytest.raises(ConfigError, match="backend"):
+        build_controller(CFG, "acados")
+
+
+@pytest.mark.parametrize("time_rule", ["nearest", "union"])
+def test_fused_lookup_matches_costmaps(time_rule):
+    maps = make_maps([(10, 14, -1, 1), (20, 22, 2, 4)], time_rule=time_rule)
+    rng = np.random.default_rng(0)
+    xy = np.column_stack([rng.uniform(-45, 45, 300), rng.uniform(-45, 45, 300)])
+    t = rng.uniform(0, 3.5, 300)
+    s, g, o, og = DiscLookup(maps, t)(xy)
+    s_ref, g_ref = maps.lookup(t, xy)
+    o_ref, og_ref = maps.offroad_lookup(t, xy)
+    np.testing.assert_allclose(s, s_ref, atol=1e-6)
+    np.testing.assert_allclose(g, g_ref, atol=1e-6)
+    np.testing.assert_allclose(o, o_ref, atol=1e-6)
+    np.testing.assert_allclose(og, og_ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tracks_feasible_reference_without_obstacles(controllers, free_maps, backend):
+    # a feasible reference: the model driven by smooth controls, sampled at 0.5 s
+    x0 = VehicleState(v=8.0, steer=0.0)
+    t = CFG.dt * np.arange(CFG.num_steps)
+    controls = np.stack([0.8 * np.sin(t), 0.08 * np.cos(1.5 * t)], -1)
+    truth = simulate(x0, controls, CFG.dt)
+    ref = truth[5::5, :3]
+    res = controllers[backend].solve(x0, ref, free_maps)
+    check_plan(res, x0)
+    assert res.success and res.fallback is None
+    assert res.slack_max == 0.0
+    assert np.abs(res.waypoints[:, :2] - ref[:, :2]).max() < 0.1
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_clears_an_obstacle_on_the_reference(controllers, backend):
+    obstacle = (20.0, 24.0, -1.0, 1.0)
+    maps = make_maps([obstacle])
+    x0 = VehicleState(v=8.0)
+    ref = straight_reference(8.0)  # drives straight through the car
+    res = controllers[backend].solve(x0, ref, maps)
+    check_plan(res, x0)
+    assert res.slack_max == 0.0
+    # independent check: the ego box never touches the obstacle box
+    obs = box(obstacle[0], obstacle[2], obstacle[1], obstacle[3])
+    gap = min(ego_polygon(s).distance(obs) for s in res.states)
+    assert gap > 0.0
+    # and it stays on the road
+    assert np.all(np.abs(res.states[:, 1]) < ROAD[1] - 1.0)
+
+
+def test_back_ends_agree_on_a_unique_optimum(controllers):
+    # obstacle off to one side: a single, clear way around
+    maps = make_maps([(20.0, 24.0, 0.5, 2.5)])
+    x0 = VehicleState(v=8.0)
+    ref = straight_reference(8.0)
+    res = {b: controllers[b].solve(x0, ref, maps) for b in BACKENDS}
+    for r in res.values():
+        check_plan(r, x0)
+        assert r.success and r.slack_max == 0.0
+    gap = np.abs(res["osqp"].waypoints[:, :2] - res["casadi"].waypoints[:, :2]).max()
+    assert gap < 0.3
+    # the same cost, evaluated the same way, within a few percent
+    c_o, c_c = res["osqp"].total_cost, res["casadi"].total_cost
+    assert abs(c_o - c_c) <= 0.1 * max(c_o, c_c) + 0.5
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_zero_iterations_forces_the_fallback(free_maps, backend):
+    cfg = dataclasses.replace(CFG, osqp=OSQPOptions(max_iterations=0),
+                              casadi=CasadiOptions(max_iterations=0))  # fmt: skip
+    ctrl = build_controller(cfg, backend)
+    x0 = VehicleState(v=6.0)
+    res = ctrl.solve(x0, straight_reference(6.0), free_maps)
+    check_plan(res, x0)
+    assert not res.success
+    assert res.fallback in (FALLBACK_REFERENCE_TRACKING, FALLBACK_REFERENCE_BRAKING)
+    # free road: the reference is tracked, not braked for
+    assert res.fallback == FALLBACK_REFERENCE_TRACKING
+    assert np.abs(res.waypoints[:, 0] - 6.0 * 0.5 * np.arange(1, 7)).max() < 1.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_start_inside_an_obstacle_brakes(controllers, backend):
+    maps = make_maps([(-1.0, 3.0, -1.0, 1.0)])  # a car where the ego stands
+    x0 = VehicleState(v=5.0)
+    res = controllers[backend].solve(x0, straight_reference(5.0), maps)
+    check_plan(res, x0)
+    assert res.status == STATUS_INFEASIBLE_START and not res.success
+    assert res.fallback == FALLBACK_REFERENCE_BRAKING
+    assert res.slack_max > 0.0
+    assert np.all(np.diff(res.states[:, 3]) <= 1e-12) and res.states[-1, 3] == 0.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_inputs_raise(controllers, free_maps, backend):
+    ctrl = controllers[backend]
+    with pytest.raises(DataError, match="reference"):
+        ctrl.solve(VehicleState(v=5.0), np.zeros((5, 3)), free_maps)
+    ref = straight_reference(5.0)
+    ref[2, 1] = np.nan
+    with pytest.raises(DataError, match="non-finite"):
+        ctrl.solve(VehicleState(v=5.0), ref, free_maps)
+    with pytest.raises(DataError, match="costmaps"):
+        ctrl.solve(VehicleState(v=5.0), straight_reference(5.0), object())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_warm_start_reproduces_the_plan(controllers, backend):
+    maps = make_maps([(25.0, 29.0, -2.0, 0.0)])
+    x0 = VehicleState(v=10.0)
+    ref = straight_reference(10.0)
+    first = controllers[backend].solve(x0, ref, maps)
+    again = controllers[backend].solve(x0, ref, maps, warm_start=first)
+    check_plan(again, x0)
+    assert again.total_cost <= first.total_cost + 0.05 * abs(first.total_cost) + 0.1
+    assert np.abs(again.waypoints[:, :2] - first.waypoints[:, :2]).max() < 0.3
+
+
+SCENES = st.tuples(
+    st.floats(0.0, 15.0),  # speed [m/s]
+    st.floats(-0.04, 0.04),  # reference curvature [1/m]
+    st.floats(-0.3, 0.3),  # initial steering [rad]
+    st.lists(st.tuples(st.floats(5, 40), st.floats(-6, 6), st.floats(1, 5), st.floats(1, 3)),
+             max_size=3),  # boxes: centre x, y, length, width [m]  # fmt: skip
+)
+
+
+def _scene_problem(scene):
+    v, kappa, steer, boxes = scene
+    t = 0.5 * np.arange(1, 7)
+    s = v * t
+    yaw = kappa * s
+    if abs(kappa) > 1e-6:
+        ref = np.stack([np.sin(yaw) / kappa, (1 - np.cos(yaw)) / kappa, yaw], -1)
+    else:
+        ref = np.stack([s, np.zeros(6), np.zeros(6)], -1)
+    rects = [(cx - lx / 2, cx + lx / 2, cy - ly / 2, cy + ly / 2) for cx, cy, lx, ly in boxes]
+    return VehicleState(v=v, steer=steer), ref, make_maps(rects)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_random_scenes_never_nan(controllers, backend):
+    ctrl = controllers[backend]
+
+    @settings(max_examples=N_EXAMPLES[backend], deadline=None,
+              suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+    @given(scene=SCENES)
+    def run(scene):
+        x0, ref, maps = _scene_problem(scene)
+        res = ctrl.solve(x0, ref, maps)
+        check_plan(res, x0)
+        assert all(np.isfinite(v) for v in res.cost_terms.values())
+
+    run()
