@@ -30,16 +30,18 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from occplan.constants import NUM_FUTURE
 from occplan.data.formats import labels_path, load_labels
 from occplan.errors import DataError
+from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.geometry import invert_se3, pose_matrix
 from worldmodel.train.config import WorldModelStageConfig
 from worldmodel.train.distributed import DistContext
 from worldmodel.train.losses import worldmodel_loss
-from worldmodel.train.metrics import IoUCounts
 from worldmodel.train.token_cache import TokenCache
 
 STAGE_NAME = "worldmodel"
+FORECAST_FRAMES = tuple(range(NUM_FUTURE))  # the scored future frames, 0.5 .. 3 s
 REPORT_STEPS: tuple[int, ...] = (1, 3, 5)  # future indices of 1 s, 2 s, 3 s (0.5 s steps)
 REPORT_NAMES: tuple[str, ...] = ("1s", "2s", "3s")
 
@@ -225,9 +227,11 @@ def evaluate_worldmodel(
     was_training = model.training
     forecaster = Forecaster(model)
     n_hist, n_fut = model.config.num_history, model.config.num_future
-    num_classes = model.config.tokenizer.num_classes
-    fc = [IoUCounts(num_classes) for _ in range(n_fut)]
-    cp = [IoUCounts(num_classes) for _ in range(n_fut)]
+    if n_fut != len(FORECAST_FRAMES):
+        raise DataError(f"validation scores {len(FORECAST_FRAMES)} future frames, the model "
+                        f"config forecasts {n_fut}")
+    fc = OccupancyMetricAccumulator(n_fut)  # occplan.eval: the published protocol
+    cp = OccupancyMetricAccumulator(n_fut)
     l2 = torch.zeros(2, n_fut, dtype=torch.float64)  # learned plan, constant velocity
     count = torch.zeros(1, dtype=torch.float64)
     loader = DataLoader(shard(dataset, ctx, max_samples), batch_size=batch_size)
@@ -237,10 +241,11 @@ def evaluate_worldmodel(
         hist, fut = occ[:, :n_hist], occ[:, n_hist:n_hist + n_fut]
         disp, cmd = batch["disp"][:, :n_hist], batch["command"][:, :n_hist]
         out = forecaster.forecast(hist.to(ctx.device), disp, cmd, steps=n_fut)
-        pred = out.occ.cpu()
-        for s in range(n_fut):
-            fc[s].add(pred[:, s], fut[:, s])
-            cp[s].add(hist[:, -1], fut[:, s])
+        pred = out.occ.cpu().numpy()
+        for b in range(occ.shape[0]):
+            gt = fut[b].numpy().astype(np.uint8)
+            fc.add(pred[b], gt)
+            cp.add(copy_paste_forecast(hist[b, -1].numpy().astype(np.uint8), n_fut), gt)
         traj = batch["traj"].double()  # (B, S, 2)
         steps = torch.arange(1, n_fut + 1, dtype=torch.float64)[None, :, None]
         const_vel = disp[:, -1:, :].double() * steps
@@ -250,20 +255,20 @@ def evaluate_worldmodel(
             l2[0] += (plan - traj).norm(dim=-1).sum(0)
         count += occ.shape[0]
     model.train(was_training)
-    for acc in (*fc, *cp):
-        acc.reduce(ctx)
+    for acc in (fc, cp):
+        conf = torch.from_numpy(acc.confusion)
+        ctx.all_reduce_sum_(conf)
+        acc.confusion = conf.numpy()
     ctx.all_reduce_sum_(l2)
     ctx.all_reduce_sum_(count)
     n = max(float(count.item()), 1.0)
     metrics: dict[str, float] = {"val_windows": float(count.item())}
-    for prefix, accs in (("forecast", fc), ("copy_paste", cp)):
-        mious = [accs[s].miou() for s in REPORT_STEPS]
-        ious = [accs[s].iou() for s in REPORT_STEPS]
-        for name, m, i in zip(REPORT_NAMES, mious, ious, strict=True):
-            metrics[f"{prefix}_miou_{name}"] = m
-            metrics[f"{prefix}_iou_{name}"] = i
-        metrics[f"{prefix}_miou_avg"] = float(np.mean(mious))
-        metrics[f"{prefix}_iou_avg"] = float(np.mean(ious))
+    for prefix, acc in (("forecast", fc), ("copy_paste", cp)):
+        summary = acc.summary()  # percent; default convention and the reference's (parity)
+        for name in (*REPORT_NAMES, "avg"):
+            metrics[f"{prefix}_miou_{name}"] = summary[f"occ.miou.{name}"] / 100.0
+            metrics[f"{prefix}_iou_{name}"] = summary[f"occ.iou.{name}"] / 100.0
+        metrics[f"{prefix}_miou_parity_avg"] = summary["occ.miou_parity.avg"] / 100.0
     metrics["miou_vs_copy_paste"] = metrics["forecast_miou_avg"] / max(
         metrics["copy_paste_miou_avg"], 1e-12)
     metrics["iou_vs_copy_paste"] = metrics["forecast_iou_avg"] / max(
