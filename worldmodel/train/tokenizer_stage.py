@@ -77,9 +77,16 @@ class TokenizerObjective(nn.Module):
 
 
 def shard(dataset: Dataset, ctx: DistContext, max_samples: int = 0) -> Dataset:
-    """This rank's share of the first ``max_samples`` (0 = all) items, no padding or repeats."""
-    n = len(dataset) if max_samples <= 0 else min(max_samples, len(dataset))
-    return Subset(dataset, list(range(ctx.rank, n, ctx.world_size)))
+    """This rank's share of ``max_samples`` items spread evenly over the dataset (0 = all).
+
+    No padding or repeats, so sums over ranks count every chosen item once.
+    """
+    n = len(dataset)
+    if 0 < max_samples < n:
+        chosen = sorted({round(i * (n - 1) / max(max_samples - 1, 1)) for i in range(max_samples)})
+    else:
+        chosen = list(range(n))
+    return Subset(dataset, chosen[ctx.rank::ctx.world_size])
 
 
 @torch.no_grad()
