@@ -464,3 +464,11 @@ def test_nan_in_an_invalid_agent_is_allowed_but_never_scored():
 def test_merge_rejects_other_types():
     with pytest.raises(DataError):
         P.PlanningMetricAccumulator().merge(object())
+
+
+def test_no_agents_in_any_empty_layout():
+    acc = P.PlanningMetricAccumulator()
+    m = acc.add(STRAIGHT, STRAIGHT + 1.0, np.ones(6), [], [], [], [], [], [])
+    assert not m.collision.any() and np.allclose(m.l2, np.sqrt(2.0))
+    with pytest.raises(DataError, match="lidarseg_type"):
+        acc.add(STRAIGHT, STRAIGHT, np.ones(6), [], [17], [], [], [], [])

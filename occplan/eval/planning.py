@@ -62,6 +62,8 @@ from occplan.eval.results import at_t, avg_up_to_t, expand
 FIXED_SHIFT = 16  # OpenCV's XY_SHIFT: bits of the fixed-point x in the scan-line fill
 NUM_LIDARSEG_CATEGORIES = 32  # nuScenes lidarseg list ('noise', 'animal', ...)
 OBSTACLE_LIDARSEG: frozenset[int] = frozenset(LIDARSEG_VEHICLE) | frozenset(LIDARSEG_HUMAN)
+_OBSTACLE_LUT = np.zeros(NUM_LIDARSEG_CATEGORIES, dtype=bool)
+_OBSTACLE_LUT[list(OBSTACLE_LIDARSEG)] = True  # lidarseg index -> counts as an obstacle
 _NO_EDGE = np.iinfo(np.int64).max // 4  # sentinel x of an inactive edge in a scan line
 
 
@@ -150,32 +152,39 @@ class AgentsLidar:
     def from_arrays(
         cls, boxes, lidarseg_type, valid, fut_trajs, fut_masks, fut_yaw, num_steps=NUM_FUTURE
     ) -> AgentsLidar:
+        t = num_steps
         boxes = np.asarray(boxes, dtype=np.float64)
-        if boxes.ndim == 2 and boxes.shape[0] == 0:
-            boxes = boxes.reshape(0, 7) if boxes.shape[1] in (0, 7) else boxes
+        if boxes.size == 0:  # no agents: accept any empty layout of the (empty) fields
+            boxes = boxes.reshape(0, 7)
+
+            def empty(a, shape, dtype=np.float64):
+                return np.zeros(shape, dtype) if np.size(a) == 0 else a
+
+            lidarseg_type = empty(lidarseg_type, (0,), np.int64)
+            valid = empty(valid, (0,), bool)
+            fut_trajs = empty(fut_trajs, (0, t, 2))
+            fut_masks, fut_yaw = empty(fut_masks, (0, t)), empty(fut_yaw, (0, t))
         boxes = _float_array("agents.boxes", boxes, (None, 7))
         n = boxes.shape[0]
-        t = num_steps
         types = np.asarray(lidarseg_type)
         if types.shape != (n,):
             raise DataError(f"agents.lidarseg_type: expected shape ({n},), got {types.shape}")
         if n and not np.issubdtype(types.dtype, np.number):
             raise DataError(f"agents.lidarseg_type: expected integers, got dtype {types.dtype}")
-        if n and (
-            not np.all(np.isfinite(types)) or np.any(types != np.round(types))
-            or np.any(types < 0) or np.any(types >= NUM_LIDARSEG_CATEGORIES)
-        ):
-            bad = types[~np.isin(types, np.arange(NUM_LIDARSEG_CATEGORIES))]
-            raise DataError(
-                f"agents.lidarseg_type: unknown agent type(s) {np.unique(bad)[:5].tolist()}; "
-                f"expected nuScenes lidarseg indices 0..{NUM_LIDARSEG_CATEGORIES - 1}"
-            )
+        if n:
+            known = (types >= 0) & (types < NUM_LIDARSEG_CATEGORIES) & (types == np.round(types))
+            if not known.all():
+                raise DataError(
+                    f"agents.lidarseg_type: unknown agent type(s) "
+                    f"{np.unique(types[~known])[:5].tolist()}; expected nuScenes lidarseg "
+                    f"indices 0..{NUM_LIDARSEG_CATEGORIES - 1}"
+                )
         types = types.astype(np.int64)
         valid_arr = np.asarray(valid)
         if valid_arr.shape != (n,):
             raise DataError(f"agents.valid: expected shape ({n},), got {valid_arr.shape}")
         if valid_arr.dtype != np.bool_:
-            if n and not np.all(np.isin(valid_arr, (0, 1))):
+            if n and not np.all((valid_arr == 0) | (valid_arr == 1)):
                 raise DataError("agents.valid: expected booleans (or 0/1)")
             valid_arr = valid_arr.astype(bool)
         fut_trajs = np.asarray(fut_trajs, dtype=np.float64)
@@ -186,10 +195,10 @@ class AgentsLidar:
         fut_yaw = _float_array("agents.fut_yaw", fut_yaw, (n, t))
         if n and not np.all((fut_masks == 0) | (fut_masks == 1)):
             raise DataError("agents.fut_masks: expected values 0 or 1")
-        used = valid_arr & np.isin(types, list(OBSTACLE_LIDARSEG))
+        used = valid_arr & _OBSTACLE_LUT[types]
         for name, arr in (("boxes", boxes), ("fut_trajs", fut_trajs), ("fut_yaw", fut_yaw)):
-            finite = np.isfinite(arr).reshape(n, -1).all(axis=1) if n else np.ones(0, bool)
-            if np.any(used & ~finite):
+            if n and not np.isfinite(arr[used]).all():
+                finite = np.isfinite(arr).reshape(n, -1).all(axis=1)
                 i = int(np.argmax(used & ~finite))
                 raise DataError(f"agents.{name}: non-finite values for valid agent {i}")
         return cls(boxes, types, valid_arr, fut_trajs, fut_masks, fut_yaw)
@@ -226,7 +235,7 @@ def agent_polygons_px(
     for each (agent, step) with valid agent, vehicle / human lidarseg type and
     future mask 1, in the reference's corner order.
     """
-    sel = agents.valid & np.isin(agents.lidarseg_type, list(OBSTACLE_LIDARSEG))
+    sel = agents.valid & _OBSTACLE_LUT[agents.lidarseg_type]
     boxes = agents.boxes[sel]
     masks = agents.fut_masks[sel] == 1  # (n, T)
     pos = np.cumsum(agents.fut_trajs[sel], axis=1) + boxes[:, None, 0:2]  # (n, T, 2)
@@ -292,13 +301,29 @@ def _clip_segments(p1: np.ndarray, p2: np.ndarray, size: int) -> tuple[np.ndarra
     return x1, y1, x2, y2, (c1 | c2) == 0
 
 
-def _line_pixels(p1: np.ndarray, p2: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels of OpenCV 8-connected ``line`` segments (E, 2) -> (segment id, (M, 2) [u, v]).
+def _clip_outside(p1: np.ndarray, p2: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
+    """``_clip_segments`` applied only to segments with an endpoint outside the image.
 
-    Bresenham from the left endpoint: along the major axis one pixel per step,
-    the minor offset at step k is ceil((2 d k - D) / (2 D)) (D major, d minor length).
+    Returns (x1, y1, x2, y2, drawn, outside), each (E,).
     """
-    x1, y1, x2, y2, inside = _clip_segments(p1, p2, size)
+    outside = np.any((p1 < 0) | (p1 >= size) | (p2 < 0) | (p2 >= size), axis=1)
+    x1, y1, x2, y2 = p1[:, 0].copy(), p1[:, 1].copy(), p2[:, 0].copy(), p2[:, 1].copy()
+    drawn = np.ones(len(p1), dtype=bool)
+    if outside.any():
+        c = _clip_segments(p1[outside], p2[outside], size)
+        for arr, new in zip((x1, y1, x2, y2, drawn), c, strict=True):
+            arr[outside] = new
+    return x1, y1, x2, y2, drawn, outside
+
+
+def _line_pixels(clipped: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of OpenCV 8-connected ``line`` segments -> (segment id, (M, 2) [u, v]).
+
+    ``clipped`` is what :func:`_clip_outside` returns. Bresenham from the left
+    endpoint: along the major axis one pixel per step, the minor offset at step
+    k is ceil((2 d k - D) / (2 D)) (D major, d minor length).
+    """
+    x1, y1, x2, y2, inside, _ = clipped
     swap = x2 < x1  # left to right
     x1, x2 = np.where(swap, x2, x1), np.where(swap, x1, x2)
     y1, y2 = np.where(swap, y2, y1), np.where(swap, y1, y2)
@@ -323,7 +348,7 @@ def _line_pixels(p1: np.ndarray, p2: np.ndarray, size: int) -> tuple[np.ndarray,
     return seg, np.stack([u, v], axis=-1)
 
 
-def _poly_edges(poly: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
+def _poly_edges(poly: np.ndarray, clipped: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """Scan-line edges of polygons (P, 4, 2): (y0, y1, x at y0 [fixed point], dx per row, flat).
 
     Edge i joins vertex i-1 to vertex i. OpenCV 4.8 ``CollectPolyEdges``: an edge
@@ -334,8 +359,7 @@ def _poly_edges(poly: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
     half = 1 << (FIXED_SHIFT - 1)
     p0 = np.roll(poly, 1, axis=1).reshape(-1, 2)
     p1 = poly.reshape(-1, 2)
-    outside = np.any((p0 < 0) | (p0 >= size) | (p1 < 0) | (p1 >= size), axis=1)
-    cx0, cy0, cx1, cy1, _ = _clip_segments(p0, p1, size)
+    cx0, cy0, cx1, cy1, _, outside = clipped
     use_clip = outside & (cy0 != cy1)
     shift_in = np.where(outside, 0, half)  # +0.5 px for edges fully inside the image
     ax0 = np.where(use_clip, cx0 << FIXED_SHIFT, (p0[:, 0] << FIXED_SHIFT) + shift_in)
@@ -353,13 +377,15 @@ def _poly_edges(poly: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
             flat.reshape(shape))
 
 
-def _scan_spans(poly: np.ndarray, rows: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
+def _scan_spans(
+    poly: np.ndarray, rows: np.ndarray, size: int, clipped: tuple[np.ndarray, ...]
+) -> tuple[np.ndarray, ...]:
     """Scan-line fill spans of ``poly`` (P, 4, 2) at image rows ``rows`` (P, R).
 
     Returns (left, right) int64 (P, R, 2) column ranges of the two possible
     spans per row (left > right where none), already clipped to the image.
     """
-    y0, y1, xt, dxf, flat = _poly_edges(poly, size)
+    y0, y1, xt, dxf, flat = _poly_edges(poly, clipped)
     yy = rows[:, :, None]  # (P, R, 1)
     active = (~flat[:, None, :]) & (y0[:, None, :] <= yy) & (yy < y1[:, None, :])
     xs = xt[:, None, :] + (yy - y0[:, None, :]) * dxf[:, None, :]
@@ -408,7 +434,8 @@ def rasterize_polygons(
     if len(poly) == 0:
         return out.reshape(num_steps, h, w)
     # (a) outlines
-    seg, px = _line_pixels(np.roll(poly, 1, axis=1).reshape(-1, 2), poly.reshape(-1, 2), size)
+    clipped = _clip_outside(np.roll(poly, 1, axis=1).reshape(-1, 2), poly.reshape(-1, 2), size)
+    seg, px = _line_pixels(clipped)
     pid = seg // 4
     lv, lu = px[:, 1] - pv0[pid], px[:, 0] - pu0[pid]
     ok = (lv >= 0) & (lv < h) & (lu >= 0) & (lu < w)
@@ -420,7 +447,7 @@ def rasterize_polygons(
     if n_rows > 0:
         rows = lo[:, None] + np.arange(n_rows)[None, :]  # (P, R)
         rows_ok = rows <= hi[:, None]
-        left, right = _scan_spans(poly, rows, size)  # (P, R, 2)
+        left, right = _scan_spans(poly, rows, size, clipped)  # (P, R, 2)
         left = np.maximum(left - pu0[:, None, None], 0)
         right = np.minimum(right - pu0[:, None, None], w - 1)
         cols = np.arange(w)
