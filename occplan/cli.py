@@ -30,6 +30,14 @@ def build_parser() -> argparse.ArgumentParser:
     from worldmodel import cli as worldmodel_cli
 
     worldmodel_cli.register(sub)
+    from occplan import demo
+    from occplan.eval import ablate, render
+    from occplan.eval import cli as eval_cli
+
+    eval_cli.register(sub)
+    ablate.register(sub)
+    render.register(sub)
+    demo.register(sub)
     return parser
 
 
