@@ -39,15 +39,15 @@ osqp:                   # SQP on OSQP
   trust_position: 3.0   # [m] initial trust radius on x, y
   trust_yaw: 0.5        # [rad] initial trust radius on yaw
   trust_shrink: 0.5     # radius factor after a rejected step
-  tolerance: 0.001      # stop when the cost decrease < tolerance * cost + cost_tolerance
+  tolerance: 0.01       # stop when the cost decrease < tolerance * cost + cost_tolerance
   cost_tolerance: 0.05
   qp_max_iter: 400      # ADMM iterations per QP
   qp_eps: 0.001         # OSQP eps_abs = eps_rel
   qp_rho: 0.1           # OSQP initial ADMM step (adaptive)
-  time_limit: 0.1       # [s] wall time per solve, checked between QPs
+  time_limit: 0.2       # [s] wall time per solve, checked between QPs
 casadi:                 # IPOPT on per-step cubic B-spline windows of the SDF / off-road distance
   max_iterations: 60    # IPOPT max_iter (0 forces the fallback)
-  time_limit: 0.2       # [s] IPOPT max_wall_time
+  time_limit: 0.5       # [s] IPOPT max_wall_time
   tolerance: 0.0001     # IPOPT tol (acceptable_tol is 10x)
   spline_cells: [16, 16]  # nodes (x, y) of each step's window
   spline_resolution: 0.8  # [m] node spacing

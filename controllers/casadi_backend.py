@@ -72,7 +72,7 @@ from occplan.errors import ConfigError
 # [m] added to the safety margin inside the NLP only: the spline of a convex obstacle's
 # SDF slightly overestimates it near corners (Jensen), and the reported slack uses the
 # bilinear map.
-_NLP_MARGIN_PAD = 0.05
+_NLP_MARGIN_PAD = 0.1
 _IPOPT_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 _IPOPT_STATUS = {
     "Maximum_Iterations_Exceeded": STATUS_MAX_ITERATIONS,

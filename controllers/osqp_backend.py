@@ -23,8 +23,9 @@ so P is set once; the sparsity of A is fixed at setup and only its values
 (``update(Ax=...)``), q, l and u change. The QP's controls are saturated and
 rolled out through the model; the step is accepted if the true cost
 (:func:`controllers.problem.evaluate_cost`) decreases, else the trust region
-shrinks. The solve stops when the decrease is below
-``tolerance * cost + cost_tolerance`` (status ``solved``), after
+shrinks. The solve stops when the cost changes by less than
+``tolerance * cost + cost_tolerance`` with positions moving under 0.1 m, or
+after two rejected steps in a row (status ``solved``), after
 ``max_iterations`` QPs (``max_iterations``) or past ``time_limit`` (``time_limit``).
 All linearisation is vectorised numpy.
 """
@@ -81,6 +82,10 @@ _INF = np.inf
 # Trust radii never shrink below these (x, y [m]; yaw [rad]); a rejected step at the floor ends.
 _MIN_TRUST_POSITION = 0.05
 _MIN_TRUST_YAW = 0.01
+# [m] largest position change of a step that may count as converged.
+_STEP_TOLERANCE = 0.1
+# Consecutive rejected steps after which the current iterate is taken as converged.
+_MAX_REJECTIONS = 2
 # [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
 # tolerance so that the rolled-out plan clears the true margin.
 _QP_MARGIN_PAD = 0.03
@@ -313,7 +318,7 @@ class OSQPController:
         q = self._q(pb)
         self._solver.update(q=q)
         trust = (opts.trust_position, opts.trust_yaw)
-        status, it = STATUS_MAX_ITERATIONS, 0
+        status, it, rejected = STATUS_MAX_ITERATIONS, 0, 0
         while it < opts.max_iterations:
             if time.perf_counter() - t0 > opts.time_limit:
                 status = STATUS_TIME_LIMIT
@@ -330,14 +335,20 @@ class OSQPController:
             terms, _ = evaluate_cost(pb, x_new, u_new)
             j_new = sum(terms.values())
             actual = jbar - j_new
+            step = float(np.max(np.abs(x_new[:, :2] - xbar[:, :2])))
+            converged = (abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance
+                         and step < _STEP_TOLERANCE)  # fmt: skip
             if actual > 0:
                 xbar, ubar, jbar = x_new, u_new, j_new
-                if actual < opts.tolerance * abs(jbar) + opts.cost_tolerance:
-                    status = STATUS_SOLVED
-                    break
-            else:
-                if trust[0] <= _MIN_TRUST_POSITION and trust[1] <= _MIN_TRUST_YAW:
-                    status = STATUS_SOLVED  # no descent left inside the smallest trust region
+                rejected = 0
+            if converged:
+                status = STATUS_SOLVED  # no significant change left (either way)
+                break
+            if actual <= 0:
+                rejected += 1
+                if rejected >= _MAX_REJECTIONS or (trust[0] <= _MIN_TRUST_POSITION
+                                                   and trust[1] <= _MIN_TRUST_YAW):  # fmt: skip
+                    status = STATUS_SOLVED  # no descent found inside a shrinking trust region
                     break
                 trust = (max(trust[0] * opts.trust_shrink, _MIN_TRUST_POSITION),
                          max(trust[1] * opts.trust_shrink, _MIN_TRUST_YAW))  # fmt: skip

@@ -102,12 +102,12 @@ class OSQPOptions:
     trust_position: float = 3.0  # [m] initial trust radius on x, y of every state
     trust_yaw: float = 0.5  # [rad] initial trust radius on yaw
     trust_shrink: float = 0.5  # factor applied to the radii after a rejected step
-    tolerance: float = 1e-3  # stop when the cost decrease < tolerance * cost + cost_tolerance
+    tolerance: float = 1e-2  # stop when the cost decrease < tolerance * cost + cost_tolerance
     cost_tolerance: float = 0.05  # [cost units] absolute part of the stopping test
     qp_max_iter: int = 400  # ADMM iterations per QP
     qp_eps: float = 1e-3  # OSQP eps_abs = eps_rel
     qp_rho: float = 0.1  # OSQP initial ADMM step (adaptive)
-    time_limit: float = 0.1  # [s] wall time for the whole solve (checked between QPs)
+    time_limit: float = 0.2  # [s] wall time for the whole solve (checked between QPs)
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,7 @@ class CasadiOptions:
     """IPOPT on a smooth (cubic B-spline) SDF."""
 
     max_iterations: int = 60  # IPOPT max_iter; 0 forces the fallback
-    time_limit: float = 0.2  # [s] IPOPT max_wall_time
+    time_limit: float = 0.5  # [s] IPOPT max_wall_time
     tolerance: float = 1e-4  # IPOPT tol (acceptable_tol is 10x)
     spline_cells: tuple[int, int] = (16, 16)  # nodes (x, y) of each step's spline window
     spline_resolution: float = 0.8  # [m] node spacing (>= the cost-map resolution)

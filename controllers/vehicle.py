@@ -256,7 +256,9 @@ def simulate(initial_state: VehicleState | np.ndarray, controls: np.ndarray, dt:
     """Forward-simulate controls (T, 2) from a state: returns states (T + 1, 5).
 
     Plain model, no saturation: use :func:`saturate_controls` first to keep the
-    speed and steering inside their limits.
+    speed and steering inside their limits. Vectorised: speed, steering and
+    heading of :func:`bicycle_step` do not depend on the position, so every
+    quantity is a cumulative sum (summed in step order, as the step loop would).
     """
     x0 = initial_state.as_array() if isinstance(initial_state, VehicleState) else initial_state
     x0 = np.asarray(x0, dtype=np.float64)
@@ -265,11 +267,21 @@ def simulate(initial_state: VehicleState | np.ndarray, controls: np.ndarray, dt:
         raise DataError(
             f"simulate: expected state (5,) and controls (T, 2), got {x0.shape}, {controls.shape}"
         )
-    out = np.empty((controls.shape[0] + 1, STATE_DIM))
-    out[0] = x0
-    for k in range(controls.shape[0]):
-        out[k + 1] = bicycle_step(out[k], controls[k], dt, wheelbase)
-    return out
+    return _rollout(x0, controls[:, IACCEL], controls[:, ISTEER_RATE], dt, wheelbase)
+
+
+def _rollout(x0: np.ndarray, a: np.ndarray, r: np.ndarray, dt: float, wheelbase: float
+             ) -> np.ndarray:  # fmt: skip
+    """Vectorised :func:`bicycle_step` chain: states (T + 1, 5) from x0 (5,), a, r (T,)."""
+    v = np.cumsum(np.concatenate([[x0[IV]], dt * a]))
+    s = np.cumsum(np.concatenate([[x0[ISTEER]], dt * r]))
+    vm = v[:-1] + 0.5 * dt * a
+    w = vm * np.tan(s[:-1] + 0.5 * dt * r) / wheelbase
+    yaw = np.cumsum(np.concatenate([[x0[IYAW]], dt * w]))
+    ym = yaw[:-1] + 0.5 * dt * w
+    x = np.cumsum(np.concatenate([[x0[IX]], dt * vm * np.cos(ym)]))
+    y = np.cumsum(np.concatenate([[x0[IY]], dt * vm * np.sin(ym)]))
+    return np.stack([x, y, yaw, v, s], axis=-1)
 
 
 def saturate_controls(initial_state: np.ndarray, controls: np.ndarray, dt: float,
@@ -285,6 +297,18 @@ def saturate_controls(initial_state: np.ndarray, controls: np.ndarray, dt: float
     """
     u = np.array(controls, dtype=np.float64)
     n = u.shape[0]
+    x0 = np.asarray(initial_state, dtype=np.float64)
+    # Fast path: clip each control to its own bounds; if the resulting speed and
+    # steering stay inside theirs, the state-dependent clips below are all inactive.
+    a = np.clip(u[:, IACCEL], limits.min_accel, limits.max_accel)
+    r = np.clip(u[:, ISTEER_RATE], -limits.max_steer_rate, limits.max_steer_rate)
+    v = x0[IV] + np.cumsum(dt * a)
+    s = x0[ISTEER] + np.cumsum(dt * r)
+    margin = 1e-9  # keep clear of the bounds: there the loop's clipping decides
+    if (np.all(v >= limits.min_speed + margin) and np.all(v <= limits.max_speed - margin)
+            and np.all(np.abs(s) <= limits.max_steer - margin)):  # fmt: skip
+        u = np.stack([a, r], axis=-1)
+        return u, _rollout(x0, a, r, dt, limits.wheelbase)
     out = np.empty((n + 1, STATE_DIM))
     out[0] = initial_state
     state = tuple(float(c) for c in out[0])
