@@ -62,8 +62,8 @@ class RowRecord:
 
     def to_dict(self) -> dict[str, Any]:
         d = {
-            "traj_lidar": self.traj_lidar.round(6).tolist(),
-            "heading_ego": None if self.heading_ego is None else self.heading_ego.round(6).tolist(),
+            "traj_lidar": self.traj_lidar.tolist(),
+            "heading_ego": None if self.heading_ego is None else self.heading_ego.tolist(),
             "status": self.status, "solve_time": self.solve_time, "slack_max": self.slack_max,
             "fallback": self.fallback, "iterations": self.iterations,
             "limit_hit": self.limit_hit, "selected_mode": self.selected_mode,

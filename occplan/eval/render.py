@@ -30,8 +30,11 @@ def load_settings(results_dir: Path):
 
 
 def find_sample_index(dataset, token: str) -> int:
-    for i in range(len(dataset)):
-        if dataset.token_of(i) == token:
+    """Window index of the window whose current frame has sample token ``token``."""
+    from occplan.constants import NUM_HISTORY
+
+    for i, (scene, start) in enumerate(dataset.index):
+        if dataset.infos[scene][start + NUM_HISTORY - 1]["token"] == token:
             return i
     raise DataError(f"sample token {token!r} is not a window of this split")
 

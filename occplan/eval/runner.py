@@ -264,6 +264,7 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
     processes instead. Returns the :class:`occplan.eval.results.EvalResults`.
     """
     results_dir = Path(results_dir)
+    preflight(settings)
     results_dir.mkdir(parents=True, exist_ok=True)
     _check_settings_file(results_dir, settings)
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -286,6 +287,19 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
     else:
         scorers = run_shard(settings, str(results_dir), 0, 1, device, progress)
     return _finish(settings, results_dir, scorers)
+
+
+def preflight(settings: EvalSettings) -> None:
+    """Fail fast, before any work or output: checkpoint, info pickle, data grid vs model grid."""
+    from worldmodel.checkpoint import read_checkpoint
+
+    _, config, _ = read_checkpoint(resolve_checkpoint(settings.checkpoint))
+    dataset = open_dataset(settings, load_future_occ=False)
+    grid = tuple(np.asarray(dataset[0].history_occ).shape[1:])
+    model_grid = tuple(config.tokenizer.grid_shape)
+    if grid != model_grid:
+        raise DataError(f"{settings.data_root}: occupancy grid {grid} does not match the "
+                        f"checkpoint's grid {model_grid} ({settings.checkpoint})")  # fmt: skip
 
 
 def _evaluate_distributed(settings, results_dir, device, progress):

@@ -1,0 +1,124 @@
+"""The evaluation runner: rows, resume, sharded merge, bad inputs, the demo's quick mode."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from occplan.cli import main
+from occplan.errors import DataError
+from occplan.eval.records import record_path
+from occplan.eval.runner import EvalSettings, evaluate
+
+from .planner_fixtures import write_micro_checkpoint
+
+N = 3
+MPC_ROWS = ("osqp", "casadi")
+
+
+@pytest.fixture(scope="module")
+def micro_checkpoint(tmp_path_factory):
+    return write_micro_checkpoint(tmp_path_factory.mktemp("ckpt") / "micro.safetensors")
+
+
+@pytest.fixture(scope="module")
+def settings(synthetic_data, micro_checkpoint):
+    return EvalSettings(
+        data_root=str(synthetic_data.data_root), infos=str(synthetic_data.infos_path),
+        checkpoint=str(micro_checkpoint), controllers=("learned", "osqp"),
+        occupancy=("forecast", "gt"), max_samples=N,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def reference_run(settings, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval_ref")
+    return out, evaluate(settings, out, progress=False)
+
+
+def _metrics(results):
+    return {(r.controller, r.occupancy_source): r.metrics for r in results.rows}
+
+
+def _same(a, b):
+    """Every metric equal, except wall-clock solve times (they are measurements).
+
+    MPC rows agree to the solver's tolerance: a solve's wall-time limit and OSQP's
+    internal ADMM warm start make the last digits depend on what ran before.
+    """
+    assert a.keys() == b.keys()
+    for row in a:
+        assert a[row].keys() == b[row].keys()
+        for key, v in a[row].items():
+            if key.startswith("solve.time_"):
+                continue
+            w = b[row][key]
+            tol = 1e-2 if row[0] in MPC_ROWS else 1e-9
+            assert (math.isnan(v) and math.isnan(w)) or v == pytest.approx(w, abs=tol), (row, key)
+
+
+def test_rows_and_files(reference_run):
+    out, results = reference_run
+    rows = [(r.controller, r.occupancy_source) for r in results.rows]
+    assert rows == [("learned", "-"), ("osqp", "forecast"), ("osqp", "gt"), ("cv", "-"),
+                    ("gt", "-")]  # fmt: skip
+    gt_row = _metrics(results)[("gt", "-")]
+    assert gt_row["plan.l2_at_t.avg"] == pytest.approx(0.0, abs=1e-9)
+    for name in ("metrics.json", "table.md", "per_sample.jsonl", "settings.json"):
+        assert (out / name).is_file()
+    lines = (out / "per_sample.jsonl").read_text().splitlines()
+    assert len(lines) == N and {"learned", "osqp/gt"} <= json.loads(lines[0])["rows"].keys()
+    assert "L2 at t (m) 1s" in (out / "table.md").read_text()
+
+
+def test_resume_gives_the_same_metrics(settings, reference_run, tmp_path):
+    ref_out, ref = reference_run
+    # a run interrupted after the first sample: only its record is on disk
+    (tmp_path / "records").mkdir()
+    record_path(tmp_path, 0).write_bytes(record_path(ref_out, 0).read_bytes())
+    (tmp_path / "settings.json").write_bytes((ref_out / "settings.json").read_bytes())
+    resumed = evaluate(settings, tmp_path, progress=False)
+    _same(_metrics(ref), _metrics(resumed))
+
+
+def test_workers_merge_equals_single_process(settings, reference_run, tmp_path):
+    _, ref = reference_run
+    merged = evaluate(settings, tmp_path, workers=2, progress=False)
+    _same(_metrics(ref), _metrics(merged))
+
+
+def test_other_settings_in_the_same_directory_are_refused(settings, reference_run):
+    import dataclasses
+
+    out, _ = reference_run
+    with pytest.raises(DataError, match="other settings"):
+        evaluate(dataclasses.replace(settings, occupancy=("copy",)), out, progress=False)
+
+
+def test_cli_bad_inputs_fail_with_one_line(synthetic_data, micro_checkpoint, tmp_path, capsys):
+    base = ["eval", "--data-root", str(synthetic_data.data_root), "--infos",
+            str(synthetic_data.infos_path), "--out", str(tmp_path / "o"), "--max-samples", "1"]
+    assert main(base + ["--checkpoint", str(tmp_path / "missing.safetensors")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not found" in err[0]
+    bad_pickle = tmp_path / "bad.pkl"
+    import pickle
+
+    bad_pickle.write_bytes(pickle.dumps({"infos": {"scene-x": [{"token": "a"}]}}))
+    argv = ["eval", "--data-root", str(synthetic_data.data_root), "--infos", str(bad_pickle),
+            "--checkpoint", str(micro_checkpoint), "--out", str(tmp_path / "o2")]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.pkl" in err[0]
+
+
+def test_demo_quick_mode(micro_checkpoint, tmp_path, capsys):
+    rc = main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--checkpoint",
+               str(micro_checkpoint)])  # fmt: skip
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "demo finished" in out and "Controller" in out
+    assert (tmp_path / "demo" / "results" / "metrics.json").is_file()
+    assert list((tmp_path / "demo" / "results" / "viz").glob("*/bev.png"))

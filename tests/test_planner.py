@@ -1,0 +1,93 @@
+"""The planning API end to end on a micro world model (random weights) and synthetic data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from occplan.errors import CheckpointError, DataError
+from occplan.planner import Planner, constant_velocity_lidar, cumulative_waypoints
+
+from .planner_fixtures import write_micro_checkpoint
+
+
+@pytest.fixture(scope="module")
+def micro_checkpoint(tmp_path_factory):
+    return write_micro_checkpoint(tmp_path_factory.mktemp("ckpt") / "micro.safetensors")
+
+
+@pytest.fixture(scope="module")
+def sample(synthetic_data):
+    from occplan.data.dataset import WindowDataset
+
+    return WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
+
+
+@pytest.fixture(scope="module")
+def planner(micro_checkpoint):
+    return Planner.from_pretrained(micro_checkpoint, controller="osqp")
+
+
+def test_plan_forecast_osqp(planner, sample):
+    r = planner.plan(sample.history_occ, sample.history_disp, sample.command,
+                     history_command=sample.history_command)  # fmt: skip
+    assert r.learned_modes_lidar.shape == (3, 6, 2)
+    assert r.mode_selection == "command" and r.selected_mode == int(np.argmax(sample.command))
+    np.testing.assert_array_equal(r.learned_lidar, r.learned_modes_lidar[r.selected_mode])
+    assert r.optimized_lidar.shape == (6, 2) and np.all(np.isfinite(r.optimized_lidar))
+    assert r.optimized_poses_ego.shape == (6, 3)
+    assert r.forecast_occ.shape == (6, 200, 200, 16) and r.forecast_occ.dtype == np.uint8
+    assert r.costmaps.sdf.shape[0] == 6
+    assert r.mpc.status and isinstance(r.mpc.success, bool)
+    assert set(r.timings) >= {"forecast", "costmaps", "mpc", "total"}
+    np.testing.assert_array_equal(r.plan_lidar, r.optimized_lidar)
+
+
+def test_plan_without_command_picks_mode_by_cost(planner, sample):
+    r = planner.plan(sample.history_occ, sample.history_disp, None, occupancy="copy")
+    assert r.mode_selection == "cost"
+    costs = planner.mode_costs(r.learned_modes_lidar, r.costmaps)
+    assert costs.shape == (3,) and np.all(np.isfinite(costs))
+    assert costs[r.selected_mode] == pytest.approx(costs.min())
+
+
+def test_gt_source_with_precomputed_plans_skips_the_world_model(sample):
+    from occplan.planner import make_controller
+
+    planner = Planner(None, make_controller("osqp"))
+    modes = np.stack([sample.gt_traj] * 3)
+    r = planner.plan(sample.history_occ, sample.history_disp, sample.command, occupancy="gt",
+                     future_occ=sample.future_occ, future_poses=sample.future_poses,
+                     learned_modes_lidar=modes)  # fmt: skip
+    assert r.forecast_occ is None and "forecast" not in r.timings
+    assert np.all(np.isfinite(r.optimized_lidar))
+
+
+def test_cv_and_cumsum_helpers():
+    disp = np.zeros((5, 2))
+    disp[-1] = [0.1, 2.0]
+    np.testing.assert_allclose(constant_velocity_lidar(disp)[-1], [0.6, 12.0])
+    np.testing.assert_allclose(cumulative_waypoints(np.ones((6, 2)))[:, 0], np.arange(1, 7))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("history_occ", np.zeros((4, 200, 200, 16), np.uint8), "history_occ"),
+    ("history_occ", np.full((5, 200, 200, 16), 18, np.uint8), "class ids"),
+    ("history_disp", np.full((5, 2), np.nan), "history_disp"),
+    ("command", np.array([1.0, 1.0, 0.0]), "one-hot"),
+])  # fmt: skip
+def test_plan_rejects_bad_inputs(planner, sample, field, value, match):
+    kwargs = {"history_occ": sample.history_occ, "history_disp": sample.history_disp,
+              "command": sample.command, field: value}  # fmt: skip
+    with pytest.raises(DataError, match=match):
+        planner.plan(**kwargs)
+
+
+def test_gt_source_needs_future(planner, sample):
+    with pytest.raises(DataError, match="future_occ"):
+        planner.plan(sample.history_occ, sample.history_disp, sample.command, occupancy="gt")
+
+
+def test_missing_checkpoint_is_one_clear_error(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        Planner.from_pretrained(tmp_path / "nope.safetensors")
