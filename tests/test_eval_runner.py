@@ -122,3 +122,25 @@ def test_demo_quick_mode(micro_checkpoint, tmp_path, capsys):
     assert "demo finished" in out and "Controller" in out
     assert (tmp_path / "demo" / "results" / "metrics.json").is_file()
     assert list((tmp_path / "demo" / "results" / "viz").glob("*/bev.png"))
+
+
+def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp_path):
+    """The same command under torchrun (2 gloo ranks) merges to the single-process metrics."""
+    import os
+    import subprocess
+    import sys
+
+    from occplan.eval.results import EvalResults
+
+    _, ref = reference_run
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", "29611", "-m", "occplan.cli", "eval", "--data-root",
+           settings.data_root, "--infos", settings.infos, "--checkpoint", settings.checkpoint,
+           "--controllers", ",".join(settings.controllers), "--occupancy",
+           ",".join(settings.occupancy), "--max-samples", str(N), "--out", str(out),
+           "--threads", "1", "--no-plots"]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _same(_metrics(ref), _metrics(EvalResults.from_json(out / "metrics.json")))
