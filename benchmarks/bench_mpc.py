@@ -5,8 +5,9 @@ random width and offset, 0..3 car boxes, some of them on the reference) turned
 into cost maps by ``occplan.costmap.build_costmaps`` (not timed), a start state
 (speed 1 .. 15 m/s, steering) and a reference of 6 rear-axle waypoints on an
 arc of random curvature. ``solve_time`` is what ``MPCResult`` reports: the
-whole ``solve`` call, cost-map lookups included. Prints, per back end, median /
-p95 / max solve time, IPOPT or SQP iteration counts, the failure rate
+whole ``solve`` call, cost-map lookups included (wall clock; the process CPU
+time is printed beside it, a fairer figure on a shared machine). Prints, per
+back end, median / p95 / max solve time, IPOPT or SQP iteration counts, the failure rate
 (``success`` false), the fallbacks used, the share of plans with unresolved
 conflicts (slack > 0) and the limit violations of the re-simulated controls
 (always 0).
@@ -70,14 +71,17 @@ def run(backend: str, problems, config: MPCConfig, repeat: int) -> dict:
     ctrl = build_controller(config, backend)
     t_setup = time.perf_counter() - t_setup
     ctrl.solve(*problems[0])  # warm-up (first-call allocations)
-    times, iters, status, fallback, slack, viol = [], [], Counter(), Counter(), [], []
+    times, cpu, iters, status, fallback, slack, viol = [], [], [], Counter(), Counter(), [], []
     for x0, ref, maps in problems:
-        best = None
+        best, best_cpu = None, np.inf
         for _ in range(repeat):
+            c0 = time.process_time()
             res = ctrl.solve(x0, ref, maps)
+            best_cpu = min(best_cpu, time.process_time() - c0)
             best = res if best is None or res.solve_time < best.solve_time else best
         res = best
         times.append(res.solve_time)
+        cpu.append(best_cpu)
         iters.append(res.iterations)
         status[res.status] += 1
         fallback[str(res.fallback)] += 1
@@ -85,12 +89,15 @@ def run(backend: str, problems, config: MPCConfig, repeat: int) -> dict:
         states = simulate(x0, res.controls, config.dt, config.limits.wheelbase)
         viol.append(limit_violation(states, res.controls, config.limits))
     t = np.asarray(times) * 1e3
+    c = np.asarray(cpu) * 1e3
     it = np.asarray(iters)
     n = len(problems)
     return {
         "backend": backend, "problems": n, "setup_s": t_setup,
         "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
         "max_ms": float(t.max()), "mean_ms": float(t.mean()),
+        "cpu_median_ms": float(np.median(c)), "cpu_p95_ms": float(np.percentile(c, 95)),
+        "cpu_max_ms": float(c.max()),
         "iterations_median": float(np.median(it)), "iterations_p95": float(np.percentile(it, 95)),
         "iterations_max": int(it.max()),
         "failure_rate": 1.0 - status["solved"] / n, "status": dict(status),
@@ -124,6 +131,8 @@ def main(argv=None) -> int:
         out.append(r)
         print(f"[{b}] setup {r['setup_s']:.2f} s | solve ms: median {r['median_ms']:.1f}  "
               f"p95 {r['p95_ms']:.1f}  max {r['max_ms']:.1f}  mean {r['mean_ms']:.1f} | "
+              f"cpu ms: median {r['cpu_median_ms']:.1f} p95 {r['cpu_p95_ms']:.1f} "
+              f"max {r['cpu_max_ms']:.1f} | "
               f"iterations median {r['iterations_median']:.0f} p95 {r['iterations_p95']:.0f} "
               f"max {r['iterations_max']} | failure rate {100 * r['failure_rate']:.1f} % "
               f"{r['status']} | fallback {r['fallback']} | slack>0 {100 * r['slack_rate']:.1f} % "
