@@ -180,7 +180,8 @@ def _ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     ctx = init_distributed(device="cpu")
     try:
         seed_everything(0)
-        objective = TokenizerObjective(micro_tokenizer(), TokenizerStageConfig())
+        stage = TokenizerStageConfig(codebook_data_init=True, dead_code_every=2)
+        objective = TokenizerObjective(micro_tokenizer(), stage, ctx)
         seed_everything(100 + rank)  # ranks differ in everything but the initial weights
         cfg = loop(max_steps=3, batch_size=1, checkpoint_every=2)
         engine = Engine(objective, cfg, out_dir, ctx, seed=0, stage="tokenizer",
@@ -203,9 +204,11 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     for key, value in r0["state"].items():
         assert torch.equal(value, r1["state"][key]), key
         name = key.removeprefix("tokenizer.")
-        moved |= not torch.equal(value, initial[name])
+        if name in initial:  # the objective's own buffers (codebook upkeep) are not weights
+            moved |= not torch.equal(value, initial[name])
     assert moved  # the ranks trained, and stayed in lock step
     assert r0["metrics"] == r1["metrics"] and r0["metrics"]["val_frames"] == 3
+    assert r0["state"]["codes_reset"] >= 16  # the data init of all 16 codes, then resets
     assert (tmp_path / "checkpoints" / "last.pt").is_file()
 
 
@@ -234,3 +237,23 @@ def test_crop_training_shares_the_full_grid_weights():
     assert torch.equal(full.encoder.conv_in.weight, crop.encoder.conv_in.weight)
     with pytest.raises(ConfigError, match="multiple"):
         crop_tokenizer(full, 3)
+
+
+def test_codebook_data_init_and_dead_code_reset():
+    seed_everything(4)
+    tok = micro_tokenizer()
+    objective = TokenizerObjective(tok, TokenizerStageConfig(codebook_data_init=True,
+                                                             dead_code_every=1))
+    occ = OccFrames(2, seed=5).frames
+    with torch.no_grad():
+        z = tok.encode_latent(occ)
+        latents = z.permute(0, 2, 3, 1).reshape(-1, z.shape[1])
+        objective._upkeep(z)  # step 1: data init, then unused codes reset again
+    book = tok.quantizer.codebook.weight
+    dist_to_latent = (book[:, None] - latents[None]).abs().amax(-1).min(dim=1).values
+    assert torch.all(dist_to_latent < 1e-5)  # every code is one of the batch's latents
+    assert int(objective.codes_reset) >= 16 and int(objective.upkeep_step) == 1
+    objective.eval()
+    before = book.clone()
+    objective._upkeep(z)  # no upkeep outside training
+    assert torch.equal(before, book)

@@ -83,8 +83,15 @@ class TokenizerStageConfig:
     # frames (0 = whole frames). The tokenizer is convolutional, so the weights are those of
     # the full-grid model; a crop must be a multiple of the total downsampling factor.
     crop_xy: int = 0
+    # Codebook upkeep against collapse: at the first step every code is set to a random
+    # encoder latent of the batch (data init); every ``dead_code_every`` steps the codes
+    # no latent chose during those steps are reset to random latents of the batch.
+    codebook_data_init: bool = False
+    dead_code_every: int = 0  # 0 = never reset unused codes
 
     def __post_init__(self) -> None:
+        if self.dead_code_every < 0:
+            raise ValueError(f"dead_code_every must be >= 0, got {self.dead_code_every}")
         for name in ("ce_weight", "lovasz_weight", "vq_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -136,7 +136,7 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         # crops train a same-weights tokenizer of the crop size; weights sync back to the model
         trained = crop_tokenizer(model.tokenizer, stage.crop_xy) if stage.crop_xy else (
             model.tokenizer)
-        objective = TokenizerObjective(trained, stage)
+        objective = TokenizerObjective(trained, stage, ctx)
         engine = Engine(objective, stage.loop, out, ctx, seed, "tokenizer",
                         show_progress=args.progress, fingerprint={"data_sha256": data_sha})
 

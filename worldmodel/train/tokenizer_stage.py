@@ -54,25 +54,80 @@ class TokenizerObjective(nn.Module):
     """``forward(occ (B, X, Y, Z) int64) -> (loss, parts)`` around a ``SceneTokenizer``.
 
     With ``stage.crop_xy`` the frames are randomly cropped to the tokenizer's grid first.
+    The codebook upkeep (``codebook_data_init``, ``dead_code_every``) edits the codebook
+    in place before the quantization of a step, identically on every rank: code hits are
+    summed over ranks and replacement latents come from rank 0 (broadcast). Its state
+    (hit counts, step) lives in buffers, so checkpoints and ``--resume`` carry it.
     """
 
-    def __init__(self, tokenizer: nn.Module, stage: TokenizerStageConfig) -> None:
+    def __init__(self, tokenizer: nn.Module, stage: TokenizerStageConfig,
+                 ctx: DistContext | None = None) -> None:
         super().__init__()
         self.tokenizer = tokenizer
         self.stage = stage
+        self.ctx = ctx
+        k = tokenizer.config.codebook_size
+        self.register_buffer("code_hits", torch.zeros(k, dtype=torch.float64))
+        self.register_buffer("upkeep_step", torch.zeros((), dtype=torch.long))
+        self.register_buffer("codes_reset", torch.zeros((), dtype=torch.long))
+
+    def _broadcast(self, tensor: torch.Tensor) -> torch.Tensor:
+        if self.ctx is not None and self.ctx.distributed:
+            import torch.distributed as dist
+
+            dist.broadcast(tensor, src=0)
+        return tensor
+
+    @torch.no_grad()
+    def _reset_codes(self, latents: torch.Tensor, which: torch.Tensor) -> None:
+        """Set codebook rows ``which`` (bool (K,)) to random rows of ``latents`` (N, D)."""
+        n = int(which.sum())
+        if n == 0:
+            return
+        pick = torch.randint(0, latents.shape[0], (n,), device=latents.device)
+        new = self._broadcast(latents[pick].contiguous())
+        self.tokenizer.quantizer.codebook.weight[which] = new.to(
+            self.tokenizer.quantizer.codebook.weight.dtype)
+        self.codes_reset += n
+
+    @torch.no_grad()
+    def _upkeep(self, z: torch.Tensor) -> None:
+        stage = self.stage
+        if not self.training or not (stage.codebook_data_init or stage.dead_code_every):
+            return
+        latents = z.detach().permute(0, 2, 3, 1).reshape(-1, z.shape[1]).float()  # (N, D)
+        k = self.code_hits.numel()
+        if stage.codebook_data_init and int(self.upkeep_step) == 0:
+            self._reset_codes(latents, torch.ones(k, dtype=torch.bool, device=z.device))
+        idx = self.tokenizer.quantizer.nearest(z.detach())
+        hits = torch.bincount(idx.flatten(), minlength=k).double()
+        if self.ctx is not None:
+            self.ctx.all_reduce_sum_(hits)
+        self.code_hits += hits.to(self.code_hits.device)
+        self.upkeep_step += 1
+        every = stage.dead_code_every
+        if every and int(self.upkeep_step) % every == 0:
+            self._reset_codes(latents, (self.code_hits == 0).to(z.device))
+            self.code_hits.zero_()
 
     def forward(self, occ: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        grid = tuple(self.tokenizer.config.grid_shape)
+        tok = self.tokenizer
+        grid = tuple(tok.config.grid_shape)
         if self.stage.crop_xy and tuple(occ.shape[1:]) != grid:
             occ = random_crop(occ, self.stage.crop_xy)
-        out = self.tokenizer(occ)
+        # SceneTokenizer.forward, with the codebook upkeep between encoder and quantizer
+        z = tok.encode_latent(occ)
+        self._upkeep(z)
+        q = tok.quantizer(z)
+        logits = tok.decode(q.codes)
         loss, parts = tokenizer_loss(
-            out.logits, occ.long(), out.vq_loss,
+            logits, occ.long(), q.loss,
             ce_weight=self.stage.ce_weight, lovasz_weight=self.stage.lovasz_weight,
             vq_weight=self.stage.vq_weight, lovasz_max_voxels=self.stage.lovasz_max_voxels,
         )
-        parts["perplexity"] = out.perplexity.detach()
-        parts["usage"] = out.usage.detach()
+        parts["perplexity"] = q.perplexity.detach()
+        parts["usage"] = q.usage.detach()
+        parts["codes_reset"] = self.codes_reset.detach().double()
         return loss, parts
 
 
