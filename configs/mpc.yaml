@@ -6,6 +6,7 @@ dt: 0.1                 # [s] internal step, 0.1 .. 0.25; horizon must be a mult
 safety_margin: 0.1      # [m] hard clearance beyond the disc radius (L1 slack-penalised)
 clearance_buffer: 0.6   # [m] soft clearance beyond the disc radius (quadratic penalty inside it)
 fallback_decel: 6.0     # [m/s^2] braking of the fallback plan (<= -limits.min_accel)
+brake_above_slack: .inf # [m] a plan with more clearance slack is replaced by braking (off)
 lookahead_time: 0.6     # [s] pure-pursuit look-ahead of the reference tracker (initial guess, fallback)
 min_lookahead: 2.0      # [m] minimum pure-pursuit look-ahead distance
 limits:                 # nuScenes Renault Zoe

@@ -84,6 +84,10 @@ _MIN_TRUST_POSITION = 0.05
 _MIN_TRUST_YAW = 0.01
 # [m] largest position change of a step that may count as converged.
 _STEP_TOLERANCE = 0.1
+# A blocked reference: after two QPs the slack [m] stays above _BLOCKED_SLACK and shrinks
+# by less than _BLOCKED_PROGRESS per step -> stop (the conflict is reported as slack).
+_BLOCKED_SLACK = 0.3
+_BLOCKED_PROGRESS = 0.05
 # Consecutive rejected steps after which the current iterate is taken as converged.
 _MAX_REJECTIONS = 2
 # [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
@@ -332,15 +336,20 @@ class OSQPController:
                 break
             u_qp = res.x[self.ix_u : self.ix_s].reshape(self.n, CONTROL_DIM)
             u_new, x_new = saturate_controls(pb.x0, u_qp, cfg.dt, cfg.limits)
-            terms, _ = evaluate_cost(pb, x_new, u_new)
+            terms, slack_new = evaluate_cost(pb, x_new, u_new)
             j_new = sum(terms.values())
             actual = jbar - j_new
             step = float(np.max(np.abs(x_new[:, :2] - xbar[:, :2])))
             converged = (abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance
                          and step < _STEP_TOLERANCE)  # fmt: skip
             if actual > 0:
-                xbar, ubar, jbar = x_new, u_new, j_new
+                stalled = (it >= 2 and slack_new > _BLOCKED_SLACK
+                           and slack - slack_new < _BLOCKED_PROGRESS)  # fmt: skip
+                xbar, ubar, jbar, slack = x_new, u_new, j_new, slack_new
                 rejected = 0
+                if stalled:
+                    status = STATUS_SOLVED  # converging to a conflict: slack reported
+                    break
             if converged:
                 status = STATUS_SOLVED  # no significant change left (either way)
                 break

@@ -133,6 +133,7 @@ class MPCConfig:
     safety_margin: float = 0.1  # [m] hard clearance beyond the disc radius (slack-penalised)
     clearance_buffer: float = 0.6  # [m] soft clearance beyond the radius (>= safety_margin)
     fallback_decel: float = 6.0  # [m/s^2] braking of the fallback, <= -limits.min_accel
+    brake_above_slack: float = math.inf  # [m] replace plans with more slack by braking (off)
     lookahead_time: float = 0.6  # [s] pure-pursuit look-ahead of the reference tracker
     min_lookahead: float = 2.0  # [m] pure-pursuit minimum look-ahead distance
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
@@ -151,6 +152,10 @@ class MPCConfig:
             raise ConfigError(
                 "MPCConfig: expected 0 <= safety_margin <= clearance_buffer, "
                 f"got {self.safety_margin}, {self.clearance_buffer}"
+            )
+        if not self.brake_above_slack >= 0:
+            raise ConfigError(
+                f"MPCConfig.brake_above_slack: expected >= 0, got {self.brake_above_slack}"
             )
         if not 0 < self.fallback_decel <= -self.limits.min_accel:
             raise ConfigError(
@@ -410,7 +415,8 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
     iterate is used when ``candidate_ok`` (it was feasible: finite, zero slack);
     otherwise the reference is tracked by forward simulation, with braking when
     the tracked plan would violate the clearance constraint
-    (``reference_tracking`` / ``reference_braking``).
+    (``reference_tracking`` / ``reference_braking``). Any plan whose slack exceeds
+    ``brake_above_slack`` is replaced by the braking plan (``reference_braking``).
     """
     import time
 
@@ -441,6 +447,10 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
         else:
             fallback = FALLBACK_REFERENCE_BRAKING
     terms, slack_max = evaluate_cost(problem, states, controls)
+    if slack_max > cfg.brake_above_slack and fallback != FALLBACK_REFERENCE_BRAKING:
+        states, controls = track_reference(problem, braking=True)
+        fallback = FALLBACK_REFERENCE_BRAKING
+        terms, slack_max = evaluate_cost(problem, states, controls)
     return MPCResult(
         status=status, success=status == STATUS_SOLVED, states=states, controls=controls,
         waypoints=waypoints_from_states(states, cfg.dt), cost_terms=terms, iterations=iterations,

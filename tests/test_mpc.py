@@ -209,6 +209,19 @@ def test_start_inside_an_obstacle_brakes(controllers, backend):
     assert np.all(np.diff(res.states[:, 3]) <= 1e-12) and res.states[-1, 3] == 0.0
 
 
+def test_blocked_road_brakes_when_asked():
+    # a wall across the whole road 12 m ahead: no free plan exists
+    maps = make_maps([(12.0, 14.0, -9.0, 9.0)])
+    x0 = VehicleState(v=8.0)
+    ctrl = build_controller(dataclasses.replace(CFG, brake_above_slack=0.2), "osqp")
+    res = ctrl.solve(x0, straight_reference(8.0), maps)
+    check_plan(res, x0)
+    assert res.fallback == FALLBACK_REFERENCE_BRAKING
+    assert res.states[-1, 3] == 0.0
+    # full braking from 8 m/s stops in 5.3 m: short of the wall
+    assert res.slack_max == 0.0
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_bad_inputs_raise(controllers, free_maps, backend):
     ctrl = controllers[backend]
