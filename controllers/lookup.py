@@ -41,28 +41,27 @@ class DiscLookup:
     def __call__(self, xy: np.ndarray):
         """Points xy (M, 2) [m] -> sdf (M,), sdf grad (M, 2), offroad (M,), offroad grad (M, 2)."""
         h, w = self.h, self.w
-        u = (xy[:, 0] - self.origin[0]) / self.res - 0.5
-        v = (xy[:, 1] - self.origin[1]) / self.res - 0.5
+        u = (xy[:, 0] - self.origin[0]) * (1.0 / self.res) - 0.5  # continuous cell index
+        v = (xy[:, 1] - self.origin[1]) * (1.0 / self.res) - 0.5
         inside = (u >= -0.5) & (u <= h - 0.5) & (v >= -0.5) & (v <= w - 0.5)
-        u = np.clip(u, 0.0, h - 1.0)
-        v = np.clip(v, 0.0, w - 1.0)
-        i0 = np.minimum(np.floor(u).astype(np.intp), max(h - 2, 0))
-        j0 = np.minimum(np.floor(v).astype(np.intp), max(w - 2, 0))
-        di = np.where(i0 + 1 <= h - 1, w, 0)
-        dj = np.where(j0 + 1 <= w - 1, 1, 0)
-        fu = u - i0
-        fv = v - j0
-        # corner weights (M, 4) in the order 00, 01, 10, 11 and in-map offsets (M, 4)
-        wts = np.stack([(1 - fu) * (1 - fv), (1 - fu) * fv, fu * (1 - fv), fu * fv], axis=1)
+        np.clip(u, 0.0, h - 1.0, out=u)
+        np.clip(v, 0.0, w - 1.0, out=v)
+        i0 = np.minimum(u.astype(np.intp), max(h - 2, 0))  # u >= 0: truncation = floor
+        j0 = np.minimum(v.astype(np.intp), max(w - 2, 0))
+        fu, fv = u - i0, v - j0
+        di, dj = (w if h > 1 else 0), (1 if w > 1 else 0)
+        gu, gv = 1.0 - fu, 1.0 - fv
+        # corner weights (M, 1, 4) in the order 00, 01, 10, 11
+        wts = np.stack([gu * gv, gu * fv, fu * gv, fu * fv], axis=1)[:, None, :]
         cell = i0 * w + j0
-        offs = np.stack([cell, cell + dj, cell + di, cell + di + dj], axis=1)
+        offs = np.stack([cell, cell + dj, cell + di, cell + di + dj], axis=1)  # (M, 4)
 
         def gather(base):
-            idx = base[:, None] + offs  # (M, 4)
-            s = np.einsum("mc,mc->m", self.sdf[idx], wts)
-            g = np.einsum("mcd,mc->md", self.grad[idx], wts)
-            o = np.einsum("mc,mc->m", self.off[idx], wts)
-            og = np.einsum("mcd,mc->md", self.off_grad[idx], wts)
+            idx = base[:, None] + offs
+            s = np.matmul(wts, self.sdf[idx][:, :, None])[:, 0, 0]
+            o = np.matmul(wts, self.off[idx][:, :, None])[:, 0, 0]
+            g = np.matmul(wts, self.grad[idx])[:, 0]
+            og = np.matmul(wts, self.off_grad[idx])[:, 0]
             return s, g, o, og
 
         s, g, o, og = gather(self.base0)
@@ -75,5 +74,5 @@ class DiscLookup:
             o = np.where(take, o1, o)
             og = np.where(take[:, None], og1, og)
         s = np.where(inside, s, self.clip)
-        g = np.where(inside[:, None], g, 0.0)
+        g[~inside] = 0.0
         return s, g, o, og

@@ -242,6 +242,7 @@ class Problem:
 
     def __post_init__(self):
         self._lookup = DiscLookup(self.costmaps, self.disc_times)
+        self._shift_lookup = None
         self._cache_key = None
         self._cache_val = None
 
@@ -370,25 +371,40 @@ def track_reference(problem: Problem, braking: bool = False) -> tuple[np.ndarray
 
 def shifted_guess(problem: Problem, states: np.ndarray, controls: np.ndarray, cost: float
                   ) -> np.ndarray:  # fmt: skip
-    """The lowest-cost of ``states`` (N+1, 5) (cost ``cost``) and copies shifted sideways
-    by ``SHIFTS`` (perpendicular to the heading, ramped in over ``SHIFT_RAMP`` s).
+    """The lowest-cost of ``states`` (N+1, 5) and copies shifted sideways by ``SHIFTS``
+    (perpendicular to the heading, ramped in over ``SHIFT_RAMP`` s).
 
     Breaks the symmetry of an obstacle centred on the path, where the SDF gradient
-    has no lateral component. The shifted copies are not dynamically consistent:
-    they only serve as a linearisation point / initial guess.
+    has no lateral component. A shift moves positions only, so candidates differ in
+    the position-tracking and map terms alone; all candidates are looked up at once.
+    The shifted copies are not dynamically consistent: they only serve as a
+    linearisation point / initial guess. ``cost`` is unused (kept for the callers).
     """
-    t = problem.config.dt * np.arange(states.shape[0])
+    cfg, w, fp = problem.config, problem.config.weights, problem.footprint
+    n = states.shape[0] - 1
+    t = cfg.dt * np.arange(n + 1)
     ramp = np.minimum(t / SHIFT_RAMP, 1.0)
     normal = np.stack([-np.sin(states[:, IYAW]), np.cos(states[:, IYAW])], axis=-1)
-    best, best_cost = states, cost
-    for shift in SHIFTS:
-        cand = states.copy()
-        cand[:, :2] += (shift * ramp)[:, None] * normal
-        terms, _ = evaluate_cost(problem, cand, controls)
-        total = sum(terms.values())
-        if total < best_cost:
-            best, best_cost = cand, total
-    return best
+    shifts = np.asarray((0.0, *SHIFTS))  # (C,) candidate 0 = no shift
+    cands = np.repeat(states[None], shifts.size, axis=0)  # (C, N+1, 5)
+    cands[..., :2] += (shifts[:, None, None] * ramp[None, :, None]) * normal[None]
+    if problem._shift_lookup is None:
+        problem._shift_lookup = DiscLookup(problem.costmaps, np.tile(problem.disc_times,
+                                                                       shifts.size))
+    centers = fp.centers(cands[:, 1:])  # (C, N, D, 2)
+    sdf, _, offd, _ = problem._shift_lookup(centers.reshape(-1, 2))
+    sdf = sdf.reshape(shifts.size, -1)
+    offd = offd.reshape(shifts.size, -1)
+    rad = fp.radius
+    pos_err = np.sum((cands[:, 1:, :2] - problem.ref[None, :, :2]) ** 2, axis=-1)  # (C, N)
+    part = (cfg.dt * w.position * pos_err.sum(-1) + w.terminal * pos_err[:, -1]
+            + cfg.dt * w.clearance * np.sum(np.maximum(0.0, rad + cfg.clearance_buffer - sdf)
+                                            ** 2, axis=-1)
+            + cfg.dt * w.offroad * np.sum(np.maximum(offd, 0.0) ** 2, axis=-1)
+            + w.slack * np.sum(np.maximum(0.0, rad + cfg.safety_margin - sdf), axis=-1)
+            )  # fmt: skip
+    best = int(np.argmin(part))
+    return states if best == 0 else cands[best]
 
 
 def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:
