@@ -99,19 +99,22 @@ def test_transformer_shapes_and_causality(model):
     assert not torch.allclose(logits[:, 4:], logits2[:, 4:], atol=1e-3)
 
 
-def test_incremental_query_path_equals_teacher_forcing(model):
+def test_incremental_steps_equal_teacher_forcing(model):
     tr = model.transformer
     g = torch.Generator().manual_seed(3)
     codes = tr.lookup(torch.randint(0, 32, (1, 5, 4, 4), generator=g))
     ego = tr.encode_ego(torch.randn(1, 5, 2, generator=g), None)
     full_logits, full_ego = tr.forward_codes(codes, ego)
-    cache = tr.kv_path(codes[:, :1], ego[:, :1], 0)
-    for t in range(5):
-        if t:
-            cache = cache.extend(tr.kv_path(codes[:, t:t + 1], ego[:, t:t + 1], t))
-        logits, e = tr.query_path(codes[:, t:t + 1], ego[:, t:t + 1], t, cache)
+    cache = tr.kv_path(codes[:, :2], ego[:, :2], 0)  # history keys/values, batched
+    one = tr.kv_path(codes[:, 2:3], ego[:, 2:3], 2)
+    for t in range(2, 5):
+        logits, e, cache = tr.step(codes[:, t:t + 1], ego[:, t:t + 1], t, cache)
+        assert cache.length == t + 1
         assert torch.allclose(logits, full_logits[:, t:t + 1], atol=1e-5)
         assert torch.allclose(e, full_ego[:, t:t + 1], atol=1e-5)
+        if t == 2:  # step's keys/values of frame 2 = the key/value path alone
+            k_step, k_alone = cache.scene[0][0][0][:, :, 2:3], one.scene[0][0][0]
+            assert torch.allclose(k_step, k_alone, atol=1e-6)
 
 
 @pytest.mark.parametrize("with_command", [True, False])
@@ -184,3 +187,15 @@ def test_config_validation():
         OccWorldConfig(tokenizer=TokenizerConfig(latent_dim=64))
     with pytest.raises(ValueError, match="num_heads"):
         dataclasses.replace(TransformerConfig(), num_heads=7)
+
+
+def test_bf16_autocast_is_opt_in(model):
+    occ, disp, cmd = inputs(b=1)
+    fp32 = Forecaster(model).forecast(occ, disp, cmd, steps=2, return_logits=True)
+    bf16 = Forecaster(model, autocast_dtype=torch.bfloat16).forecast(occ, disp, cmd, steps=2,
+                                                                    return_logits=True)
+    assert fp32.code_logits.dtype == torch.float32 and bf16.code_logits.dtype == torch.float32
+    assert bf16.occ.shape == fp32.occ.shape and bf16.disp.dtype == torch.float32
+    assert torch.allclose(bf16.disp_modes, fp32.disp_modes, atol=0.1)
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        Forecaster(model, autocast_dtype=torch.float64)

@@ -1,8 +1,8 @@
 """Autoregressive occupancy + ego forecasts from an :class:`OccWorld` model.
 
 The :class:`Forecaster` encodes only the history frames, computes the key/value
-path of each frame once (:class:`worldmodel.transformer.KVCache`) and runs the
-query path of one frame per step, feeding back the argmax code of every latent
+path of each frame once (:class:`worldmodel.transformer.KVCache`) and runs both
+paths of one frame per step, feeding back the argmax code of every latent
 position and the displacement of the selected command mode, as the published
 evaluation does. ``use_cache=False`` recomputes every frame at every step (the
 reference's procedure); both give the same outputs.
@@ -18,7 +18,7 @@ from torch import Tensor
 from occplan.errors import DataError
 from worldmodel.config import DISP_DIM, NUM_COMMANDS
 from worldmodel.model import OccWorld
-from worldmodel.transformer import DEFAULT_COMMAND, check_ego_inputs, default_command
+from worldmodel.transformer import DEFAULT_COMMAND, KVCache, check_ego_inputs, default_command
 
 
 @dataclass
@@ -65,9 +65,16 @@ class Forecaster:
     Device and dtype come from the model's parameters; inputs are moved there.
     """
 
-    def __init__(self, model: OccWorld, use_cache: bool = True):
+    def __init__(self, model: OccWorld, use_cache: bool = True,
+                 autocast_dtype: torch.dtype | None = None):
+        """``autocast_dtype=torch.bfloat16``: opt-in mixed precision (faster on CPUs with
+        AMX; outputs are then NOT those of the fp32 model). Default None: plain fp32."""
         self.model = model.eval()
         self.use_cache = use_cache
+        if autocast_dtype not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, "
+                             f"got {autocast_dtype}")
+        self.autocast_dtype = autocast_dtype
 
     @property
     def device(self) -> torch.device:
@@ -110,6 +117,18 @@ class Forecaster:
         """
         steps = self.model.config.num_future if steps is None else steps
         self.check_inputs(history_occ, history_disp, command, steps)
+        if self.autocast_dtype is None:
+            return self._rollout(history_occ, history_disp, command, steps, return_logits)
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype):
+            fc = self._rollout(history_occ, history_disp, command, steps, return_logits)
+        for name in ("disp", "disp_modes", "logits", "code_logits"):
+            value = getattr(fc, name)
+            if value is not None:
+                setattr(fc, name, value.float())
+        return fc
+
+    def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
+                 command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
         model = self.model
         dev = self.device
         dtype = next(model.parameters()).dtype
@@ -132,12 +151,14 @@ class Forecaster:
         ego = tr.encode_ego(disp, cmd) if use_ego else None
 
         step_logits, step_idx, step_modes = [], [], []
-        cache = tr.kv_path(codes, ego, 0) if self.use_cache else None
+        cache = KVCache()
+        if self.use_cache and t_hist > 1:  # keys/values of all history frames but the last
+            cache = tr.kv_path(codes[:, :-1], ego[:, :-1] if use_ego else None, 0)
         q_codes, q_ego = codes[:, -1:], (ego[:, -1:] if use_ego else None)
         for step in range(steps):
             t = t_hist - 1 + step  # absolute index of the query frame
-            if self.use_cache:
-                logits, ego_out = tr.query_path(q_codes, q_ego, t, cache)
+            if self.use_cache:  # keys/values of frame t, then its query path
+                logits, ego_out, cache = tr.step(q_codes, q_ego, t, cache)
             else:
                 logits, ego_out = tr.forward_codes(codes, ego)
                 logits, ego_out = logits[:, -1:], (ego_out[:, -1:] if use_ego else None)
@@ -153,9 +174,7 @@ class Forecaster:
                 new_ego = tr.encode_ego(sel, future_cmd)
             if step == steps - 1:
                 break
-            if self.use_cache:
-                cache = cache.extend(tr.kv_path(new_codes, new_ego, t + 1))
-            else:
+            if not self.use_cache:
                 codes = torch.cat([codes, new_codes], 1)
                 ego = torch.cat([ego, new_ego], 1) if use_ego else None
             q_codes, q_ego = new_codes, new_ego

@@ -11,8 +11,9 @@ Every frame t carries two streams:
 
 Because the key/value path of a frame never sees another frame, its keys and
 values are computed once per frame and cached (:class:`KVCache`); an
-autoregressive step runs the query path of one frame only. Teacher forcing runs
-both paths over all T frames with a causal mask; both are the same code.
+autoregressive step (:meth:`WorldTransformer.step`) runs both paths of the one
+new frame. Teacher forcing is the same ``step`` over all T frames at once with a
+causal mask.
 
 Shape letters: B batch, T frames, H W latent plane, C channels, K codes, E ego width.
 """
@@ -222,12 +223,8 @@ class KVCache:
         if not self.scene:
             return other
 
-        def cat_kv(x, y):  # None where an ablation removed the attention
-            return None if x is None else (torch.cat([x[0], y[0]], 2), torch.cat([x[1], y[1]], 2))
-
         def cat(a, b):
-            return [[cat_kv(x, y) for x, y in zip(sa, sb, strict=True)]
-                    for sa, sb in zip(a, b, strict=True)]
+            return [_extend(sa, sb) for sa, sb in zip(a, b, strict=True)]
 
         return KVCache(cat(self.scene, other.scene), cat(self.ego, other.ego),
                        self.length + other.length)
@@ -335,46 +332,69 @@ class WorldTransformer(nn.Module):
                     ego = stage.ego_mlp(ego)
         return cache
 
-    def query_path(self, codes: Tensor, ego: Tensor | None, t0: int,
-                   cache: KVCache) -> tuple[Tensor, Tensor | None]:
-        """Predict frames t0+1 .. t0+T from query frames t0 .. t0+T-1 (codes (B, T, C, H, W),
-        ego tokens (B, T, E)) attending to ``cache`` (frames 0 .. t0+T-1).
+    def step(self, codes: Tensor, ego: Tensor | None, t0: int,
+             cache: KVCache) -> tuple[Tensor, Tensor | None, KVCache]:
+        """Frames t0 .. t0+T-1 (codes (B, T, C, H, W), ego tokens (B, T, E)) given ``cache``
+        of frames 0 .. t0-1: append their keys/values and run their query path.
 
-        Returns code logits (B, T, K, H, W) and ego outputs (B, T, E) (None without ego).
+        Equivalent to the key/value path of these frames, appended to ``cache``, then their
+        query path (attending causally to the whole cache), with the per-frame
+        blocks that both paths share (spatial blocks, resampling, ego MLPs) run as one batch.
+        Returns code logits (B, T, K, H, W), ego outputs (B, T, E) and the extended cache.
         """
         b, t = codes.shape[:2]
         self._check_time(t0 + t)
-        if cache.length != t0 + t:
-            raise ValueError(f"cache holds {cache.length} frames, expected {t0 + t}")
-        x = codes + self.time_embed.weight[t0 + 1:t0 + t + 1, :, None, None]
-        x = rearrange(x, "b t c h w -> (b t) c h w")
+        if cache.length != t0:
+            raise ValueError(f"cache holds {cache.length} frames, expected {t0}")
+        emb = self.time_embed.weight
+        x = torch.cat([codes + emb[t0 + 1:t0 + t + 1, :, None, None],  # query path
+                       codes + emb[t0:t0 + t, :, None, None]])  # key/value path
+        x = rearrange(x, "pb t c h w -> (pb t) c h w")  # (2*B*T, C, H, W): queries first
+        nq = b * t
+        e = None
         if ego is not None:
-            ego = ego + self.ego_time_embed.weight[t0 + 1:t0 + t + 1]
+            eemb = self.ego_time_embed.weight
+            e = torch.cat([ego + eemb[t0 + 1:t0 + t + 1], ego + eemb[t0:t0 + t]])  # (2B, T, E)
+        out = KVCache(length=t0 + t)
+        old_scene = cache.scene or [None] * (2 * len(self.down_stages))
+        old_ego = cache.ego or [None] * (2 * len(self.down_stages))
         skips, ego_skips = [], []
         n_down = len(self.down_stages)
         for s, stage in enumerate(self.down_stages):
-            if ego is not None:
-                ego = self._ego_layers(stage, ego, cache.ego[s], t0, x)
-                ego = stage.ego_mlp(ego)
-                ego_skips.append(ego)
-            x = self._scene_layers(stage, x, cache.scene[s], t0, b)
+            if e is not None:
+                kvs = _extend(old_ego[s], [layer.temporal.project_kv(e[b:]) if layer.temporal
+                                           else None for layer in stage.ego])
+                out.ego.append(kvs)
+                eq = self._ego_layers(stage, e[:b], kvs, t0, x[:nq])
+                e = stage.ego_mlp(torch.cat([eq, e[b:]]))
+                ego_skips.append(e)
+            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b))
+            out.scene.append(kvs)
+            x = torch.cat([self._scene_layers(stage, x[:nq], kvs, t0, b), x[nq:]])
             x = stage.spatial(x)
             skips.append(x)
             x = stage.down(x)
         x = self.mid(x)
-        if ego is not None:
-            ego = self.ego_mid(ego)
+        if e is not None:
+            e = self.ego_mid(e)
+        last = len(self.up_stages) - 1
         for i, stage in enumerate(self.up_stages):
             s = n_down + i
             x = up_and_concat(stage, x, skips.pop())
-            x = self._scene_layers(stage, x, cache.scene[s], t0, b)
-            if ego is not None:
-                ego = torch.cat([stage.ego_up(ego), ego_skips.pop()], dim=-1)
-                ego = self._ego_layers(stage, ego, cache.ego[s], t0, x)
-                ego = stage.ego_mlp(ego)
-            x = stage.spatial(x)
+            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b))
+            out.scene.append(kvs)
+            xq = self._scene_layers(stage, x[:nq], kvs, t0, b)
+            if e is not None:
+                e = torch.cat([stage.ego_up(e), ego_skips.pop()], dim=-1)
+                kvs = _extend(old_ego[s], [layer.temporal.project_kv(e[b:]) if layer.temporal
+                                           else None for layer in stage.ego])
+                out.ego.append(kvs)
+                eq = self._ego_layers(stage, e[:b], kvs, t0, xq)
+                e = stage.ego_mlp(eq if i == last else torch.cat([eq, e[b:]]))
+            # the key/value path ends at the last stage's attention input
+            x = stage.spatial(xq if i == last else torch.cat([xq, x[nq:]]))
         logits = rearrange(self.conv_out(x), "(b t) k h w -> b t k h w", b=b)
-        return logits, (self.ego_out(ego) if ego is not None else None)
+        return logits, (self.ego_out(e) if e is not None else None), out
 
     def _scene_kv(self, stage, x: Tensor, b: int) -> list[tuple[Tensor, Tensor] | None]:
         tokens = rearrange(x, "(b t) c h w -> (b h w) t c", b=b)
@@ -403,8 +423,8 @@ class WorldTransformer(nn.Module):
     def forward_codes(self, codes: Tensor, ego: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """All-frames pass: codes (B, T, C, H, W), ego tokens (B, T, E) ->
         code logits (B, T, K, H, W), ego outputs (B, T, E); output t predicts frame t+1."""
-        cache = self.kv_path(codes, ego, 0)
-        return self.query_path(codes, ego, 0, cache)
+        logits, ego_out, _ = self.step(codes, ego, 0, KVCache())
+        return logits, ego_out
 
     def forward(self, indices: Tensor, disp: Tensor,
                 command: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
@@ -433,6 +453,14 @@ class WorldTransformer(nn.Module):
         if t > self.config.max_frames:
             raise DataError(f"indices: T={t} exceeds max_frames={self.config.max_frames}")
         check_ego_inputs(disp, command, b, t)
+
+
+def _extend(old: list | None, new: list) -> list:
+    """Concatenate per-layer (k, v) lists along time (None entries: ablated attention)."""
+    if old is None:
+        return new
+    return [None if o is None else (torch.cat([o[0], n[0]], 2), torch.cat([o[1], n[1]], 2))
+            for o, n in zip(old, new, strict=True)]
 
 
 def default_command(batch_shape: tuple[int, ...], like: Tensor) -> Tensor:
