@@ -39,6 +39,7 @@ import osqp
 import scipy.sparse as sp
 
 from controllers.problem import (
+    SLACK_TOLERANCE,
     STATUS_INFEASIBLE_START,
     STATUS_MAX_ITERATIONS,
     STATUS_SOLVED,
@@ -195,8 +196,25 @@ class OSQPController:
         if order.nnz != rows.size:
             raise SolverError("OSQP back end: duplicate entries in the constraint pattern")
         self._perm = order.data.astype(np.int64) - 1  # CSC position -> COO position
+        # COO value buffer: constant entries set here, the others per linearisation
+        sizes = [("A", 13 * n), ("B", 8 * n), ("neg_eye", STATE_DIM * n), ("id", nz),
+                 ("clear", 3 * nd), ("clear_s", nd), ("buf", 3 * nd), ("buf_b", nd),
+                 ("off", 3 * nd), ("off_e", nd), ("lat1", 2 * n), ("lat1_l", n),
+                 ("lat2", 2 * n), ("lat2_l", n)]  # fmt: skip
+        self._val_slices, pos = {}, 0
+        for name, size in sizes:
+            self._val_slices[name] = slice(pos, pos + size)
+            pos += size
+        if pos != rows.size:
+            raise SolverError("OSQP back end: value layout does not match the pattern")
+        self._vals = np.ones(rows.size)
+        self._vals[self._val_slices["neg_eye"]] = -1.0
+        self._vals[self._val_slices["lat1_l"]] = -1.0
+        self._a_r = np.array([p[0] for p in _A_PATTERN])
+        self._a_c = np.array([p[1] for p in _A_PATTERN])
+        self._b_r = np.array([p[0] for p in _B_PATTERN])
+        self._b_c = np.array([p[1] for p in _B_PATTERN])
         self._A = order
-        self._ones_id = np.ones(nz)
         opts = self.config.osqp
         settings = dict(verbose=False, warm_starting=True, polishing=False, rho=opts.qp_rho,
                         max_iter=opts.qp_max_iter, eps_abs=opts.qp_eps, eps_rel=opts.qp_eps,
@@ -211,73 +229,83 @@ class OSQPController:
 
     # --- per iteration --------------------------------------------------------------
 
+    def _bounds_template(self, pb: Problem) -> None:
+        """The parts of l, u that stay fixed during one solve (start state, speed /
+        steering bounds, control bounds, excess >= 0, one-sided rows)."""
+        cfg, lim = self.config, self.config.limits
+        n = self.n
+        lo = np.full(self.m, -_INF)
+        hi = np.full(self.m, _INF)
+        r0 = self.row_id
+        nx = (n + 1) * STATE_DIM
+        xlo = lo[r0 : r0 + nx].reshape(n + 1, STATE_DIM)  # views
+        xhi = hi[r0 : r0 + nx].reshape(n + 1, STATE_DIM)
+        xlo[0] = xhi[0] = pb.x0
+        blo, bhi = reachable_bounds(pb.x0, n, cfg.dt, lim)  # (N, 2) for (v, steer)
+        xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
+        xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
+        lo[r0 + nx : r0 + self.ix_s] = np.tile([lim.min_accel, -lim.max_steer_rate], n)
+        hi[r0 + nx : r0 + self.ix_s] = np.tile([lim.max_accel, lim.max_steer_rate], n)
+        lo[r0 + self.ix_s : r0 + self.nz] = 0.0
+        rl = self.row_lat
+        hi[rl + n : rl + 2 * n] = _INF
+        self._lo0, self._hi0 = lo, hi
+        self._xview = (slice(r0 + STATE_DIM, r0 + nx),)  # rows of states 1..N
+        self._clear_pad = self.footprint.radius + cfg.safety_margin + _QP_MARGIN_PAD
+        self._buf_pad = self.footprint.radius + cfg.clearance_buffer
+
     def _linearise(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, trust: tuple):
         """A values (CSC order), l, u (m,) of the QP around the iterate (states, controls)."""
-        cfg, lim, fp = self.config, self.config.limits, self.footprint
-        n, d, dt = self.n, self.d, cfg.dt
+        lim, fp = self.config.limits, self.footprint
+        n, d, dt = self.n, self.d, self.config.dt
+        nd = n * d
         nxt, Aj, Bj = bicycle_step_jacobians(xbar[:-1], ubar, dt, lim.wheelbase)
-        a_r = [p[0] for p in _A_PATTERN]
-        a_c = [p[1] for p in _A_PATTERN]
-        b_r = [p[0] for p in _B_PATTERN]
-        b_c = [p[1] for p in _B_PATTERN]
+        # A x + B u - f(xbar, ubar): the dynamics rows equal this
         c_aff = (np.einsum("kij,kj->ki", Aj, xbar[:-1]) + np.einsum("kij,kj->ki", Bj, ubar)
-                 - nxt)  # fmt: skip  # A x + B u - f: the dynamics rows equal this
+                 - nxt)  # fmt: skip
         sdf, grad, offd, offg, _ = pb.fields(xbar)  # (N, D), (N, D, 2), ...
         yaw = xbar[1:, IYAW][:, None]
         off = fp.offsets[None, :]
         dcx, dcy = -off * np.sin(yaw), off * np.cos(yaw)  # d centre / d yaw (N, D)
-        g_yaw = grad[..., 0] * dcx + grad[..., 1] * dcy
-        o_yaw = offg[..., 0] * dcx + offg[..., 1] * dcy
-        gcoef = np.stack([grad[..., 0], grad[..., 1], g_yaw], axis=-1).reshape(-1, 3)  # (ND, 3)
-        ocoef = np.stack([offg[..., 0], offg[..., 1], o_yaw], axis=-1).reshape(-1, 3)
-        xyz = np.repeat(xbar[1:, [IX, IY, IYAW]], d, axis=0)  # (ND, 3)
-        g_aff = np.sum(gcoef * xyz, axis=1) - sdf.ravel()  # g_lin = gcoef . x - g_aff
-        o_aff = np.sum(ocoef * xyz, axis=1) - offd.ravel()
+        gcoef = np.empty((n, d, 3))
+        gcoef[..., :2] = grad
+        gcoef[..., 2] = grad[..., 0] * dcx + grad[..., 1] * dcy
+        ocoef = np.empty((n, d, 3))
+        ocoef[..., :2] = offg
+        ocoef[..., 2] = offg[..., 0] * dcx + offg[..., 1] * dcy
+        xyz = xbar[1:, None, :3]  # (N, 1, 3) x, y, yaw
+        g_aff = (np.sum(gcoef * xyz, axis=-1) - sdf).ravel()  # g_lin = gcoef . x - g_aff
+        o_aff = (np.sum(ocoef * xyz, axis=-1) - offd).ravel()
         v, st = xbar[1:, IV], xbar[1:, ISTEER]
         tn = np.tan(st)
-        lat = v * v * tn / lim.wheelbase
         lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
-        l_aff = lv * v + ls * st - lat
-        ones_nd, ones_n = np.ones(n * d), np.ones(n)
-        lat_coef = np.stack([lv, ls], axis=-1).ravel()
-        vals = np.concatenate([
-            Aj[:, a_r, a_c].ravel(), Bj[:, b_r, b_c].ravel(), -np.ones(n * STATE_DIM),
-            self._ones_id,
-            gcoef.ravel(), ones_nd, gcoef.ravel(), ones_nd, -ocoef.ravel(), ones_nd,
-            lat_coef, -ones_n, lat_coef, ones_n,
-        ])  # fmt: skip
+        l_aff = lv * v + ls * st - v * v * tn / lim.wheelbase
+
+        vals, sl = self._vals, self._val_slices
+        vals[sl["A"]] = Aj[:, self._a_r, self._a_c].ravel()
+        vals[sl["B"]] = Bj[:, self._b_r, self._b_c].ravel()
+        g = gcoef.ravel()
+        vals[sl["clear"]] = g
+        vals[sl["buf"]] = g
+        vals[sl["off"]] = -ocoef.ravel()
+        lat = np.stack([lv, ls], axis=-1).ravel()
+        vals[sl["lat1"]] = lat
+        vals[sl["lat2"]] = lat
         Ax = vals[self._perm]
 
-        lo = np.empty(self.m)
-        hi = np.empty(self.m)
-        nd = n * d
+        lo, hi = self._lo0.copy(), self._hi0.copy()
         lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
-        # identity rows: variable bounds
-        r0 = self.row_id
-        xlo = np.full((n + 1, STATE_DIM), -_INF)
-        xhi = np.full((n + 1, STATE_DIM), _INF)
-        xlo[0] = xhi[0] = pb.x0
+        xlo = lo[self._xview].reshape(n, STATE_DIM)
+        xhi = hi[self._xview].reshape(n, STATE_DIM)
         tp, ty = trust
-        xlo[1:, IX], xhi[1:, IX] = xbar[1:, IX] - tp, xbar[1:, IX] + tp
-        xlo[1:, IY], xhi[1:, IY] = xbar[1:, IY] - tp, xbar[1:, IY] + tp
-        xlo[1:, IYAW], xhi[1:, IYAW] = xbar[1:, IYAW] - ty, xbar[1:, IYAW] + ty
-        blo, bhi = self._bounds  # (N, 2) for (v, steer)
-        xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
-        xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
-        nx = (n + 1) * STATE_DIM
-        lo[r0 : r0 + nx], hi[r0 : r0 + nx] = xlo.ravel(), xhi.ravel()
-        ulo = np.tile([lim.min_accel, -lim.max_steer_rate], n)
-        uhi = np.tile([lim.max_accel, lim.max_steer_rate], n)
-        lo[r0 + nx : r0 + self.ix_s], hi[r0 + nx : r0 + self.ix_s] = ulo, uhi
-        lo[r0 + self.ix_s : r0 + self.nz], hi[r0 + self.ix_s : r0 + self.nz] = 0.0, _INF
-        rad = fp.radius
-        lo[self.row_clear : self.row_clear + nd] = rad + cfg.safety_margin + _QP_MARGIN_PAD + g_aff
-        lo[self.row_buf : self.row_buf + nd] = rad + cfg.clearance_buffer + g_aff
+        xlo[:, :2], xhi[:, :2] = xbar[1:, :2] - tp, xbar[1:, :2] + tp
+        xlo[:, IYAW], xhi[:, IYAW] = xbar[1:, IYAW] - ty, xbar[1:, IYAW] + ty
+        lo[self.row_clear : self.row_clear + nd] = self._clear_pad + g_aff
+        lo[self.row_buf : self.row_buf + nd] = self._buf_pad + g_aff
         lo[self.row_off : self.row_off + nd] = -o_aff
-        hi[self.row_clear : self.row_lat] = _INF
         rl = self.row_lat
-        lo[rl : rl + n], hi[rl : rl + n] = -_INF, lim.max_lateral_accel + l_aff
-        lo[rl + n : rl + 2 * n], hi[rl + n : rl + 2 * n] = -lim.max_lateral_accel + l_aff, _INF
+        hi[rl : rl + n] = lim.max_lateral_accel + l_aff
+        lo[rl + n : rl + 2 * n] = -lim.max_lateral_accel + l_aff
         return Ax, lo, hi
 
     def _q(self, pb: Problem) -> np.ndarray:
@@ -306,7 +334,7 @@ class OSQPController:
         pb = make_problem(cfg, self.footprint, initial_state, reference, costmaps)
         if initial_start_blocked(pb):
             return finalize(pb, STATUS_INFEASIBLE_START, None, 0, t0, False)
-        self._bounds = reachable_bounds(pb.x0, self.n, cfg.dt, cfg.limits)
+        self._bounds_template(pb)
         if warm_start is not None and warm_start.controls.shape == (self.n, CONTROL_DIM):
             ubar, xbar = saturate_controls(pb.x0, warm_start.controls, cfg.dt, cfg.limits)
         else:
@@ -340,9 +368,12 @@ class OSQPController:
             j_new = sum(terms.values())
             actual = jbar - j_new
             step = float(np.max(np.abs(x_new[:, :2] - xbar[:, :2])))
-            converged = (abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance
-                         and step < _STEP_TOLERANCE)  # fmt: skip
-            if actual > 0:
+            small = abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance
+            converged = small and step < _STEP_TOLERANCE
+            # never trade a collision-free iterate for a colliding one at about the same cost
+            keep_feasible = small and slack <= SLACK_TOLERANCE < slack_new
+            accepted = actual > 0 and not keep_feasible
+            if accepted:
                 stalled = (it >= 2 and slack_new > _BLOCKED_SLACK
                            and slack - slack_new < _BLOCKED_PROGRESS)  # fmt: skip
                 xbar, ubar, jbar, slack = x_new, u_new, j_new, slack_new
@@ -350,10 +381,10 @@ class OSQPController:
                 if stalled:
                     status = STATUS_SOLVED  # converging to a conflict: slack reported
                     break
-            if converged:
+            if converged or keep_feasible:
                 status = STATUS_SOLVED  # no significant change left (either way)
                 break
-            if actual <= 0:
+            if not accepted:
                 rejected += 1
                 if rejected >= _MAX_REJECTIONS or (trust[0] <= _MIN_TRUST_POSITION
                                                    and trust[1] <= _MIN_TRUST_YAW):  # fmt: skip
