@@ -209,3 +209,21 @@ def test_dataset_writing_is_idempotent_and_complete(tmp_path):
         lidar2ego_matrix(),
         atol=1e-9,
     )
+
+
+def _occupied_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    p, g = pred != FREE, gt != FREE
+    return float((p & g).sum() / (p | g).sum())
+
+
+def test_ego_motion_explains_most_of_the_change(synthetic_data):
+    """Warping the current frame with the GT ego motion beats Copy & Paste clearly (3 s ahead)."""
+    from occplan.data.dataset import WindowDataset
+    from occplan.data.types import warp_occupancy
+
+    ds = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)
+    for i in (0, len(ds) - 1):
+        s = ds[i]
+        cur, gt = s.history_occ[-1], s.future_occ[-1]
+        warped = warp_occupancy(cur, s.future_poses[-1])
+        assert _occupied_iou(warped, gt) > _occupied_iou(cur, gt) + 0.1
