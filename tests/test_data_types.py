@@ -67,6 +67,8 @@ def test_relative_pose_and_warp_points_agree():
     pose = EgoPose(b)
     assert pose.yaw == pytest.approx(0.5) and np.allclose(pose.xy, [104.0, 53.0])
     np.testing.assert_allclose(EgoPose(a).relative_to(pose), T_b_a)
+    c, si = np.cos(0.5), np.sin(0.5)
+    np.testing.assert_allclose(pose.se2(), [[c, -si, 104.0], [si, c, 53.0], [0, 0, 1]], atol=1e-12)
 
 
 def test_warp_occupancy_moves_a_voxel_by_the_ego_motion():

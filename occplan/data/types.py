@@ -27,7 +27,13 @@ from occplan.constants import (
     VOXEL_SIZE,
 )
 from occplan.errors import DataError
-from occplan.geometry import invert_se3, pose_matrix, transform_points, voxel_centers
+from occplan.geometry import (
+    invert_se3,
+    pose_matrix,
+    se3_to_se2,
+    transform_points,
+    voxel_centers,
+)
 
 FRAMES: tuple[str, ...] = ("ego", "lidar", "global")
 
@@ -82,6 +88,10 @@ class EgoPose:
     def yaw(self) -> float:
         """Global heading [rad] of the ego x axis."""
         return float(np.arctan2(self.ego2global[1, 0], self.ego2global[0, 0]))
+
+    def se2(self) -> np.ndarray:
+        """The pose projected on the ground plane: (3, 3) SE(2) T_global_ego."""
+        return se3_to_se2(self.ego2global)
 
     def relative_to(self, other: EgoPose) -> np.ndarray:
         """T_other_self (4, 4): maps points in this ego frame into ``other``'s ego frame."""
