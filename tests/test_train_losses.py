@@ -127,3 +127,20 @@ def test_worldmodel_loss_modes():
     assert all_parts["disp_l2"].item() == pytest.approx(6.0)  # 1 + 5 + 0
     assert one_parts["disp_l2"].item() == pytest.approx(5.0)  # the commanded (left) mode
     assert all_parts["code_acc"].item() == pytest.approx(0.5)
+
+
+def test_enet_class_weights_and_weighted_ce():
+    from worldmodel.train.losses import enet_class_weights
+
+    counts = torch.tensor([98.0, 2.0, 0.0])  # frequencies 0.98, 0.02, 0
+    w = enet_class_weights(counts)
+    expected = [1 / torch.log(torch.tensor(1.02 + f)).item() for f in (0.98, 0.02, 0.0)]
+    assert torch.allclose(w, torch.tensor(expected), rtol=1e-6)
+    assert w[1] > w[0]  # the rare class weighs more
+    gen = torch.Generator().manual_seed(1)
+    logits = torch.randn(1, 3, 2, 2, 1, generator=gen)
+    occ = torch.tensor([[[[0], [1]], [[0], [2]]]])
+    _, parts = tokenizer_loss(logits, occ, torch.tensor(0.0), 1.0, 0.0, 0.0, class_weights=w)
+    nll = -logits.log_softmax(1).gather(1, occ[:, None]).squeeze(1)  # (1, 2, 2, 1)
+    wv = w[occ]
+    assert parts["ce"].item() == pytest.approx(((nll * wv).sum() / wv.sum()).item(), rel=1e-6)

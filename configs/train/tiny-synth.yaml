@@ -16,8 +16,10 @@ tokenizer:
   crop_xy: 96
   codebook_data_init: true    # codes start as encoder latents (the uniform init collapsed)
   dead_code_every: 20         # codes unused for 20 steps restart at random latents
+  class_weighting: enet       # unweighted CE reconstructed no object (recon mIoU 22 %)
+  class_weight_frames: 200
   loop:
-    max_steps: 600
+    max_steps: 700
     batch_size: 1
     log_every: 10
     checkpoint_every: 25
@@ -34,7 +36,7 @@ worldmodel:
   disp_all_modes: true
   max_train_scenes: 8         # first 8 scenes of the split (token cache: 240 frames, 160 windows)
   loop:
-    max_steps: 200
+    max_steps: 150
     batch_size: 1
     log_every: 5
     checkpoint_every: 10

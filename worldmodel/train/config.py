@@ -88,6 +88,11 @@ class TokenizerStageConfig:
     # no latent chose during those steps are reset to random latents of the batch.
     codebook_data_init: bool = False
     dead_code_every: int = 0  # 0 = never reset unused codes
+    # Cross-entropy class weights: "none" (the paper) or "enet", w_c = 1 / ln(1.02 + f_c)
+    # with f_c the class frequency over up to class_weight_frames training frames
+    # (spread evenly over the split), which lifts small objects against free space.
+    class_weighting: Literal["none", "enet"] = "none"
+    class_weight_frames: int = 200
 
     def __post_init__(self) -> None:
         if self.dead_code_every < 0:

@@ -86,6 +86,7 @@ def tokenizer_loss(
     vq_weight: float,
     lovasz_max_voxels: int = 0,
     generator: torch.Generator | None = None,
+    class_weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Stage-1 objective: ``ce_weight * CE + lovasz_weight * Lovasz + vq_weight * VQ``.
 
@@ -96,11 +97,13 @@ def tokenizer_loss(
         lovasz_max_voxels: when > 0, the Lovasz term uses this many voxels per
             sample drawn without replacement (``generator`` makes it reproducible);
             the cross-entropy always uses every voxel.
+        class_weights: (C,) cross-entropy weight per class (None = uniform); the
+            weighted mean divides by the summed weights of the voxels, as torch does.
 
     Returns:
         (total loss, detached parts ``{"ce", "lovasz", "vq"}``).
     """
-    ce = F.cross_entropy(logits.float(), occ)
+    ce = F.cross_entropy(logits.float(), occ, weight=class_weights)
     probs = logits.float().softmax(dim=1)
     if lovasz_max_voxels > 0 and lovasz_max_voxels < occ[0].numel():
         batch, num_classes = probs.shape[:2]
@@ -164,3 +167,12 @@ def worldmodel_loss(
     total = code_weight * code_ce + disp_weight * disp_l2
     parts = {"code_ce": code_ce.detach(), "disp_l2": disp_l2.detach(), "code_acc": code_acc}
     return total, parts
+
+
+ENET_C = 1.02  # ENet class-weighting constant: w_c = 1 / ln(ENET_C + frequency_c)
+
+
+def enet_class_weights(counts: torch.Tensor) -> torch.Tensor:
+    """(C,) voxel counts per class -> (C,) weights ``1 / ln(1.02 + f_c)`` (Paszke et al. 2016)."""
+    freq = counts.double() / counts.sum().clamp_min(1)
+    return (1.0 / torch.log(ENET_C + freq)).float()

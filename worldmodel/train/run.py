@@ -36,9 +36,11 @@ from worldmodel.train.config import TrainConfig, load_train_config
 from worldmodel.train.distributed import DistContext, init_distributed, shutdown_distributed
 from worldmodel.train.engine import Engine, seed_everything
 from worldmodel.train.frames import FrameDataset, check_frames_match, list_frames
+from worldmodel.train.losses import enet_class_weights
 from worldmodel.train.token_cache import data_fingerprint, load_or_build_token_cache
 from worldmodel.train.tokenizer_stage import (
     TokenizerObjective,
+    class_counts,
     crop_tokenizer,
     evaluate_tokenizer,
 )
@@ -136,7 +138,12 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         # crops train a same-weights tokenizer of the crop size; weights sync back to the model
         trained = crop_tokenizer(model.tokenizer, stage.crop_xy) if stage.crop_xy else (
             model.tokenizer)
-        objective = TokenizerObjective(trained, stage, ctx)
+        weights = None
+        if stage.class_weighting == "enet":
+            counts = class_counts(train_set, model_cfg.tokenizer.num_classes,
+                                  stage.class_weight_frames)
+            weights = enet_class_weights(counts)
+        objective = TokenizerObjective(trained, stage, ctx, class_weights=weights)
         engine = Engine(objective, stage.loop, out, ctx, seed, "tokenizer",
                         show_progress=args.progress, fingerprint={"data_sha256": data_sha})
 
@@ -154,6 +161,8 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         wall = spent + time.perf_counter() - t0
         info = {"stage": "tokenizer", "steps": engine.step, "wall_s": wall,
                 "max_steps": stage.loop.max_steps,
+                "class_weights": None if weights is None else [round(float(w), 4)
+                                                               for w in weights],
                 "train_frames": len(train_set), "val": metrics,
                 "tokenizer_parameters": count_parameters(model.tokenizer)}
         if ctx.is_main:

@@ -61,11 +61,16 @@ class TokenizerObjective(nn.Module):
     """
 
     def __init__(self, tokenizer: nn.Module, stage: TokenizerStageConfig,
-                 ctx: DistContext | None = None) -> None:
+                 ctx: DistContext | None = None,
+                 class_weights: torch.Tensor | None = None) -> None:
         super().__init__()
         self.tokenizer = tokenizer
         self.stage = stage
         self.ctx = ctx
+        if class_weights is not None:
+            self.register_buffer("class_weights", class_weights.float().clone())
+        else:
+            self.class_weights = None
         k = tokenizer.config.codebook_size
         self.register_buffer("code_hits", torch.zeros(k, dtype=torch.float64))
         self.register_buffer("upkeep_step", torch.zeros((), dtype=torch.long))
@@ -124,6 +129,7 @@ class TokenizerObjective(nn.Module):
             logits, occ.long(), q.loss,
             ce_weight=self.stage.ce_weight, lovasz_weight=self.stage.lovasz_weight,
             vq_weight=self.stage.vq_weight, lovasz_max_voxels=self.stage.lovasz_max_voxels,
+            class_weights=self.class_weights,
         )
         parts["perplexity"] = q.perplexity.detach()
         parts["usage"] = q.usage.detach()
@@ -185,3 +191,14 @@ def evaluate_tokenizer(
         "codebook_perplexity": float(perplexity),
         "val_frames": float(n_frames.item()),
     }
+
+
+def class_counts(dataset: Dataset, num_classes: int, max_frames: int) -> torch.Tensor:
+    """(C,) float64 voxel count per class over up to ``max_frames`` frames spread evenly."""
+    n = len(dataset)
+    take = n if max_frames <= 0 or max_frames >= n else max_frames
+    picks = sorted({round(i * (n - 1) / max(take - 1, 1)) for i in range(take)})
+    counts = torch.zeros(num_classes, dtype=torch.float64)
+    for i in picks:
+        counts += torch.bincount(dataset[i].flatten(), minlength=num_classes).double()
+    return counts
