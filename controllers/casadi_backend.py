@@ -38,6 +38,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from controllers.lookup import DiscLookup
 from controllers.problem import (
     STATUS_INFEASIBLE_START,
     STATUS_MAX_ITERATIONS,
@@ -196,6 +197,7 @@ class CasadiController:
         )
         self._ubg = np.concatenate([np.zeros(n_dyn), np.full(n * d, np.inf)])
         self._nx, self._nu = STATE_DIM * (n + 1), CONTROL_DIM * n
+        self._node_lookup = None  # (key, DiscLookup, costmaps kept alive for the key's id)
 
     # --- per solve ------------------------------------------------------------------
 
@@ -220,10 +222,13 @@ class CasadiController:
         # column-major (x index fastest), the order of ca.vec of a (cx, cy) SX matrix
         nodes = np.stack(np.meshgrid(a, b, indexing="xy"), -1).reshape(-1, 2)
         pts = origin[:, None, :] + nodes[None]  # (N, cx * cy, 2), x index fastest
-        t = np.repeat(cfg.step_times, nodes.shape[0])
-        flat = pts.reshape(-1, 2)
-        sdf, _ = pb.costmaps.lookup(t, flat)
-        off, _ = pb.costmaps.offroad_lookup(t, flat)
+        # one fused lookup of both fields (the cost maps' time rule, bilinear; +sdf_clip
+        # outside the map for the SDF, border extension for the off-road distance)
+        key = (nodes.shape[0], id(pb.costmaps))
+        if self._node_lookup is None or self._node_lookup[0] != key:
+            times = np.repeat(cfg.step_times, nodes.shape[0])
+            self._node_lookup = (key, DiscLookup(pb.costmaps, times), pb.costmaps)
+        sdf, _, off, _ = self._node_lookup[1](pts.reshape(-1, 2))
         return np.concatenate([pb.ref.ravel(), sdf, off, origin.ravel(), [spacing]])
 
     def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,

@@ -283,3 +283,40 @@ def test_random_scenes_never_nan(controllers, backend):
         assert all(np.isfinite(v) for v in res.cost_terms.values())
 
     run()
+
+
+def test_spline_reproduces_linear_fields_and_is_smooth():
+    import casadi as ca
+
+    from controllers.casadi_backend import _spline_pair
+
+    cells, spacing, origin = (8, 6), 0.8, (-2.0, 1.0)
+    gx = origin[0] + spacing * np.arange(cells[0])
+    gy = origin[1] + spacing * np.arange(cells[1])
+    nx_, ny_ = np.meshgrid(gx, gy, indexing="xy")  # x index fastest, as the back end stores it
+    lin = (0.7 * nx_ - 1.3 * ny_ + 2.0).ravel()
+    quad = (0.2 * nx_**2 + 0.1 * nx_ * ny_).ravel()
+    px, py = ca.MX.sym("px"), ca.MX.sym("py")
+    ca_, cb_ = ca.MX.sym("ca", lin.size), ca.MX.sym("cb", quad.size)
+    a, b = _spline_pair(px, py, origin[0], origin[1], spacing, 0, ca_, cb_, cells)
+    g = ca.Function("f", [px, py, ca_, cb_], [a, b, ca.gradient(a, ca.vertcat(px, py)),
+                                              ca.gradient(b, ca.vertcat(px, py))])  # fmt: skip
+
+    def f(x, y):
+        return g(x, y, lin, quad)
+
+    rng = np.random.default_rng(0)
+    # inside the window's interior (nodes 1 .. n-2) a linear field is reproduced exactly
+    for x, y in zip(rng.uniform(gx[1], gx[-2], 50), rng.uniform(gy[1], gy[-2], 50), strict=True):
+        va, _, ga, _ = (np.asarray(o).ravel() for o in f(x, y))
+        assert abs(va[0] - (0.7 * x - 1.3 * y + 2.0)) < 1e-9
+        np.testing.assert_allclose(ga, [0.7, -1.3], atol=1e-9)
+    # C1 across a node line: gradient of the curved field continuous at x = gx[3]
+    eps = 1e-7
+    left = np.asarray(f(gx[3] - eps, 2.3)[3]).ravel()
+    right = np.asarray(f(gx[3] + eps, 2.3)[3]).ravel()
+    np.testing.assert_allclose(left, right, atol=1e-5)
+    # queries outside the interior are clamped: the value stops changing
+    out1 = float(f(gx[0] - 3.0, 2.3)[0])
+    out2 = float(f(gx[0] - 5.0, 2.3)[0])
+    assert out1 == out2
