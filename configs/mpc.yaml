@@ -42,7 +42,7 @@ osqp:                   # SQP on OSQP
   trust_shrink: 0.5     # radius factor after a rejected step
   tolerance: 0.01       # stop when the cost decrease < tolerance * cost + cost_tolerance
   cost_tolerance: 0.05
-  qp_max_iter: 400      # ADMM iterations per QP
+  qp_max_iter: 150      # ADMM iterations per QP (inexact is fine: steps are checked)
   qp_eps: 0.001         # OSQP eps_abs = eps_rel
   qp_rho: 0.1           # OSQP initial ADMM step (adaptive)
   time_limit: 0.2       # [s] wall time per solve, checked between QPs

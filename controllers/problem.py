@@ -104,7 +104,7 @@ class OSQPOptions:
     trust_shrink: float = 0.5  # factor applied to the radii after a rejected step
     tolerance: float = 1e-2  # stop when the cost decrease < tolerance * cost + cost_tolerance
     cost_tolerance: float = 0.05  # [cost units] absolute part of the stopping test
-    qp_max_iter: int = 400  # ADMM iterations per QP
+    qp_max_iter: int = 150  # ADMM iterations per QP (an inexact QP is fine: steps are checked)
     qp_eps: float = 1e-3  # OSQP eps_abs = eps_rel
     qp_rho: float = 0.1  # OSQP initial ADMM step (adaptive)
     time_limit: float = 0.2  # [s] wall time for the whole solve (checked between QPs)
