@@ -72,6 +72,7 @@ def run(backend: str, problems, config: MPCConfig, repeat: int) -> dict:
     t_setup = time.perf_counter() - t_setup
     ctrl.solve(*problems[0])  # warm-up (first-call allocations)
     times, cpu, iters, status, fallback, slack, viol = [], [], [], Counter(), Counter(), [], []
+    plans = []
     for x0, ref, maps in problems:
         best, best_cpu = None, np.inf
         for _ in range(repeat):
@@ -82,6 +83,7 @@ def run(backend: str, problems, config: MPCConfig, repeat: int) -> dict:
         res = best
         times.append(res.solve_time)
         cpu.append(best_cpu)
+        plans.append((res.success and res.slack_max == 0.0, res.waypoints[:, :2]))
         iters.append(res.iterations)
         status[res.status] += 1
         fallback[str(res.fallback)] += 1
@@ -102,7 +104,7 @@ def run(backend: str, problems, config: MPCConfig, repeat: int) -> dict:
         "iterations_max": int(it.max()),
         "failure_rate": 1.0 - status["solved"] / n, "status": dict(status),
         "fallback": dict(fallback), "slack_rate": float(np.mean(np.asarray(slack) > 0)),
-        "max_limit_violation": float(max(viol)),
+        "max_limit_violation": float(max(viol)), "_plans": plans,
     }  # fmt: skip
 
 
@@ -137,6 +139,15 @@ def main(argv=None) -> int:
               f"max {r['iterations_max']} | failure rate {100 * r['failure_rate']:.1f} % "
               f"{r['status']} | fallback {r['fallback']} | slack>0 {100 * r['slack_rate']:.1f} % "
               f"| max limit violation {r['max_limit_violation']:.2g}")  # fmt: skip
+    if len(out) == 2:
+        both = [np.abs(a[1] - b[1]).max() for a, b in zip(out[0]["_plans"], out[1]["_plans"],
+                                                        strict=True) if a[0] and b[0]]  # fmt: skip
+        gap = np.asarray(both)
+        print(f"[agreement] both solved collision-free: {gap.size} / {len(problems)}; waypoint "
+              f"gap median {np.median(gap):.3f} m, within 0.3 m: {100 * np.mean(gap < 0.3):.1f} %, "
+              f"max {gap.max():.2f} m (different local optima)")  # fmt: skip
+    for r in out:
+        r.pop("_plans")
     if args.json:
         from occplan.atomic import atomic_write_text
 
