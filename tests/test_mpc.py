@@ -320,3 +320,23 @@ def test_spline_reproduces_linear_fields_and_is_smooth():
     out1 = float(f(gx[0] - 3.0, 2.3)[0])
     out2 = float(f(gx[0] - 5.0, 2.3)[0])
     assert out1 == out2
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_uses_the_map_of_each_step_time(controllers, backend):
+    # a car sits on the path at x 18..22 m for the first second, then has moved off the
+    # road; the ego (8 m/s) reaches x = 18 m only after 2 s: a time-aware plan goes straight
+    occ = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    occ[:, :, _cells(*ROAD, 1), 2] = DRIVEABLE_SURFACE
+    for k in range(2):  # maps at 0.5 s and 1.0 s
+        occ[k, _cells(18.0, 22.0, 0), _cells(-1.0, 1.0, 1), 3:6] = CAR
+    maps = build_costmaps(occ, np.tile(np.eye(4), (6, 1, 1)), CostMapConfig())
+    x0 = VehicleState(v=8.0)
+    res = controllers[backend].solve(x0, straight_reference(8.0), maps)
+    check_plan(res, x0)
+    assert res.success and res.slack_max == 0.0
+    assert np.abs(res.waypoints[:, 1]).max() < 0.1  # no detour
+    # the same car parked for good forces one
+    res_static = controllers[backend].solve(x0, straight_reference(8.0),
+                                            make_maps([(18.0, 22.0, -1.0, 1.0)]))  # fmt: skip
+    assert np.abs(res_static.waypoints[:, 1]).max() > 1.0
