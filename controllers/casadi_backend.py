@@ -54,7 +54,7 @@ from controllers.problem import (
     initial_start_blocked,
     make_problem,
     reachable_bounds,
-    shifted_guess,
+    shifted_start,
     track_reference,
 )
 from controllers.vehicle import (
@@ -248,8 +248,8 @@ class CasadiController:
         else:
             x_init, u_init = track_reference(pb)
             terms, slack = evaluate_cost(pb, x_init, u_init)
-            if slack > 0:
-                x_init = shifted_guess(pb, x_init, u_init, sum(terms.values()))
+            x_init, _, u_init, _, _ = shifted_start(pb, x_init, u_init, sum(terms.values()),
+                                                    slack)  # fmt: skip
         sdf, *_ = pb.fields(x_init)
         s_init = np.maximum(0.0, self.footprint.radius + cfg.safety_margin - sdf)  # (N, D)
         w0 = np.concatenate([x_init.ravel(), u_init.ravel(), s_init.ravel()])

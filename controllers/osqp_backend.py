@@ -54,7 +54,7 @@ from controllers.problem import (
     initial_start_blocked,
     make_problem,
     reachable_bounds,
-    shifted_guess,
+    shifted_start,
     track_reference,
 )
 from controllers.vehicle import (
@@ -83,6 +83,8 @@ _INF = np.inf
 # Trust radii never shrink below these (x, y [m]; yaw [rad]); a rejected step at the floor ends.
 _MIN_TRUST_POSITION = 0.05
 _MIN_TRUST_YAW = 0.01
+# Step fractions tried on the QP's control step, until the true cost decreases.
+_LINE_SEARCH = (1.0, 0.5, 0.25)
 # [m] largest position change of a step that may count as converged.
 _STEP_TOLERANCE = 0.1
 # A blocked reference: after two QPs the slack [m] stays above _BLOCKED_SLACK and shrinks
@@ -90,7 +92,7 @@ _STEP_TOLERANCE = 0.1
 _BLOCKED_SLACK = 0.3
 _BLOCKED_PROGRESS = 0.05
 # Consecutive rejected steps after which the current iterate is taken as converged.
-_MAX_REJECTIONS = 2
+_MAX_REJECTIONS = 3
 # [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
 # tolerance so that the rolled-out plan clears the true margin.
 _QP_MARGIN_PAD = 0.03
@@ -207,6 +209,7 @@ class OSQPController:
             pos += size
         if pos != rows.size:
             raise SolverError("OSQP back end: value layout does not match the pattern")
+        self._z0, self._y0 = np.zeros(nz), np.zeros(m)  # per-solve ADMM start (primal, dual)
         self._vals = np.ones(rows.size)
         self._vals[self._val_slices["neg_eye"]] = -1.0
         self._vals[self._val_slices["lat1_l"]] = -1.0
@@ -344,9 +347,8 @@ class OSQPController:
         # Linearisation point of the first QP: the iterate, or, when it is in conflict,
         # the best of laterally shifted copies (breaks the symmetry of an obstacle
         # centred on the path, where the SDF gradient has no lateral component).
-        x_lin, u_lin = xbar, ubar
-        if slack > 0.0:
-            x_lin = shifted_guess(pb, xbar, ubar, jbar)
+        x_lin, xbar, ubar, jbar, slack = shifted_start(pb, xbar, ubar, jbar, slack)
+        u_lin = ubar
         q = self._q(pb)
         self._solver.update(q=q)
         trust = (opts.trust_position, opts.trust_yaw)
@@ -357,15 +359,27 @@ class OSQPController:
                 break
             Ax, lo, hi = self._linearise(pb, x_lin, u_lin, trust)
             self._solver.update(Ax=Ax, l=lo, u=hi)
+            if it == 0:
+                # ADMM starts from this problem's iterate, not from the previous solve's QP:
+                # a solve does not depend on what was solved before
+                self._z0[: self.ix_u] = x_lin.ravel()
+                self._z0[self.ix_u : self.ix_s] = u_lin.ravel()
+                self._solver.warm_start(x=self._z0, y=self._y0)
             res = self._solver.solve(raise_error=False)
             it += 1
             if res.info.status not in _QP_OK or res.x is None or not np.all(np.isfinite(res.x)):
                 status = STATUS_SOLVER_ERROR
                 break
             u_qp = res.x[self.ix_u : self.ix_s].reshape(self.n, CONTROL_DIM)
-            u_new, x_new = saturate_controls(pb.x0, u_qp, cfg.dt, cfg.limits)
-            terms, slack_new = evaluate_cost(pb, x_new, u_new)
-            j_new = sum(terms.values())
+            # backtracking on the control step: the roll-out of the full QP step may
+            # collide where the linearised model said it would not
+            for alpha in _LINE_SEARCH:
+                u_try = ubar + alpha * (u_qp - ubar)
+                u_new, x_new = saturate_controls(pb.x0, u_try, cfg.dt, cfg.limits)
+                terms, slack_new = evaluate_cost(pb, x_new, u_new)
+                j_new = sum(terms.values())
+                if j_new < jbar:
+                    break
             actual = jbar - j_new
             step = float(np.max(np.abs(x_new[:, :2] - xbar[:, :2])))
             small = abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance

@@ -305,7 +305,8 @@ def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
 # --- reference tracker (initial guess and fallback) -----------------------------------
 
 
-def track_reference(problem: Problem, braking: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def track_reference(problem: Problem, braking: bool = False, ref: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Follow the reference path with the model: pure pursuit + speed control.
 
     Steering: pure pursuit on the reference polyline (start pose + the N step
@@ -319,12 +320,13 @@ def track_reference(problem: Problem, braking: bool = False) -> tuple[np.ndarray
     """
     cfg, lim = problem.config, problem.config.limits
     dt, n, L = cfg.dt, cfg.num_steps, lim.wheelbase
-    path = np.concatenate([problem.x0[None, :2], problem.ref[:, :2]], axis=0)
+    ref_steps = problem.ref if ref is None else ref  # (N, 4) x, y, yaw, v
+    path = np.concatenate([problem.x0[None, :2], ref_steps[:, :2]], axis=0)
     seg = np.diff(path, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     arc = np.concatenate([[0.0], np.cumsum(seg_len)]).tolist()
     px, py = path[:, 0].tolist(), path[:, 1].tolist()
-    ref = problem.ref.tolist()
+    ref = ref_steps.tolist()
     # direction of the straight extension beyond the end (last non-degenerate segment)
     nz = np.flatnonzero(seg_len > 1e-6)
     ext = (seg[nz[-1]] / seg_len[nz[-1]]).tolist() if nz.size else [math.cos(problem.x0[IYAW]),
@@ -405,6 +407,31 @@ def shifted_guess(problem: Problem, states: np.ndarray, controls: np.ndarray, co
             )  # fmt: skip
     best = int(np.argmin(part))
     return states if best == 0 else cands[best]
+
+
+def shifted_start(problem: Problem, states: np.ndarray, controls: np.ndarray, cost: float,
+                  slack: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """A better start for a path in conflict (slack > 0).
+
+    Returns (linearisation point (N+1, 5), states, controls, cost, slack): the
+    linearisation point is the best laterally shifted copy of the states
+    (:func:`shifted_guess`; not dynamically consistent); the iterate is the cheaper
+    of the given one and the model tracking the reference shifted the same way
+    (dynamically consistent). Without a conflict everything is returned unchanged.
+    """
+    if slack <= 0.0:
+        return states, states, controls, cost, slack
+    guess = shifted_guess(problem, states, controls, cost)
+    if guess is states:
+        return states, states, controls, cost, slack
+    ref = problem.ref.copy()
+    ref[:, :2] += guess[1:, :2] - states[1:, :2]  # the chosen shift at each step
+    xs, us = track_reference(problem, ref=ref)
+    terms, sl = evaluate_cost(problem, xs, us)
+    total = sum(terms.values())
+    if total < cost:
+        return guess, xs, us, total, sl
+    return guess, states, controls, cost, slack
 
 
 def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:
