@@ -166,6 +166,16 @@ def test_clears_an_obstacle_on_the_reference(controllers, backend):
     assert np.all(np.abs(res.states[:, 1]) < ROAD[1] - 1.0)
 
 
+def test_back_ends_reach_the_same_cost_around_a_centred_obstacle(controllers):
+    # symmetric scene: both sides are optimal; the shared initial guess picks the same one
+    maps = make_maps([(20.0, 24.0, -1.0, 1.0)])
+    x0 = VehicleState(v=8.0)
+    res = {b: controllers[b].solve(x0, straight_reference(8.0), maps) for b in BACKENDS}
+    c_o, c_c = res["osqp"].total_cost, res["casadi"].total_cost
+    assert all(r.success and r.slack_max == 0.0 for r in res.values())
+    assert abs(c_o - c_c) <= 0.1 * max(c_o, c_c) + 0.5
+
+
 def test_back_ends_agree_on_a_unique_optimum(controllers):
     # obstacle off to one side: a single, clear way around
     maps = make_maps([(20.0, 24.0, 0.5, 2.5)])
