@@ -21,13 +21,15 @@ excess, e the off-road excess and l the lateral-acceleration excess; rows:
 The cost is quadratic with constant Hessian (it depends only on the config),
 so P is set once; the sparsity of A is fixed at setup and only its values
 (``update(Ax=...)``), q, l and u change. The QP's controls are saturated and
-rolled out through the model; the step is accepted if the true cost
-(:func:`controllers.problem.evaluate_cost`) decreases, else the trust region
-shrinks. The solve stops when the cost changes by less than
-``tolerance * cost + cost_tolerance`` with positions moving under 0.1 m, or
-after two rejected steps in a row (status ``solved``), after
-``max_iterations`` QPs (``max_iterations``) or past ``time_limit`` (``time_limit``).
-All linearisation is vectorised numpy.
+rolled out through the model, backtracking on the control step (1, 1/2, 1/4)
+until the true cost (:func:`controllers.problem.evaluate_cost`) decreases; such
+a step is accepted, else the trust region shrinks. The solve stops (status
+``solved``) when the cost changes by less than ``tolerance * cost +
+cost_tolerance`` with positions moving under 0.1 m, when a collision-free
+iterate would be traded for a colliding one of about the same cost, after
+three rejected steps in a row, or when the slack stalls above 0.3 m (a blocked
+reference); else after ``max_iterations`` QPs (``max_iterations``) or past
+``time_limit`` (``time_limit``). All linearisation is vectorised numpy.
 """
 
 from __future__ import annotations
@@ -410,4 +412,6 @@ class OSQPController:
         candidate_ok = it > 0 and status != STATUS_SOLVER_ERROR
         if status == STATUS_SOLVER_ERROR and it > 1:
             candidate_ok = True  # the last accepted iterate predates the failed QP
-        return finalize(pb, status, ubar if it > 0 else None, it, t0, candidate_ok)
+        if it == 0:
+            return finalize(pb, status, None, it, t0, candidate_ok)
+        return finalize(pb, status, ubar, it, t0, candidate_ok, states=xbar)

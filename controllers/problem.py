@@ -450,7 +450,8 @@ def initial_start_blocked(problem: Problem) -> bool:
 
 
 def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,
-             t_start: float, candidate_ok: bool) -> MPCResult:  # fmt: skip
+             t_start: float, candidate_ok: bool, states: np.ndarray | None = None
+             ) -> MPCResult:  # fmt: skip
     """Turn a back end's controls into a checked MPCResult, with the documented fallback.
 
     The controls are saturated and re-simulated (so states always follow the
@@ -460,16 +461,17 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
     the tracked plan would violate the clearance constraint
     (``reference_tracking`` / ``reference_braking``). Any plan whose slack exceeds
     ``brake_above_slack`` is replaced by the braking plan (``reference_braking``).
+    ``states``: the roll-out of ``controls`` when they come out of
+    :func:`saturate_controls` already (skips a second saturation).
     """
     import time
 
     cfg = problem.config
     fallback = None
-    states = None
-    if controls is not None and np.all(np.isfinite(controls)):
+    if states is None and controls is not None and np.all(np.isfinite(controls)):
         controls, states = saturate_controls(problem.x0, controls, cfg.dt, cfg.limits)
-        if not np.all(np.isfinite(states)):
-            states = None
+    if states is not None and not np.all(np.isfinite(states)):
+        states = None
     if status != STATUS_SOLVED:
         if states is not None and candidate_ok:
             terms, slack_max = evaluate_cost(problem, states, controls)
