@@ -178,8 +178,8 @@ def test_windows_agree_with_the_planning_dataset(synthetic_data, protocol):
 
     data = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path, protocol=protocol,
                          load_future_occ=False)
-    windows = build_windows(load_infos(synthetic_data.infos_path), str(synthetic_data.data_root), 5, 6,
-                            protocol)
+    infos = load_infos(synthetic_data.infos_path)
+    windows = build_windows(infos, str(synthetic_data.data_root), 5, 6, protocol)
     assert len(windows) == len(data)
     for i in (0, len(data) // 2, len(data) - 1):
         sample, w = data[i], windows[i]
