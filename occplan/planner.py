@@ -28,6 +28,7 @@ horizon; the lowest score wins, ties going to the mode of the default command
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,24 @@ OCCUPANCY_SOURCES: tuple[str, ...] = ("forecast", "gt", "copy")
 CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
+
+PLANNING_LIMIT_MARGINS = {"max_accel": 1.8, "min_accel": -5.0, "max_lateral_accel": 3.3}
+"""Vehicle limits the planner's MPC plans within [m/s^2], tighter than the vehicle's
+(2.5, -6.0, 4.0 soft). A plan is judged afterwards from its 0.5 s waypoints (the
+evaluation's kinematic-feasibility and comfort checks differentiate them with a 3-point
+Savitzky-Golay filter, whose end-point estimates overshoot the true acceleration by up to
+about 30 %); planning with this margin keeps the sampled plan within the vehicle's limits.
+Measured: without it 83 % of MPC plans passed the check on a synthetic val subset, with
+it 100 % (README, Evaluation)."""
+PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
+
+
+def default_mpc_config() -> MPCConfig:
+    """The MPC configuration the planner uses by default: :class:`controllers.MPCConfig`
+    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS`."""
+    base = MPCConfig()
+    limits = dataclasses.replace(base.limits, **PLANNING_LIMIT_MARGINS)
+    return dataclasses.replace(base, limits=limits, fallback_decel=PLANNING_FALLBACK_DECEL)
 
 
 @dataclass(frozen=True)
@@ -358,7 +377,7 @@ def make_controller(name: str, mpc_config: MPCConfig | None = None):
         return None
     if name not in CONTROLLERS:
         raise DataError(f"controller: {name!r} is not one of {CONTROLLERS}")
-    return build_controller(mpc_config or MPCConfig(), backend=name)
+    return build_controller(mpc_config or default_mpc_config(), backend=name)
 
 
 def resolve_checkpoint(name_or_path: str | Path) -> Path:

@@ -129,7 +129,7 @@ def test_circle_steer_matches_bicycle_geometry():
     # heading estimated from the lidar-point path instead of given: within the lidar
     # mounting bias atan(0.94 / 20) = 2.7 deg (+ discretisation) of the truth
     est = Q.quality_metrics(traj, traj, np.ones(6), history_poses=hp)
-    err = est.kinematics.heading[judged] - th[4:]
+    err = est.kinematics.heading[judged] - th[4:-1]  # judged: now .. the last waypoint but one
     assert np.abs(err).max() < np.radians(4.0)
     assert est.feasible and est.comfortable
 

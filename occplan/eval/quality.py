@@ -35,7 +35,11 @@ derivatives (``scipy.signal.savgol_filter``, polynomial order 2, as nuPlan
 computes them) of the series current state + plan, prefixed by the history
 rear-axle poses when given, so that the first segment is judged against the
 actual current speed. Values are judged from the current time (index of t=0)
-to the end of the plan.
+to the last waypoint but one: the last waypoint has no successor, so its
+derivatives are one-sided extrapolations of the fitted quadratic, which
+overshoot at 0.5 s spacing (an MPC plan whose own lateral acceleration peaked
+at 3.97 m/s^2 read 7.3 m/s^2 there); the segment into the last waypoint still
+enters the centred estimates of the one before.
 """
 
 from __future__ import annotations
@@ -165,8 +169,9 @@ class Kinematics:
     steer_rate: np.ndarray  # (N,) [rad/s], NaN where steer is undefined nearby
 
     def judged(self) -> np.ndarray:
-        """Mask (N,) of the samples judged: now and the plan (t >= 0)."""
-        return self.t >= -1e-9
+        """Mask (N,) of the samples judged: now and the plan (t >= 0), except the last
+        waypoint, whose derivatives are extrapolated (module docstring)."""
+        return (self.t >= -1e-9) & (self.t < self.t[-1] - 1e-9)
 
 
 def plan_kinematics(

@@ -46,6 +46,7 @@ from occplan.planner import (
     Planner,
     PlannerConfig,
     constant_velocity_lidar,
+    default_mpc_config,
     history_yaw_change,
     make_controller,
     resolve_checkpoint,
@@ -77,7 +78,8 @@ class EvalSettings:
     max_samples: int | None = None
     """Evaluate the first N windows only (None: all)."""
     mpc_overrides: dict = field(default_factory=dict)
-    """Overrides of :class:`controllers.MPCConfig` fields (nested dicts), e.g. from ablations."""
+    """Overrides of the planner's :func:`occplan.planner.default_mpc_config` (nested dicts),
+    e.g. from ablations or ``--mpc-config``."""
     planner_overrides: dict = field(default_factory=dict)
     """Overrides of :class:`occplan.planner.PlannerConfig` fields."""
 
@@ -114,7 +116,8 @@ class SampleEvaluator:
         forecaster = Forecaster(model.to(device))
         pcfg = _merge(to_dict(PlannerConfig()), settings.planner_overrides)
         pcfg = from_dict(PlannerConfig, pcfg, "planner")
-        mcfg = from_dict(MPCConfig, _merge(to_dict(MPCConfig()), settings.mpc_overrides), "mpc")
+        mcfg = _merge(to_dict(default_mpc_config()), settings.mpc_overrides)
+        mcfg = from_dict(MPCConfig, mcfg, "mpc")
         self.base = Planner(forecaster, None, pcfg)
         self.mpc = {c: Planner(forecaster, make_controller(c, mcfg), pcfg)
                     for c in settings.controllers if c in MPC_BACKENDS}  # fmt: skip

@@ -64,7 +64,7 @@ class RowScorer:
         return out
 
     def counts(self) -> dict[str, int]:
-        return self.planning.counts() | {"solve.count": self.solves}
+        return self.planning.counts() | self.quality.counts() | {"solve.count": self.solves}
 
 
 def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
