@@ -72,14 +72,26 @@ about 30 %); planning with this margin keeps the sampled plan within the vehicle
 Measured: without it 83 % of MPC plans passed the check on a synthetic val subset, with
 it 100 % (README, Evaluation)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
+PLANNING_SAFETY_MARGIN = 0.5
+"""[m] hard clearance beyond the footprint discs (MPC default 0.1). The published box
+collision rasterises agents and the ego box into 0.5 m cells (corners rounded to cells),
+which inflates both by up to a cell; with 0.1 m, MPC plans that cleared the GT occupancy
+still touched agent boxes in that raster (measured on 60 synthetic val windows: box
+collision avg at t 8.3 % at 0.1 m, 4.4 % at 0.5 m, GT occupancy)."""
+PLANNING_CLEARANCE_BUFFER = 0.8
+"""[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin and
+radius + buffer below the cost maps' sdf_clip, 2.0 m)."""
 
 
 def default_mpc_config() -> MPCConfig:
     """The MPC configuration the planner uses by default: :class:`controllers.MPCConfig`
-    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS`."""
+    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS` and the clearance
+    margins of :data:`PLANNING_SAFETY_MARGIN` / :data:`PLANNING_CLEARANCE_BUFFER`."""
     base = MPCConfig()
     limits = dataclasses.replace(base.limits, **PLANNING_LIMIT_MARGINS)
-    return dataclasses.replace(base, limits=limits, fallback_decel=PLANNING_FALLBACK_DECEL)
+    return dataclasses.replace(base, limits=limits, fallback_decel=PLANNING_FALLBACK_DECEL,
+                               safety_margin=PLANNING_SAFETY_MARGIN,
+                               clearance_buffer=PLANNING_CLEARANCE_BUFFER)
 
 
 @dataclass(frozen=True)
