@@ -36,7 +36,7 @@ worldmodel:
   disp_all_modes: true
   max_train_scenes: 8         # first 8 scenes of the split (token cache: 240 frames, 160 windows)
   loop:
-    max_steps: 150
+    max_steps: 240
     batch_size: 1
     log_every: 5
     checkpoint_every: 10
@@ -44,5 +44,5 @@ worldmodel:
     val_every: 0
     max_val_samples: 8        # val windows spread evenly over the split (CPU time)
     amp: auto
-    optim: {lr: 0.0015, weight_decay: 0.01, warmup_steps: 15, warmup_start_lr: 1.0e-5,
+    optim: {lr: 0.002, weight_decay: 0.01, warmup_steps: 15, warmup_start_lr: 1.0e-5,
             min_lr: 1.0e-5, grad_clip_norm: 35.0}
