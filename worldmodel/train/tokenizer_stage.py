@@ -16,11 +16,11 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from occplan.errors import ConfigError
+from occplan.eval.occupancy import OccupancyMetricAccumulator
 from worldmodel.tokenizer import SceneTokenizer
 from worldmodel.train.config import TokenizerStageConfig
 from worldmodel.train.distributed import DistContext
 from worldmodel.train.losses import tokenizer_loss
-from worldmodel.train.metrics import IoUCounts
 
 STAGE_NAME = "tokenizer"
 
@@ -167,7 +167,7 @@ def evaluate_tokenizer(
     was_training = tokenizer.training
     tokenizer.eval()
     config = tokenizer.config
-    counts = IoUCounts(config.num_classes)
+    counts = OccupancyMetricAccumulator(num_frames=1)  # occplan.eval: the published protocol
     hist = torch.zeros(config.codebook_size, dtype=torch.float64)
     n_frames = torch.zeros(1, dtype=torch.float64)
     loader = DataLoader(shard(dataset, ctx, max_samples), batch_size=batch_size)
@@ -175,18 +175,23 @@ def evaluate_tokenizer(
         occ = occ.to(ctx.device)
         indices, codes = tokenizer.encode(occ)
         pred = tokenizer.decode(codes).argmax(dim=1)  # (B, X, Y, Z)
-        counts.add(pred, occ)
+        for p, g in zip(pred.to(torch.uint8).cpu().numpy(), occ.to(torch.uint8).cpu().numpy(),
+                        strict=True):
+            counts.add(p[None], g[None])
         hist += torch.bincount(indices.flatten().cpu(), minlength=config.codebook_size).double()
         n_frames += occ.shape[0]
-    counts.reduce(ctx)
+    confusion = torch.from_numpy(counts.confusion)
+    ctx.all_reduce_sum_(confusion)
+    counts.confusion = confusion.numpy()
     ctx.all_reduce_sum_(hist)
     ctx.all_reduce_sum_(n_frames)
     tokenizer.train(was_training)
     probs = hist / hist.sum().clamp_min(1.0)
     perplexity = torch.exp(-(probs * probs.clamp_min(1e-12).log()).sum())
+    scores = counts.per_frame(parity=False)  # [%], classes absent from both left out
     return {
-        "recon_miou": counts.miou(),
-        "recon_iou": counts.iou(),
+        "recon_miou": float(scores["miou"][0]) / 100.0,
+        "recon_iou": float(scores["iou"][0]) / 100.0,
         "codebook_usage": float((hist > 0).double().mean()),
         "codebook_perplexity": float(perplexity),
         "val_frames": float(n_frames.item()),
