@@ -34,3 +34,16 @@ def synthetic_data(tmp_path_factory: pytest.TempPathFactory) -> SyntheticData:
     root = tmp_path_factory.mktemp("synthetic_val")
     infos = generate_dataset(root, SYNTH_SCENES, SYNTH_FRAMES, seed=SYNTH_SEED, split="val")
     return SyntheticData(root, infos, SYNTH_SCENES, SYNTH_FRAMES, SYNTH_SEED)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Every test runs torch with one intra-op thread: the tests' tensors are tiny, and on
+    a loaded 2-core machine torch's spinning worker threads made a small convolution 30x
+    slower than one thread (measured: 68 ms vs 2.3 ms)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -15,10 +15,6 @@ MICRO_CONFIG = {
                     "ego_layers": 1, "ego_dim": 8},
 }  # fmt: skip
 
-# One intra-op thread: the tests' tensors are small, and on a loaded 2-core machine torch's
-# spinning worker threads make a small convolution 30x slower than a single thread.
-torch.set_num_threads(1)
-
 
 def write_micro_checkpoint(path, seed: int = 0):
     torch.manual_seed(seed)

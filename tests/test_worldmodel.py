@@ -23,15 +23,6 @@ ROOT = Path(__file__).resolve().parents[1]
 GRID = (16, 16, 4)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one intra-op thread is faster (and fair to a shared 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def small_config(**transformer_overrides) -> OccWorldConfig:
     tok = TokenizerConfig(grid_shape=GRID, class_dim=4, base_channels=8, channel_mult=(1, 2, 4),
                           latent_dim=16, codebook_size=32)

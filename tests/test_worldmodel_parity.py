@@ -29,15 +29,6 @@ GOLDEN = Path(__file__).resolve().parent / "data" / "worldmodel_reference_small.
 TOL = 1e-4  # float32 agreement required by the issue
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one intra-op thread is faster (and fair to a shared 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def golden_config() -> OccWorldConfig:
     tok = TokenizerConfig(grid_shape=(24, 24, 4), class_dim=4, base_channels=8,
                           channel_mult=(1, 2, 4), latent_dim=16, codebook_size=32)
