@@ -177,19 +177,29 @@ def _check_history(history_occ, history_disp, command, history_command):
     disp = np.asarray(history_disp, dtype=np.float64)
     if disp.shape != (NUM_HISTORY, 2) or not np.all(np.isfinite(disp)):
         raise DataError(f"history_disp: expected finite (5, 2) [m], got shape {disp.shape}")
-    cmd_hist = None
-    if command is not None:
-        cmd = np.asarray(command, dtype=np.float32)
-        if cmd.shape != (3,) or not (np.isin(cmd, (0, 1)).all() and cmd.sum() == 1):
-            raise DataError(f"command: expected a (3,) one-hot [right, left, straight], got {cmd}")
-        cmd_hist = np.tile(cmd, (NUM_HISTORY, 1))
-        if history_command is not None:
-            cmd_hist = np.asarray(history_command, dtype=np.float32)
-            if cmd_hist.shape != (NUM_HISTORY, 3):
-                raise DataError(f"history_command: expected (5, 3), got {cmd_hist.shape}")
-            cmd_hist = cmd_hist.copy()
-            cmd_hist[-1] = cmd
-    return occ.astype(np.uint8), disp, cmd_hist
+    return occ.astype(np.uint8), disp, history_commands(command, history_command)
+
+
+def history_commands(command: np.ndarray | None,
+                     history_command: np.ndarray | None = None) -> np.ndarray | None:
+    """The (5, 3) command input of the world model, or None when the command is withheld.
+
+    command: (3,) one-hot [right, left, straight] of the current frame; history_command:
+    (5, 3) commands of the history frames (default: ``command`` tiled); the current frame's
+    row is always ``command``.
+    """
+    if command is None:
+        return None
+    cmd = np.asarray(command, dtype=np.float32)
+    if cmd.shape != (3,) or not (np.isin(cmd, (0, 1)).all() and cmd.sum() == 1):
+        raise DataError(f"command: expected a (3,) one-hot [right, left, straight], got {cmd}")
+    if history_command is None:
+        return np.tile(cmd, (NUM_HISTORY, 1))
+    cmd_hist = np.array(history_command, dtype=np.float32)
+    if cmd_hist.shape != (NUM_HISTORY, 3):
+        raise DataError(f"history_command: expected (5, 3), got {cmd_hist.shape}")
+    cmd_hist[-1] = cmd
+    return cmd_hist
 
 
 class Planner:

@@ -25,7 +25,7 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     from tqdm import tqdm
 
     from occplan.data.dataset import WindowDataset
-    from occplan.planner import Planner, resolve_checkpoint
+    from occplan.planner import Planner, history_commands, resolve_checkpoint
     from worldmodel import Forecaster, load_checkpoint
 
     dataset = WindowDataset(data_root, infos, protocol=protocol, load_future_occ=True)
@@ -35,10 +35,7 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     forecast_acc, copy_acc = OccupancyMetricAccumulator(), OccupancyMetricAccumulator()
     for i in tqdm(range(n), desc="eval-forecast", unit="sample", disable=not progress):
         s = dataset[i]
-        hist_cmd = None
-        if use_command:
-            hist_cmd = np.asarray(s.history_command, dtype=np.float32).copy()
-            hist_cmd[-1] = s.command
+        hist_cmd = history_commands(s.command, s.history_command) if use_command else None
         occ, _ = planner.forecast(np.asarray(s.history_occ), np.asarray(s.history_disp), hist_cmd)
         forecast_acc.add(occ, s.future_occ)
         copy_acc.add(copy_paste_forecast(s.history_occ[-1]), s.future_occ)

@@ -43,6 +43,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
                           source: str | None = None) -> list[Path]:  # fmt: skip
     """Render the BEV figure, the GIF and the forecast strip of one evaluated sample."""
     from occplan.eval.runner import SampleEvaluator, open_dataset
+    from occplan.planner import history_commands
     from occplan.viz import SampleView, TrajectoryView, render_forecast_strip, render_gif
     from occplan.viz import render_sample as render_bev
 
@@ -57,10 +58,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
     evaluator = SampleEvaluator(settings)
     base = evaluator.base
     cmd = sample.command if settings.use_command else None
-    hist_cmd = None
-    if cmd is not None:
-        hist_cmd = np.asarray(sample.history_command, dtype=np.float32).copy()
-        hist_cmd[-1] = cmd
+    hist_cmd = history_commands(cmd, sample.history_command)
     forecast_occ, modes = base.forecast(np.asarray(sample.history_occ),
                                         np.asarray(sample.history_disp, np.float64), hist_cmd)
     source = source or settings.occupancy[0]

@@ -47,6 +47,7 @@ from occplan.planner import (
     PlannerConfig,
     constant_velocity_lidar,
     default_mpc_config,
+    history_commands,
     history_yaw_change,
     make_controller,
     resolve_checkpoint,
@@ -129,7 +130,7 @@ class SampleEvaluator:
         hist_cmd = sample.history_command if s.use_command else None
         occ_hist = np.asarray(sample.history_occ)
         disp = np.asarray(sample.history_disp, dtype=np.float64)
-        forecast_occ, modes = self.base.forecast(occ_hist, disp, _history_command(cmd, hist_cmd))
+        forecast_occ, modes = self.base.forecast(occ_hist, disp, history_commands(cmd, hist_cmd))
         timings = {"forecast": time.perf_counter() - t0}
         default_mode = int(np.argmax(cmd)) if cmd is not None else 2
         yaw_change = history_yaw_change(sample)
@@ -164,16 +165,6 @@ class SampleEvaluator:
 
 def _limit_hit(res) -> bool:
     return (not res.success) or res.fallback is not None or "limit" in str(res.status).lower()
-
-
-def _history_command(cmd, hist_cmd):
-    if cmd is None:
-        return None
-    out = np.tile(np.asarray(cmd, dtype=np.float32), (5, 1))
-    if hist_cmd is not None:
-        out = np.asarray(hist_cmd, dtype=np.float32).copy()
-        out[-1] = cmd
-    return out
 
 
 def _merge(base: dict, overrides: dict) -> dict:
