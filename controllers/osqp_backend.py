@@ -5,31 +5,37 @@ consistent roll-out of the current controls), the bicycle dynamics (LTV:
 ``x_{k+1} = A_k x_k + B_k u_k + c_k``), the SDF clearance of every disc, the
 off-road distance and the lateral acceleration, and solves one QP:
 
-variables ``z = [x_0..x_N (5 each), u_0..u_{N-1} (2 each), s (N*D), b (N*D),
-e (N*D), l (N)]`` with s the L1 clearance slack, b the soft-clearance
-excess, e the off-road excess and l the lateral-acceleration excess; rows:
+variables ``z = [x_0..x_N (5 each), u_0..u_{N-1} (2 each), s (N*D)]`` with s
+the L1 clearance slack (305 for N = 30, D = 3); rows (545):
 
 * dynamics (5N, equalities);
 * one identity row per variable: start state fixed, trust region on x, y, yaw
   intersected with the hard speed / steering bounds (and what is reachable from
-  the start), control bounds, excess variables >= 0;
-* clearance ``sdf_lin + s >= radius + safety_margin`` and
-  ``sdf_lin + b >= radius + clearance_buffer`` (N*D each);
-* off-road ``e - offroad_lin >= 0`` (N*D);
-* lateral ``|lat_lin| - l <= max_lateral_accel`` (2N).
+  the start), control bounds, s >= 0;
+* clearance ``sdf_lin + s >= radius + safety_margin`` (N*D).
 
-The cost is quadratic with constant Hessian (it depends only on the config),
-so P is set once; the sparsity of A is fixed at setup and only its values
-(``update(Ax=...)``), q, l and u change. The QP's controls are saturated and
-rolled out through the model, backtracking on the control step (1, 1/2, 1/4)
-until the true cost (:func:`controllers.problem.evaluate_cost`) decreases; such
-a step is accepted, else the trust region shrinks. The solve stops (status
-``solved``) when the cost changes by less than ``tolerance * cost +
-cost_tolerance`` with positions moving under 0.1 m, when a collision-free
-iterate would be traded for a colliding one of about the same cost, after
-three rejected steps in a row, or when the slack stalls above 0.3 m (a blocked
-reference); else after ``max_iterations`` QPs (``max_iterations``) or past
-``time_limit`` (``time_limit``). All linearisation is vectorised numpy.
+Cost: the tracking, effort and smoothness terms are exact quadratics (constant
+P entries); the squared hinges (clearance below ``radius + clearance_buffer``,
+off-road distance, lateral acceleration beyond its soft limit) enter as
+Gauss-Newton quadratics of their linearised residuals, for the hinges active
+at the iterate. So P changes per QP, but only on fixed entries (the (x, y,
+yaw) and (v, steer) blocks of each state): the sparsity of P and A is fixed at
+setup and each QP ``update``s values, q, l and u (one factorisation). Keeping
+the hinges out of the constraints halves the QP (an earlier version carried
+an excess variable and row per hinge: 515 variables, 995 rows) and its ADMM
+iterations. The QP's controls are saturated and rolled out through the model,
+backtracking on the control step (1, 1/2, 1/4) until the true cost
+(:func:`controllers.problem.evaluate_cost`) decreases; such a step is
+accepted, else the trust region shrinks. The solve stops (status ``solved``)
+when the cost changes by less than ``tolerance * cost + cost_tolerance`` with
+positions moving under 0.1 m; when a full, collision-free step was exact (its
+roll-out within 0.05 m of the QP's states, the trust region not binding, the
+same hinges active: the next QP would return the same point); when a
+collision-free iterate would be traded for a colliding one of about the same
+cost; after three rejected steps in a row; or when the slack stalls above
+0.3 m (a blocked reference); else after ``max_iterations`` QPs
+(``max_iterations``) or past ``time_limit`` (``time_limit``). All
+linearisation is vectorised numpy.
 """
 
 from __future__ import annotations
@@ -71,6 +77,7 @@ from controllers.vehicle import (
     STATE_DIM,
     VehicleState,
     bicycle_step_jacobians,
+    lateral_accel,
     saturate_controls,
 )
 from occplan.errors import SolverError
@@ -98,6 +105,11 @@ _MAX_REJECTIONS = 3
 # [m] added to the safety margin inside the QP only: absorbs the linearisation and ADMM
 # tolerance so that the rolled-out plan clears the true margin.
 _QP_MARGIN_PAD = 0.03
+# A QP step counts as exact (the SQP's optimum, no confirming QP needed) when its roll-out
+# lands within _MODEL_TOLERANCE [m] of the QP's states and it moved less than
+# _TRUST_ACTIVE of the trust radii (the trust region did not bind).
+_MODEL_TOLERANCE = 0.05
+_TRUST_ACTIVE = 0.9
 # OSQP statuses whose solution is used.
 _QP_OK = ("solved", "solved inaccurate", "maximum iterations reached")
 
@@ -116,7 +128,7 @@ class OSQPController:
     # --- structure ----------------------------------------------------------------
 
     def setup(self, config: MPCConfig) -> None:
-        """Index layout, constant P, A's sparsity and the OSQP workspace."""
+        """Index layout, P's and A's sparsity, the constant values and the OSQP workspace."""
         self.config = config
         n, d = config.num_steps, self.footprint.offsets.shape[0]
         dt, w = config.dt, config.weights
@@ -124,13 +136,11 @@ class OSQPController:
         nx, nu, nd = (n + 1) * STATE_DIM, n * CONTROL_DIM, n * d
         self.ix_u = nx
         self.ix_s = nx + nu
-        self.ix_b = self.ix_s + nd
-        self.ix_e = self.ix_b + nd
-        self.ix_l = self.ix_e + nd
-        self.nz = self.ix_l + n
-        nz = self.nz
+        self.nz = nz = self.ix_s + nd
 
-        # P (upper triangle) and the constant part of q.
+        # P (upper triangle): the constant diagonal and smoothness couplings, plus the
+        # structural entries of the Gauss-Newton blocks that change per QP: (x, y, yaw)
+        # of each state (clearance buffer, off-road) and (v, steer) (lateral excess).
         diag = np.zeros(nz)
         xs = np.arange(1, n + 1) * STATE_DIM
         diag[xs + IX] = diag[xs + IY] = 2 * dt * w.position
@@ -142,24 +152,27 @@ class OSQPController:
         ur = self.ix_u + np.arange(n) * CONTROL_DIM + ISTEER_RATE
         diag[ua] = 2 * dt * w.accel
         diag[ur] = 2 * dt * w.steer_rate
-        rows, cols, vals = [np.arange(nz)], [np.arange(nz)], [diag]
+        p_rows, p_cols, p_vals = [np.arange(nz)], [np.arange(nz)], [diag]
         for idx, weight in ((ua, w.jerk), (ur, w.steer_accel)):
             c = 2 * weight / dt  # dt * weight * (du / dt)^2, times 2 for the 1/2 z'Pz form
             np.add.at(diag, idx[:-1], c)
             np.add.at(diag, idx[1:], c)
-            rows.append(idx[:-1])
-            cols.append(idx[1:])
-            vals.append(np.full(n - 1, -c))
-        s_, b_, e_ = (np.arange(nd) + o for o in (self.ix_s, self.ix_b, self.ix_e))
-        diag[b_] = 2 * dt * w.clearance
-        diag[e_] = 2 * dt * w.offroad
-        diag[self.ix_l + np.arange(n)] = 2 * dt * w.lateral
-        P = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(nz, nz)).tocsc()  # fmt: skip
+            p_rows.append(idx[:-1])
+            p_cols.append(idx[1:])
+            p_vals.append(np.full(n - 1, -c))
+        gn_pairs = np.array([(IX, IY), (IX, IYAW), (IY, IYAW), (IV, ISTEER)])
+        p_rows.append((xs[:, None] + gn_pairs[:, 0]).ravel())
+        p_cols.append((xs[:, None] + gn_pairs[:, 1]).ravel())
+        p_vals.append(np.zeros(4 * n))
+        p_rows, p_cols = np.concatenate(p_rows), np.concatenate(p_cols)
+        self._p_base = np.concatenate(p_vals)  # COO order
+        self._p_diag = xs[:, None] + np.arange(STATE_DIM)  # COO position of state diagonals
+        self._p_off = nz + 2 * (n - 1) + np.arange(4 * n).reshape(n, 4)  # GN couplings
+        self._P_perm = _csc_permutation(p_rows, p_cols, (nz, nz), "P")
         self.q0 = np.zeros(nz)
-        self.q0[s_] = w.slack
+        self.q0[self.ix_s :] = w.slack
 
-        # A: blocks in a fixed order; `_a_values` fills the same order.
+        # A: blocks in a fixed order; `_linearise` fills the same order.
         k = np.arange(n)
         a_r = np.array([p[0] for p in _A_PATTERN])
         a_c = np.array([p[1] for p in _A_PATTERN])
@@ -176,35 +189,18 @@ class OSQPController:
         self.row_id = r0  # identity rows
         blocks_r.append(r0 + np.arange(nz))
         blocks_c.append(np.arange(nz))
-        r1 = r0 + nz
-        self.row_clear, self.row_buf, self.row_off = r1, r1 + nd, r1 + 2 * nd
-        self.row_lat = r1 + 3 * nd
-        m = self.row_lat + 2 * n
-        self.m = m
-        # clearance / buffer / off-road rows: (x, y, yaw) of state k+1 and the excess variable
-        kd = np.repeat(k, d)  # step index of each (k, j), step-major
+        self.row_clear = r0 + nz
+        self.m = m = self.row_clear + nd
+        # clearance rows: (x, y, yaw) of state k+1 and the slack, step-major over (k, disc)
+        kd = np.repeat(k, d)
         state_cols = (STATE_DIM * (kd[:, None] + 1) + np.array([IX, IY, IYAW])).ravel()
-        for row0, var0 in ((self.row_clear, self.ix_s), (self.row_buf, self.ix_b),
-                           (self.row_off, self.ix_e)):  # fmt: skip
-            blocks_r += [np.repeat(row0 + np.arange(nd), 3), row0 + np.arange(nd)]
-            blocks_c += [state_cols, var0 + np.arange(nd)]
-        # lateral rows: (v, steer) of state k+1 and l_k, two rows per step
-        lat_cols = (STATE_DIM * (k[:, None] + 1) + np.array([IV, ISTEER])).ravel()
-        for row0 in (self.row_lat, self.row_lat + n):
-            blocks_r += [np.repeat(row0 + k, 2), row0 + k]
-            blocks_c += [lat_cols, self.ix_l + k]
-        rows = np.concatenate(blocks_r)
-        cols = np.concatenate(blocks_c)
-        order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
-                              shape=(m, nz)).tocsc()  # fmt: skip
-        if order.nnz != rows.size:
-            raise SolverError("OSQP back end: duplicate entries in the constraint pattern")
-        self._perm = order.data.astype(np.int64) - 1  # CSC position -> COO position
+        blocks_r += [np.repeat(self.row_clear + np.arange(nd), 3), self.row_clear + np.arange(nd)]
+        blocks_c += [state_cols, self.ix_s + np.arange(nd)]
+        rows, cols = np.concatenate(blocks_r), np.concatenate(blocks_c)
+        self._A_perm = _csc_permutation(rows, cols, (m, nz), "A")
         # COO value buffer: constant entries set here, the others per linearisation
         sizes = [("A", 13 * n), ("B", 8 * n), ("neg_eye", STATE_DIM * n), ("id", nz),
-                 ("clear", 3 * nd), ("clear_s", nd), ("buf", 3 * nd), ("buf_b", nd),
-                 ("off", 3 * nd), ("off_e", nd), ("lat1", 2 * n), ("lat1_l", n),
-                 ("lat2", 2 * n), ("lat2_l", n)]  # fmt: skip
+                 ("clear", 3 * nd), ("clear_s", nd)]  # fmt: skip
         self._val_slices, pos = {}, 0
         for name, size in sizes:
             self._val_slices[name] = slice(pos, pos + size)
@@ -214,29 +210,27 @@ class OSQPController:
         self._z0, self._y0 = np.zeros(nz), np.zeros(m)  # per-solve ADMM start (primal, dual)
         self._vals = np.ones(rows.size)
         self._vals[self._val_slices["neg_eye"]] = -1.0
-        self._vals[self._val_slices["lat1_l"]] = -1.0
-        self._a_r = np.array([p[0] for p in _A_PATTERN])
-        self._a_c = np.array([p[1] for p in _A_PATTERN])
-        self._b_r = np.array([p[0] for p in _B_PATTERN])
-        self._b_c = np.array([p[1] for p in _B_PATTERN])
-        self._A = order
+        self._a_r, self._a_c, self._b_r, self._b_c = a_r, a_c, b_r, b_c
         opts = self.config.osqp
         settings = dict(verbose=False, warm_starting=True, polishing=False, rho=opts.qp_rho,
                         max_iter=opts.qp_max_iter, eps_abs=opts.qp_eps, eps_rel=opts.qp_eps,
                         adaptive_rho=True, check_termination=10)  # fmt: skip
-        A0 = order.copy()
-        A0.data = np.ones_like(A0.data)
+        # Structure only: the values are replaced before the first QP. The P placeholder
+        # is positive definite (Gauss-Newton blocks at 1e-3 of the identity's weight).
+        p_setup = self._p_base.copy()
+        p_setup[self._p_diag.ravel()] += 1.0
+        p_setup[self._p_off.ravel()] = 1e-3
         l0 = np.zeros(m)
         self._solver = osqp.OSQP()
-        self._solver.setup(P=sp.triu(P, format="csc"), q=self.q0, A=A0, l=l0, u=l0 + 1.0,
-                           **settings)  # fmt: skip
-        self._P = P
+        self._solver.setup(P=_csc(p_setup, p_rows, p_cols, self._P_perm, (nz, nz)), q=self.q0,
+                           A=_csc(np.ones(rows.size), rows, cols, self._A_perm, (m, nz)),
+                           l=l0, u=l0 + 1.0, **settings)  # fmt: skip
 
     # --- per iteration --------------------------------------------------------------
 
     def _bounds_template(self, pb: Problem) -> None:
         """The parts of l, u that stay fixed during one solve (start state, speed /
-        steering bounds, control bounds, excess >= 0, one-sided rows)."""
+        steering bounds, control bounds, slack >= 0, one-sided rows)."""
         cfg, lim = self.config, self.config.limits
         n = self.n
         lo = np.full(self.m, -_INF)
@@ -252,18 +246,23 @@ class OSQPController:
         lo[r0 + nx : r0 + self.ix_s] = np.tile([lim.min_accel, -lim.max_steer_rate], n)
         hi[r0 + nx : r0 + self.ix_s] = np.tile([lim.max_accel, lim.max_steer_rate], n)
         lo[r0 + self.ix_s : r0 + self.nz] = 0.0
-        rl = self.row_lat
-        hi[rl + n : rl + 2 * n] = _INF
         self._lo0, self._hi0 = lo, hi
         self._xview = (slice(r0 + STATE_DIM, r0 + nx),)  # rows of states 1..N
         self._clear_pad = self.footprint.radius + cfg.safety_margin + _QP_MARGIN_PAD
         self._buf_pad = self.footprint.radius + cfg.clearance_buffer
 
-    def _linearise(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, trust: tuple):
-        """A values (CSC order), l, u (m,) of the QP around the iterate (states, controls)."""
-        lim, fp = self.config.limits, self.footprint
-        n, d, dt = self.n, self.d, self.config.dt
-        nd = n * d
+    def _linearise(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, trust: tuple,
+                   q_ref: np.ndarray):  # fmt: skip
+        """P values, A values (CSC order), q, l, u of the QP around the iterate.
+
+        The dynamics and the hard clearance are linearised into constraints; the
+        squared-hinge terms (clearance buffer, off-road, lateral excess) become
+        Gauss-Newton quadratics of their linearised residuals, active where the
+        iterate's residual is positive (an inactive hinge is zero and flat).
+        """
+        cfg, lim, fp, w = self.config, self.config.limits, self.footprint, self.config.weights
+        n, dt = self.n, cfg.dt
+        nd = n * self.d
         nxt, Aj, Bj = bicycle_step_jacobians(xbar[:-1], ubar, dt, lim.wheelbase)
         # A x + B u - f(xbar, ubar): the dynamics rows equal this
         c_aff = (np.einsum("kij,kj->ki", Aj, xbar[:-1]) + np.einsum("kij,kj->ki", Bj, ubar)
@@ -272,31 +271,53 @@ class OSQPController:
         yaw = xbar[1:, IYAW][:, None]
         off = fp.offsets[None, :]
         dcx, dcy = -off * np.sin(yaw), off * np.cos(yaw)  # d centre / d yaw (N, D)
-        gcoef = np.empty((n, d, 3))
+        gcoef = np.empty((n, self.d, 3))
         gcoef[..., :2] = grad
         gcoef[..., 2] = grad[..., 0] * dcx + grad[..., 1] * dcy
-        ocoef = np.empty((n, d, 3))
+        ocoef = np.empty((n, self.d, 3))
         ocoef[..., :2] = offg
         ocoef[..., 2] = offg[..., 0] * dcx + offg[..., 1] * dcy
         xyz = xbar[1:, None, :3]  # (N, 1, 3) x, y, yaw
-        g_aff = (np.sum(gcoef * xyz, axis=-1) - sdf).ravel()  # g_lin = gcoef . x - g_aff
-        o_aff = (np.sum(ocoef * xyz, axis=-1) - offd).ravel()
+        g_aff = np.sum(gcoef * xyz, axis=-1) - sdf  # sdf_lin = gcoef . x - g_aff  (N, D)
+        o_aff = np.sum(ocoef * xyz, axis=-1) - offd
         v, st = xbar[1:, IV], xbar[1:, ISTEER]
         tn = np.tan(st)
         lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
-        l_aff = lv * v + ls * st - v * v * tn / lim.wheelbase
+        lat = v * v * tn / lim.wheelbase
+        l_aff = lv * v + ls * st - lat  # lat_lin = lv v + ls st - l_aff
+
+        # Gauss-Newton terms: weight * (h . x - c)^2 -> P += 2 weight h h', q -= 2 weight c h
+        self._active = _active_hinges(sdf, offd, lat, self._buf_pad, lim.max_lateral_accel)
+        wc = np.where(self._active[0], 2 * dt * w.clearance, 0.0)  # (N, D)
+        wo = np.where(self._active[1], 2 * dt * w.offroad, 0.0)
+        h3 = (np.einsum("kd,kdi,kdj->kij", wc, gcoef, gcoef)
+              + np.einsum("kd,kdi,kdj->kij", wo, ocoef, ocoef))  # fmt: skip
+        c_buf = self._buf_pad + g_aff
+        q3 = -np.einsum("kd,kdi->ki", wc * c_buf, gcoef) - np.einsum("kd,kdi->ki", wo * o_aff,
+                                                                        ocoef)  # fmt: skip
+        sign = np.sign(lat)
+        wl = np.where(self._active[2], 2 * dt * w.lateral, 0.0)
+        c_lat = sign * l_aff + lim.max_lateral_accel
+        pv = self._p_base.copy()
+        diag = self._p_diag
+        pv[diag[:, IX]] += h3[:, 0, 0]
+        pv[diag[:, IY]] += h3[:, 1, 1]
+        pv[diag[:, IYAW]] += h3[:, 2, 2]
+        pv[diag[:, IV]] += wl * lv * lv
+        pv[diag[:, ISTEER]] += wl * ls * ls
+        po = self._p_off
+        pv[po[:, 0]], pv[po[:, 1]], pv[po[:, 2]] = h3[:, 0, 1], h3[:, 0, 2], h3[:, 1, 2]
+        pv[po[:, 3]] = wl * lv * ls
+        q = q_ref.copy()
+        qx = q[STATE_DIM : (n + 1) * STATE_DIM].reshape(n, STATE_DIM)  # view
+        qx[:, :3] += q3
+        qx[:, IV] -= wl * c_lat * sign * lv
+        qx[:, ISTEER] -= wl * c_lat * sign * ls
 
         vals, sl = self._vals, self._val_slices
         vals[sl["A"]] = Aj[:, self._a_r, self._a_c].ravel()
         vals[sl["B"]] = Bj[:, self._b_r, self._b_c].ravel()
-        g = gcoef.ravel()
-        vals[sl["clear"]] = g
-        vals[sl["buf"]] = g
-        vals[sl["off"]] = -ocoef.ravel()
-        lat = np.stack([lv, ls], axis=-1).ravel()
-        vals[sl["lat1"]] = lat
-        vals[sl["lat2"]] = lat
-        Ax = vals[self._perm]
+        vals[sl["clear"]] = gcoef.ravel()
 
         lo, hi = self._lo0.copy(), self._hi0.copy()
         lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
@@ -305,13 +326,28 @@ class OSQPController:
         tp, ty = trust
         xlo[:, :2], xhi[:, :2] = xbar[1:, :2] - tp, xbar[1:, :2] + tp
         xlo[:, IYAW], xhi[:, IYAW] = xbar[1:, IYAW] - ty, xbar[1:, IYAW] + ty
-        lo[self.row_clear : self.row_clear + nd] = self._clear_pad + g_aff
-        lo[self.row_buf : self.row_buf + nd] = self._buf_pad + g_aff
-        lo[self.row_off : self.row_off + nd] = -o_aff
-        rl = self.row_lat
-        hi[rl : rl + n] = lim.max_lateral_accel + l_aff
-        lo[rl + n : rl + 2 * n] = -lim.max_lateral_accel + l_aff
-        return Ax, lo, hi
+        lo[self.row_clear : self.row_clear + nd] = self._clear_pad + g_aff.ravel()
+        return pv[self._P_perm], vals[self._A_perm], q, lo, hi
+
+    def _model_exact(self, pb: Problem, z: np.ndarray, x_lin: np.ndarray, x_new: np.ndarray,
+                     trust: tuple) -> bool:  # fmt: skip
+        """True if the QP's solution ``z`` is (to _MODEL_TOLERANCE) the optimum of the
+        true problem: its roll-out ``x_new`` is where the linear model put it, the trust
+        region did not bind and the hinges active at ``x_new`` are those the QP modelled.
+        The next QP would then return about the same point: it is skipped."""
+        n = self.n
+        x_qp = z[: self.ix_u].reshape(n + 1, STATE_DIM)
+        if np.max(np.abs(x_new[:, :2] - x_qp[:, :2])) > _MODEL_TOLERANCE:
+            return False
+        move = np.abs(x_qp[1:, :3] - x_lin[1:, :3])
+        if np.max(move[:, :2]) > _TRUST_ACTIVE * trust[0] or np.max(move[:, 2]) > (
+                _TRUST_ACTIVE * trust[1]):  # fmt: skip
+            return False
+        lim = self.config.limits
+        sdf, _, offd, _, _ = pb.fields(x_new)  # cached: evaluate_cost looked these up
+        lat = lateral_accel(x_new[1:], lim.wheelbase)
+        now = _active_hinges(sdf, offd, lat, self._buf_pad, lim.max_lateral_accel)
+        return all(np.array_equal(a, b) for a, b in zip(now, self._active, strict=True))
 
     def _q(self, pb: Problem) -> np.ndarray:
         """Linear cost: tracking targets (constant per solve) and the slack weight."""
@@ -351,16 +387,15 @@ class OSQPController:
         # centred on the path, where the SDF gradient has no lateral component).
         x_lin, xbar, ubar, jbar, slack = shifted_start(pb, xbar, ubar, jbar, slack)
         u_lin = ubar
-        q = self._q(pb)
-        self._solver.update(q=q)
+        q_ref = self._q(pb)
         trust = (opts.trust_position, opts.trust_yaw)
         status, it, rejected = STATUS_MAX_ITERATIONS, 0, 0
         while it < opts.max_iterations:
             if time.perf_counter() - t0 > opts.time_limit:
                 status = STATUS_TIME_LIMIT
                 break
-            Ax, lo, hi = self._linearise(pb, x_lin, u_lin, trust)
-            self._solver.update(Ax=Ax, l=lo, u=hi)
+            Px, Ax, q, lo, hi = self._linearise(pb, x_lin, u_lin, trust, q_ref)
+            self._solver.update(Px=Px, Ax=Ax, q=q, l=lo, u=hi)
             if it == 0:
                 # ADMM starts from this problem's iterate, not from the previous solve's QP:
                 # a solve does not depend on what was solved before
@@ -385,7 +420,9 @@ class OSQPController:
             actual = jbar - j_new
             step = float(np.max(np.abs(x_new[:, :2] - xbar[:, :2])))
             small = abs(actual) < opts.tolerance * abs(jbar) + opts.cost_tolerance
-            converged = small and step < _STEP_TOLERANCE
+            converged = (small and step < _STEP_TOLERANCE) or (
+                alpha == 1.0 and actual > 0 and slack_new <= SLACK_TOLERANCE
+                and self._model_exact(pb, res.x, x_lin, x_new, trust))  # fmt: skip
             # never trade a collision-free iterate for a colliding one at about the same cost
             keep_feasible = small and slack <= SLACK_TOLERANCE < slack_new
             accepted = actual > 0 and not keep_feasible
@@ -415,3 +452,27 @@ class OSQPController:
         if it == 0:
             return finalize(pb, status, None, it, t0, candidate_ok)
         return finalize(pb, status, ubar, it, t0, candidate_ok, states=xbar)
+
+
+def _active_hinges(sdf, offd, lat, buffer: float, max_lat: float) -> tuple:
+    """Where the squared-hinge cost terms are non-zero: (clearance buffer (N, D),
+    off-road (N, D), lateral excess (N,))."""
+    return sdf < buffer, offd > 0.0, np.abs(lat) > max_lat
+
+
+def _csc_permutation(rows: np.ndarray, cols: np.ndarray, shape: tuple, name: str) -> np.ndarray:
+    """Map from CSC storage position to COO position of a pattern without duplicates."""
+    order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
+                          shape=shape).tocsc()  # fmt: skip
+    if order.nnz != rows.size:
+        raise SolverError(f"OSQP back end: duplicate entries in the {name} pattern")
+    return order.data.astype(np.int64) - 1
+
+
+def _csc(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, perm: np.ndarray,
+         shape: tuple) -> sp.csc_matrix:  # fmt: skip
+    """The CSC matrix of COO ``values`` on the pattern, storing every structural entry."""
+    order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
+                          shape=shape).tocsc()  # fmt: skip
+    order.data = values[perm]
+    return order
