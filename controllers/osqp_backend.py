@@ -221,8 +221,9 @@ class OSQPController:
         p_setup[self._p_diag.ravel()] += 1.0
         p_setup[self._p_off.ravel()] = 1e-3
         l0 = np.zeros(m)
+        self._P_template = _csc(p_setup, p_rows, p_cols, self._P_perm, (nz, nz))
         self._solver = osqp.OSQP()
-        self._solver.setup(P=_csc(p_setup, p_rows, p_cols, self._P_perm, (nz, nz)), q=self.q0,
+        self._solver.setup(P=self._P_template, q=self.q0,
                            A=_csc(np.ones(rows.size), rows, cols, self._A_perm, (m, nz)),
                            l=l0, u=l0 + 1.0, **settings)  # fmt: skip
 

@@ -350,3 +350,39 @@ def test_uses_the_map_of_each_step_time(controllers, backend):
     res_static = controllers[backend].solve(x0, straight_reference(8.0),
                                             make_maps([(18.0, 22.0, -1.0, 1.0)]))  # fmt: skip
     assert np.abs(res_static.waypoints[:, 1]).max() > 1.0
+
+
+def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point():
+    """The QP objective (exact quadratics + Gauss-Newton hinges) is tangent to the true cost
+    at the iterate: checks every P / q index, factor and sign, with the lateral hinge active.
+    (A wide road and no obstacles: the map-based hinges use the maps' gradient fields,
+    which finite differences of the bilinear maps match only to a few per cent.)"""
+    from controllers.problem import evaluate_cost, make_problem
+
+    ctrl = build_controller(CFG, "osqp")
+    free_maps = make_maps(road=(-45.0, 45.0))
+    x0 = VehicleState(v=12.0, steer=0.2)  # 12^2 tan(0.2) / 2.588 = 11.3 m/s^2: hinge active
+    pb = make_problem(CFG, ctrl.footprint, x0, straight_reference(12.0, 1.0), free_maps)
+    ctrl._bounds_template(pb)
+    rng = np.random.default_rng(0)
+    u = np.column_stack([rng.uniform(-1, 1, ctrl.n), rng.uniform(-0.1, 0.1, ctrl.n)])
+    x = simulate(x0, u, CFG.dt)
+    px, _, q, _, _ = ctrl._linearise(pb, x, u, (3.0, 0.5), ctrl._q(pb))
+    assert ctrl._active[2].any()  # the lateral hinge is part of the model
+    upper = ctrl._P_template.copy()
+    upper.data = px
+    p_full = (upper + upper.T).toarray() - np.diag(upper.diagonal())
+    z = np.zeros(ctrl.nz)
+    z[: ctrl.ix_u], z[ctrl.ix_u : ctrl.ix_s] = x.ravel(), u.ravel()
+    grad_model = (p_full @ z + q)[5 : ctrl.ix_s]  # states 1..N and controls
+
+    def cost(flat):
+        xs = np.vstack([x[:1], flat[: x.size - 5].reshape(-1, 5)])
+        terms, _ = evaluate_cost(pb, xs, flat[x.size - 5 :].reshape(-1, 2))
+        return sum(v for k, v in terms.items() if k != "slack")
+
+    flat = np.concatenate([x[1:].ravel(), u.ravel()])
+    eps = 1e-6
+    grad_fd = np.array([(cost(flat + eps * e) - cost(flat - eps * e)) / (2 * eps)
+                        for e in np.eye(flat.size)])  # fmt: skip
+    np.testing.assert_allclose(grad_model, grad_fd, rtol=1e-5, atol=1e-4)
