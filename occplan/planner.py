@@ -72,15 +72,18 @@ about 30 %); planning with this margin keeps the sampled plan within the vehicle
 Measured: without it 83 % of MPC plans passed the check on a synthetic val subset, with
 it 100 % (README, Evaluation)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
-PLANNING_SAFETY_MARGIN = 0.5
+PLANNING_SAFETY_MARGIN = 0.8
 """[m] hard clearance beyond the footprint discs (MPC default 0.1). The published box
 collision rasterises agents and the ego box into 0.5 m cells (corners rounded to cells),
-which inflates both by up to a cell; with 0.1 m, MPC plans that cleared the GT occupancy
-still touched agent boxes in that raster (measured on 60 synthetic val windows: box
-collision avg at t 8.3 % at 0.1 m, 4.4 % at 0.5 m, GT occupancy)."""
-PLANNING_CLEARANCE_BUFFER = 0.8
+which inflates both by up to a cell: MPC plans that cleared the GT occupancy, and whose
+true box stayed 0.5 - 0.75 m from every agent box, still counted as collisions. Measured
+on 120 synthetic val windows (seed 1234), GT occupancy, box collision avg at t:
+0.1 m: 8.3 % (an earlier 60-window run); 0.5 m: 3.9 % (OSQP) / 1.9 % (CasADi);
+0.8 m: 1.1 % / 0.6 %; 1.0 m: every plan has slack (a 2.15 m clearance cannot be kept
+in traffic) and 5 % of OSQP solves fall back."""
+PLANNING_CLEARANCE_BUFFER = 0.85
 """[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin and
-radius + buffer below the cost maps' sdf_clip, 2.0 m)."""
+radius (1.149 m) + buffer below the cost maps' sdf_clip, 2.0 m, where the SDF saturates)."""
 
 
 def default_mpc_config() -> MPCConfig:
