@@ -130,7 +130,8 @@ class PlanResult:
     forecast_occ: np.ndarray | None
     """(6, X, Y, Z) uint8 forecast occupancy (each frame in its own ego frame)."""
     costmaps: CostMaps
-    """The cost maps the plan was optimised on (planning frame)."""
+    """The cost maps the plan was optimised on (planning frame; 7 maps: the observed
+    current frame at 0 s, then 0.5 .. 3.0 s)."""
     occupancy: str
     """Occupancy source of the cost maps."""
     timings: dict[str, float]
@@ -354,20 +355,29 @@ class Planner:
                      forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray,
                      future_occ: np.ndarray | None, future_poses: np.ndarray | None
                      ) -> CostMaps:  # fmt: skip
-        """Cost maps (6 steps at 0.5 .. 3.0 s) of one occupancy source, planning frame."""
-        times = KEYFRAME_DT * np.arange(1, NUM_FUTURE + 1)
+        """Cost maps of one occupancy source in the planning frame: the observed current
+        frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
+
+        The observed frame serves the MPC steps before 0.25 s (nearest time rule): without
+        it those steps would be judged on the 0.5 s map, and a forecast that smears an
+        object over the ego's current position made the start look blocked (braking
+        fallback on 5 % of the forecast-occupancy solves of 120 val windows).
+        """
+        times = KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1)
         if occupancy == "forecast":
+            future = forecast_occ
             poses = poses_from_waypoints(warp_plan_lidar, self.lidar2ego)
-            return build_costmaps(forecast_occ, poses, self.config.costmap, times)
-        if occupancy == "gt":
+        elif occupancy == "gt":
             if future_occ is None or future_poses is None:
                 raise DataError("occupancy='gt' needs future_occ (6, X, Y, Z) and future_poses "
                                 "(6, 4, 4)")  # fmt: skip
-            return build_costmaps(np.asarray(future_occ), np.asarray(future_poses),
-                                  self.config.costmap, times)  # fmt: skip
-        occ = np.broadcast_to(current_occ, (NUM_FUTURE, *current_occ.shape))
-        poses = np.tile(np.eye(4), (NUM_FUTURE, 1, 1))
-        return build_costmaps(np.ascontiguousarray(occ), poses, self.config.costmap, times)
+            future, poses = np.asarray(future_occ), np.asarray(future_poses)
+        else:
+            future = np.broadcast_to(current_occ, (NUM_FUTURE, *current_occ.shape))
+            poses = np.tile(np.eye(4), (NUM_FUTURE, 1, 1))
+        occ = np.concatenate([np.asarray(current_occ)[None], future], axis=0)
+        poses = np.concatenate([np.eye(4)[None], poses], axis=0)
+        return build_costmaps(occ, poses, self.config.costmap, times)
 
     def mode_costs(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> np.ndarray:
         """(3,) score of each mode plan on the cost maps (module docstring)."""
@@ -375,7 +385,8 @@ class Planner:
         rear = np.stack([lidar_waypoints_to_rear_axle(m, self.lidar2ego) for m in modes_lidar])
         centers = self.footprint.centers(rear)  # (3, 6, D, 2)
         d = centers.shape[2]
-        times = np.broadcast_to(costmaps.times[:k][None, :, None], centers.shape[:3])
+        wp_times = KEYFRAME_DT * np.arange(1, k + 1)  # the waypoints' times, 0.5 .. 3.0 s
+        times = np.broadcast_to(wp_times[None, :, None], centers.shape[:3])
         sdf, _ = costmaps.lookup(times.reshape(-1), centers.reshape(-1, 2))
         shortfall = np.maximum(0.0, self.config.mode_margin + self.footprint.radius
                                - sdf.reshape(3, k, d))  # fmt: skip

@@ -37,7 +37,8 @@ def test_plan_forecast_osqp(planner, sample):
     assert r.optimized_lidar.shape == (6, 2) and np.all(np.isfinite(r.optimized_lidar))
     assert r.optimized_poses_ego.shape == (6, 3)
     assert r.forecast_occ.shape == (6, 200, 200, 16) and r.forecast_occ.dtype == np.uint8
-    assert r.costmaps.sdf.shape[0] == 6
+    assert r.costmaps.sdf.shape[0] == 7  # the observed frame at 0 s, then 0.5 .. 3.0 s
+    np.testing.assert_allclose(r.costmaps.times, 0.5 * np.arange(7))
     assert r.mpc.status and isinstance(r.mpc.success, bool)
     assert set(r.timings) >= {"forecast", "costmaps", "mpc", "total"}
     np.testing.assert_array_equal(r.plan_lidar, r.optimized_lidar)
@@ -91,3 +92,21 @@ def test_gt_source_needs_future(planner, sample):
 def test_missing_checkpoint_is_one_clear_error(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         Planner.from_pretrained(tmp_path / "nope.safetensors")
+
+
+def test_forecast_smeared_over_the_ego_does_not_block_the_start():
+    """A forecast object over the ego's current position (all six forecast frames) is judged
+    on the observed current frame for the first MPC steps: no infeasible start, no
+    braking fallback; the object still costs the plan (the MPC sees it from 0.25 s)."""
+    from occplan.constants import CAR, FREE, GRID_SHAPE
+    from occplan.planner import make_controller
+
+    planner = Planner(None, make_controller("osqp"))
+    current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
+    forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()
+    forecast[:, 95:105, 97:103, 3:6] = CAR  # 4 m x 2.4 m around the lidar origin
+    plan = cumulative_waypoints(np.tile([0.0, 2.0], (6, 1)))  # 4 m/s straight ahead
+    maps = planner.costmaps_for("forecast", current, forecast, plan, None, None)
+    assert not maps.obstacle[0].any() and maps.obstacle[1:].any()
+    _, _, res = planner.refine(plan, np.tile([0.0, 2.0], (5, 1)), maps, 0.0)
+    assert res.status != "infeasible_start" and res.fallback is None
