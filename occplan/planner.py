@@ -72,6 +72,14 @@ about 30 %); planning with this margin keeps the sampled plan within the vehicle
 Measured: without it 83 % of MPC plans passed the check on a synthetic val subset, with
 it 100 % (README, Evaluation)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
+PLANNING_LATERAL_WEIGHT = 50.0
+"""Weight of the lateral acceleration beyond its soft limit (MPC default 5): with 5, the
+sharper swerves the 0.8 m margin asks for left 1 - 3 % of MPC plans above the judged
+4.89 m/s^2; with 50 every OSQP plan passed (120 val windows, all occupancy sources). The
+stiffer problems need more iterations: PLANNING_MAX_ITERATIONS."""
+PLANNING_MAX_ITERATIONS = {"osqp": 12, "casadi": 100}
+"""SQP / IPOPT iteration limits (MPC defaults 8 / 60): with the defaults, 2.5 % of the GT-
+occupancy solves of both back ends hit the limit (fallback); with these OSQP none."""
 PLANNING_SAFETY_MARGIN = 0.8
 """[m] hard clearance beyond the footprint discs (MPC default 0.1). The published box
 collision rasterises agents and the ego box into 0.5 m cells (corners rounded to cells),
@@ -88,11 +96,16 @@ radius (1.149 m) + buffer below the cost maps' sdf_clip, 2.0 m, where the SDF sa
 
 def default_mpc_config() -> MPCConfig:
     """The MPC configuration the planner uses by default: :class:`controllers.MPCConfig`
-    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS` and the clearance
-    margins of :data:`PLANNING_SAFETY_MARGIN` / :data:`PLANNING_CLEARANCE_BUFFER`."""
+    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS`, the clearance
+    margins of :data:`PLANNING_SAFETY_MARGIN` / :data:`PLANNING_CLEARANCE_BUFFER`, the
+    lateral weight :data:`PLANNING_LATERAL_WEIGHT` and :data:`PLANNING_MAX_ITERATIONS`."""
     base = MPCConfig()
     limits = dataclasses.replace(base.limits, **PLANNING_LIMIT_MARGINS)
-    return dataclasses.replace(base, limits=limits, fallback_decel=PLANNING_FALLBACK_DECEL,
+    weights = dataclasses.replace(base.weights, lateral=PLANNING_LATERAL_WEIGHT)
+    osqp = dataclasses.replace(base.osqp, max_iterations=PLANNING_MAX_ITERATIONS["osqp"])
+    casadi = dataclasses.replace(base.casadi, max_iterations=PLANNING_MAX_ITERATIONS["casadi"])
+    return dataclasses.replace(base, limits=limits, weights=weights, osqp=osqp, casadi=casadi,
+                               fallback_decel=PLANNING_FALLBACK_DECEL,
                                safety_margin=PLANNING_SAFETY_MARGIN,
                                clearance_buffer=PLANNING_CLEARANCE_BUFFER)
 
