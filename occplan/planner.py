@@ -87,8 +87,9 @@ which inflates both by up to a cell: MPC plans that cleared the GT occupancy, an
 true box stayed 0.5 - 0.75 m from every agent box, still counted as collisions. Measured
 on 120 synthetic val windows (seed 1234), GT occupancy, box collision avg at t:
 0.1 m: 8.3 % (an earlier 60-window run); 0.5 m: 3.9 % (OSQP) / 1.9 % (CasADi);
-0.8 m: 1.1 % / 0.6 %; 1.0 m: every plan has slack (a 2.15 m clearance cannot be kept
-in traffic) and 5 % of OSQP solves fall back."""
+0.8 m (soft 1.2 m): 1.1 % / 0.6 %; 0.8 m (soft 0.85 m, adopted): 1.4 % / 0.6 %, and
+0.8 % / 0.3 % with PLANNING_LATERAL_WEIGHT; 1.0 m: every plan has slack (a 2.15 m
+clearance cannot be kept in traffic) and 5 % of OSQP solves fall back."""
 PLANNING_CLEARANCE_BUFFER = 0.85
 """[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin and
 radius (1.149 m) + buffer below the cost maps' sdf_clip, 2.0 m, where the SDF saturates)."""
