@@ -168,7 +168,7 @@ class OSQPController:
         self._p_base = np.concatenate(p_vals)  # COO order
         self._p_diag = xs[:, None] + np.arange(STATE_DIM)  # COO position of state diagonals
         self._p_off = nz + 2 * (n - 1) + np.arange(4 * n).reshape(n, 4)  # GN couplings
-        self._P_perm = _csc_permutation(p_rows, p_cols, (nz, nz), "P")
+        self._P_template, self._P_perm = _csc_pattern(p_rows, p_cols, (nz, nz), "P")
         self.q0 = np.zeros(nz)
         self.q0[self.ix_s :] = w.slack
 
@@ -197,7 +197,7 @@ class OSQPController:
         blocks_r += [np.repeat(self.row_clear + np.arange(nd), 3), self.row_clear + np.arange(nd)]
         blocks_c += [state_cols, self.ix_s + np.arange(nd)]
         rows, cols = np.concatenate(blocks_r), np.concatenate(blocks_c)
-        self._A_perm = _csc_permutation(rows, cols, (m, nz), "A")
+        A_setup, self._A_perm = _csc_pattern(rows, cols, (m, nz), "A")
         # COO value buffer: constant entries set here, the others per linearisation
         sizes = [("A", 13 * n), ("B", 8 * n), ("neg_eye", STATE_DIM * n), ("id", nz),
                  ("clear", 3 * nd), ("clear_s", nd)]  # fmt: skip
@@ -220,12 +220,12 @@ class OSQPController:
         p_setup = self._p_base.copy()
         p_setup[self._p_diag.ravel()] += 1.0
         p_setup[self._p_off.ravel()] = 1e-3
+        self._P_template.data = p_setup[self._P_perm]
+        A_setup.data = np.ones(rows.size)
         l0 = np.zeros(m)
-        self._P_template = _csc(p_setup, p_rows, p_cols, self._P_perm, (nz, nz))
         self._solver = osqp.OSQP()
-        self._solver.setup(P=self._P_template, q=self.q0,
-                           A=_csc(np.ones(rows.size), rows, cols, self._A_perm, (m, nz)),
-                           l=l0, u=l0 + 1.0, **settings)  # fmt: skip
+        self._solver.setup(P=self._P_template, q=self.q0, A=A_setup, l=l0, u=l0 + 1.0,
+                           **settings)  # fmt: skip
 
     # --- per iteration --------------------------------------------------------------
 
@@ -284,7 +284,7 @@ class OSQPController:
         v, st = xbar[1:, IV], xbar[1:, ISTEER]
         tn = np.tan(st)
         lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
-        lat = v * v * tn / lim.wheelbase
+        lat = lateral_accel(xbar[1:], lim.wheelbase)
         l_aff = lv * v + ls * st - lat  # lat_lin = lv v + ls st - l_aff
 
         # Gauss-Newton terms: weight * (h . x - c)^2 -> P += 2 weight h h', q -= 2 weight c h
@@ -461,19 +461,13 @@ def _active_hinges(sdf, offd, lat, buffer: float, max_lat: float) -> tuple:
     return sdf < buffer, offd > 0.0, np.abs(lat) > max_lat
 
 
-def _csc_permutation(rows: np.ndarray, cols: np.ndarray, shape: tuple, name: str) -> np.ndarray:
-    """Map from CSC storage position to COO position of a pattern without duplicates."""
+def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple, name: str
+                 ) -> tuple[sp.csc_matrix, np.ndarray]:  # fmt: skip
+    """CSC structure of a COO pattern without duplicates, and the map from CSC storage
+    position to COO position: ``matrix.data = coo_values[perm]`` fills it, every
+    structural entry kept (zeros included)."""
     order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
                           shape=shape).tocsc()  # fmt: skip
     if order.nnz != rows.size:
         raise SolverError(f"OSQP back end: duplicate entries in the {name} pattern")
-    return order.data.astype(np.int64) - 1
-
-
-def _csc(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, perm: np.ndarray,
-         shape: tuple) -> sp.csc_matrix:  # fmt: skip
-    """The CSC matrix of COO ``values`` on the pattern, storing every structural entry."""
-    order = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=np.float64), (rows, cols)),
-                          shape=shape).tocsc()  # fmt: skip
-    order.data = values[perm]
-    return order
+    return order, order.data.astype(np.int64) - 1

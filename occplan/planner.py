@@ -389,7 +389,14 @@ class Planner:
         else:
             future = np.broadcast_to(current_occ, (NUM_FUTURE, *current_occ.shape))
             poses = np.tile(np.eye(4), (NUM_FUTURE, 1, 1))
-        occ = np.concatenate([np.asarray(current_occ)[None], future], axis=0)
+        current_occ = np.asarray(current_occ)
+        future = np.asarray(future) if future is not None else None
+        if future is None or future.shape != (NUM_FUTURE, *current_occ.shape):
+            got = None if future is None else future.shape
+            raise DataError(f"costmaps_for({occupancy!r}): expected future occupancy of shape "
+                            f"({NUM_FUTURE}, *{current_occ.shape}) beside the current frame, "
+                            f"got {got}")  # fmt: skip
+        occ = np.concatenate([current_occ[None], future], axis=0)
         poses = np.concatenate([np.eye(4)[None], poses], axis=0)
         return build_costmaps(occ, poses, self.config.costmap, times)
 

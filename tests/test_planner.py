@@ -110,3 +110,17 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
     assert not maps.obstacle[0].any() and maps.obstacle[1:].any()
     _, _, res = planner.refine(plan, np.tile([0.0, 2.0], (5, 1)), maps, 0.0)
     assert res.status != "infeasible_start" and res.fallback is None
+
+
+def test_costmaps_for_rejects_a_missing_or_misshapen_forecast():
+    from occplan.constants import FREE, GRID_SHAPE
+    from occplan.planner import make_controller
+
+    planner = Planner(None, make_controller("osqp"))
+    current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
+    plan = cumulative_waypoints(np.tile([0.0, 2.0], (6, 1)))
+    with pytest.raises(DataError, match="future occupancy of shape"):
+        planner.costmaps_for("forecast", current, None, plan, None, None)
+    with pytest.raises(DataError, match="future occupancy of shape"):
+        planner.costmaps_for("forecast", current, np.zeros((5, *GRID_SHAPE), np.uint8), plan,
+                             None, None)  # fmt: skip
