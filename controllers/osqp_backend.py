@@ -398,8 +398,10 @@ class OSQPController:
             Px, Ax, q, lo, hi = self._linearise(pb, x_lin, u_lin, trust, q_ref)
             self._solver.update(Px=Px, Ax=Ax, q=q, l=lo, u=hi)
             if it == 0:
-                # ADMM starts from this problem's iterate, not from the previous solve's QP:
-                # a solve does not depend on what was solved before
+                # ADMM starts from this problem's iterate and the configured step size, not
+                # from the previous solve's QP and its adapted rho: a solve does not depend
+                # on what was solved before (tested)
+                self._solver.update_settings(rho=opts.qp_rho)
                 self._z0[: self.ix_u] = x_lin.ravel()
                 self._z0[self.ix_u : self.ix_s] = u_lin.ravel()
                 self._solver.warm_start(x=self._z0, y=self._y0)

@@ -21,3 +21,20 @@ def write_micro_checkpoint(path, seed: int = 0):
     config = config_from_dict(MICRO_CONFIG)
     model = build_occworld(config)
     return save_checkpoint(path, model, config, extra={"purpose": "tests"})
+
+
+# Wall-clock solve limits far above any solve: a test's outcome must not depend on how
+# loaded the machine is (a 0.2 s OSQP limit hit on a busy CI host returned the fallback
+# plan and failed a detour test). The limits themselves are tested with near-zero values.
+UNTIMED_SECONDS = 600.0
+UNTIMED_MPC = {"osqp": {"time_limit": UNTIMED_SECONDS}, "casadi": {"time_limit": UNTIMED_SECONDS}}
+
+
+def untimed(config):
+    """``config`` (an :class:`controllers.MPCConfig`) without a binding wall-clock limit."""
+    import dataclasses
+
+    return dataclasses.replace(
+        config, osqp=dataclasses.replace(config.osqp, time_limit=UNTIMED_SECONDS),
+        casadi=dataclasses.replace(config.casadi, time_limit=UNTIMED_SECONDS),
+    )  # fmt: skip

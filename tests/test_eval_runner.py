@@ -12,7 +12,7 @@ from occplan.errors import DataError
 from occplan.eval.records import record_path
 from occplan.eval.runner import EvalSettings, evaluate
 
-from .planner_fixtures import write_micro_checkpoint
+from .planner_fixtures import UNTIMED_MPC, write_micro_checkpoint
 
 N = 3
 MPC_ROWS = ("osqp", "casadi")
@@ -28,7 +28,7 @@ def settings(synthetic_data, micro_checkpoint):
     return EvalSettings(
         data_root=str(synthetic_data.data_root), infos=str(synthetic_data.infos_path),
         checkpoint=str(micro_checkpoint), controllers=("learned", "osqp"),
-        occupancy=("forecast", "gt"), max_samples=N,
+        occupancy=("forecast", "gt"), max_samples=N, mpc_overrides=UNTIMED_MPC,
     )  # fmt: skip
 
 
@@ -45,8 +45,9 @@ def _metrics(results):
 def _same(a, b):
     """Every metric equal, except wall-clock solve times (they are measurements).
 
-    MPC rows agree to the solver's tolerance: a solve's wall-time limit and OSQP's
-    internal ADMM warm start make the last digits depend on what ran before.
+    MPC rows agree to the solver's tolerance: the settings remove the wall-clock limits,
+    but OSQP keeps the ADMM step size it adapted in the previous solve, so the last
+    digits depend on which samples one process solved before.
     """
     assert a.keys() == b.keys()
     for row in a:

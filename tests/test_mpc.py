@@ -17,9 +17,7 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 
 from controllers import (
-    CasadiOptions,
     MPCConfig,
-    OSQPOptions,
     VehicleState,
     build_controller,
     limit_violation,
@@ -32,13 +30,16 @@ from controllers.problem import (
     FALLBACK_REFERENCE_TRACKING,
     STATUS_INFEASIBLE_START,
     STATUS_SOLVED,
+    STATUS_TIME_LIMIT,
 )
 from occplan.config import load_config
 from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
 from occplan.errors import ConfigError, DataError
 
-CFG = MPCConfig()
+from .planner_fixtures import untimed
+
+CFG = untimed(MPCConfig())  # behaviour tests: no wall-clock limit binds (tested on its own)
 BACKENDS = ("osqp", "casadi")
 ROAD = (-8.0, 8.0)  # [m] lateral extent of the road (planning frame y)
 # hypothesis examples per back end (MPC_EXAMPLES=200 for a longer local search)
@@ -193,9 +194,42 @@ def test_back_ends_agree_on_a_unique_optimum(controllers):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_wall_clock_limit_reports_its_status_and_falls_back(backend):
+    # a near-zero limit: the solve stops at its first check, says why, returns no NaN
+    tiny = 1e-6
+    cfg = dataclasses.replace(CFG, osqp=dataclasses.replace(CFG.osqp, time_limit=tiny),
+                              casadi=dataclasses.replace(CFG.casadi, time_limit=tiny))  # fmt: skip
+    ctrl = build_controller(cfg, backend)
+    x0 = VehicleState(v=8.0)
+    res = ctrl.solve(x0, straight_reference(8.0), make_maps([(18.0, 22.0, -1.0, 1.0)]))
+    check_plan(res, x0)
+    assert res.status == STATUS_TIME_LIMIT and not res.success
+    assert res.fallback in ALL_FALLBACKS
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_solve_does_not_depend_on_the_solves_before_it(backend):
+    """Each plan equals a fresh controller's plan, whatever was solved before. OSQP adapts
+    its ADMM step size inside hard QPs and used to keep it for the next solve: on the
+    benchmark's problems that moved plans by up to 1 m. Here a step size far off the
+    configured one stands in for such a leftover (solving these scenes rarely adapts it)."""
+    scenes = [([(18.0, 22.0, -1.0, 1.0)], 8.0), ([(10.0, 13.0, 0.5, 2.5)], 6.0),
+              ([(25.0, 29.0, -2.5, -0.5), (12.0, 15.0, 1.0, 3.0)], 10.0), ([], 12.0)]  # fmt: skip
+    problems = [(VehicleState(v=v), straight_reference(v), make_maps(boxes)) for boxes, v in scenes]
+    shared = build_controller(CFG, backend)
+    for k, p in enumerate(problems):
+        if backend == "osqp":
+            shared._solver.update_settings(rho=(50.0, 1e-3)[k % 2])
+        seq = shared.solve(*p)
+        fresh = build_controller(CFG, backend).solve(*p)
+        np.testing.assert_allclose(fresh.controls, seq.controls, atol=1e-9)  # float-level
+        assert fresh.status == seq.status and fresh.iterations == seq.iterations
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_zero_iterations_forces_the_fallback(free_maps, backend):
-    cfg = dataclasses.replace(CFG, osqp=OSQPOptions(max_iterations=0),
-                              casadi=CasadiOptions(max_iterations=0))  # fmt: skip
+    cfg = dataclasses.replace(CFG, osqp=dataclasses.replace(CFG.osqp, max_iterations=0),
+                              casadi=dataclasses.replace(CFG.casadi, max_iterations=0))  # fmt: skip
     ctrl = build_controller(cfg, backend)
     x0 = VehicleState(v=6.0)
     res = ctrl.solve(x0, straight_reference(6.0), free_maps)

@@ -6,9 +6,15 @@ import numpy as np
 import pytest
 
 from occplan.errors import CheckpointError, DataError
-from occplan.planner import Planner, constant_velocity_lidar, cumulative_waypoints
+from occplan.planner import (
+    Planner,
+    constant_velocity_lidar,
+    cumulative_waypoints,
+    default_mpc_config,
+    make_controller,
+)
 
-from .planner_fixtures import write_micro_checkpoint
+from .planner_fixtures import untimed, write_micro_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +31,8 @@ def sample(synthetic_data):
 
 @pytest.fixture(scope="module")
 def planner(micro_checkpoint):
-    return Planner.from_pretrained(micro_checkpoint, controller="osqp")
+    return Planner.from_pretrained(micro_checkpoint, controller="osqp",
+                                   mpc_config=untimed(default_mpc_config()))
 
 
 def test_plan_forecast_osqp(planner, sample):
@@ -53,9 +60,7 @@ def test_plan_without_command_picks_mode_by_cost(planner, sample):
 
 
 def test_gt_source_with_precomputed_plans_skips_the_world_model(sample):
-    from occplan.planner import make_controller
-
-    planner = Planner(None, make_controller("osqp"))
+    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
     modes = np.stack([sample.gt_traj] * 3)
     r = planner.plan(sample.history_occ, sample.history_disp, sample.command, occupancy="gt",
                      future_occ=sample.future_occ, future_poses=sample.future_poses,
@@ -99,9 +104,8 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
     on the observed current frame for the first MPC steps: no infeasible start, no
     braking fallback; the object still costs the plan (the MPC sees it from 0.25 s)."""
     from occplan.constants import CAR, FREE, GRID_SHAPE
-    from occplan.planner import make_controller
 
-    planner = Planner(None, make_controller("osqp"))
+    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()
     forecast[:, 95:105, 97:103, 3:6] = CAR  # 4 m x 2.4 m around the lidar origin
@@ -114,9 +118,8 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
 
 def test_costmaps_for_rejects_a_missing_or_misshapen_forecast():
     from occplan.constants import FREE, GRID_SHAPE
-    from occplan.planner import make_controller
 
-    planner = Planner(None, make_controller("osqp"))
+    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     plan = cumulative_waypoints(np.tile([0.0, 2.0], (6, 1)))
     with pytest.raises(DataError, match="future occupancy of shape"):
