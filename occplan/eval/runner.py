@@ -275,6 +275,8 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
                 [(settings, str(results_dir), w, workers, device, False, threads)
                  for w in range(workers)],
             )  # fmt: skip
+            pool.close()  # let the workers exit: terminate() (the with's exit) leaks semaphores
+            pool.join()
         scorers = parts[0]
         for p in parts[1:]:
             scorers.merge(p)
