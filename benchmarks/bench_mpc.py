@@ -13,12 +13,14 @@ conflicts (slack > 0) and the limit violations of the re-simulated controls
 (always 0).
 
     .venv/bin/python benchmarks/bench_mpc.py --problems 200
+    .venv/bin/python benchmarks/bench_mpc.py --problems 200 --config planner
     taskset -c 0 .venv/bin/python benchmarks/bench_mpc.py --backend osqp --repeat 3
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -118,6 +120,11 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=1,
                         help="solves per problem; the fastest counts (default 1)")
     parser.add_argument("--dt", type=float, default=0.1, help="MPC step [s] (default 0.1)")
+    parser.add_argument("--config", choices=("mpc", "planner"), default="mpc",
+                        help="'mpc': the controllers' defaults (MPCConfig); 'planner': the "
+                             "settings the planner solves with (occplan.planner."
+                             "default_mpc_config: tighter limits, 0.8 m clearance, lateral "
+                             "weight 50, more iterations)")
     parser.add_argument("--json", default=None, help="also write the summary to this JSON file")
     args = parser.parse_args(argv)  # fmt: skip
     rng = np.random.default_rng(args.seed)
@@ -125,7 +132,13 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     problems = [make_problem(rng, cm_cfg) for _ in range(args.problems)]
     print(f"built {len(problems)} problems in {time.perf_counter() - t0:.1f} s (not timed)")
-    config = MPCConfig(dt=args.dt)
+    if args.config == "planner":
+        from occplan.planner import default_mpc_config
+
+        config = dataclasses.replace(default_mpc_config(), dt=args.dt)
+    else:
+        config = MPCConfig(dt=args.dt)
+    print(f"config: {args.config}")
     backends = ("osqp", "casadi") if args.backend == "both" else (args.backend,)
     out = []
     for b in backends:
