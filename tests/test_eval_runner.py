@@ -131,16 +131,20 @@ def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp
     import subprocess
     import sys
 
+    import yaml
+
     from occplan.eval.results import EvalResults
 
     _, ref = reference_run
     out = tmp_path / "ddp"
+    untimed = tmp_path / "untimed.yaml"  # the reference run's settings: no binding wall-clock limit
+    untimed.write_text(yaml.safe_dump(settings.mpc_overrides))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
            "--master_port", "29611", "-m", "occplan.cli", "eval", "--data-root",
            settings.data_root, "--infos", settings.infos, "--checkpoint", settings.checkpoint,
            "--controllers", ",".join(settings.controllers), "--occupancy",
            ",".join(settings.occupancy), "--max-samples", str(N), "--out", str(out),
-           "--threads", "1", "--no-plots"]  # fmt: skip
+           "--mpc-config", str(untimed), "--threads", "1", "--no-plots"]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
