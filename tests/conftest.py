@@ -4,14 +4,25 @@
 generated once per test session into a temporary directory, in the real
 Occ3D / VAD info format. Scene kinds: stopped_vehicle, cut_in,
 crossing_pedestrian (``occplan.data.synthetic.SCENARIO_KINDS`` order).
+
+Hypothesis runs derandomized (profile ``deterministic``) unless HYPOTHESIS_PROFILE says
+otherwise.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (CI must not pass or fail by luck);
+# HYPOTHESIS_PROFILE=explore draws fresh ones (with MPC_EXAMPLES=200 for a long search).
+settings.register_profile("deterministic", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 SYNTH_SCENES = 3
 SYNTH_FRAMES = 14
