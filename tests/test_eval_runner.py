@@ -13,6 +13,7 @@ from occplan.eval.records import record_path
 from occplan.eval.runner import EvalSettings, evaluate
 
 from .planner_fixtures import UNTIMED_MPC, write_micro_checkpoint
+from .ports import free_port
 
 N = 3
 MPC_ROWS = ("osqp", "casadi")
@@ -140,7 +141,7 @@ def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp
     untimed = tmp_path / "untimed.yaml"  # the reference run's settings: no binding wall-clock limit
     untimed.write_text(yaml.safe_dump(settings.mpc_overrides))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-           "--master_port", "29611", "-m", "occplan.cli", "eval", "--data-root",
+           "--master_port", str(free_port()), "-m", "occplan.cli", "eval", "--data-root",
            settings.data_root, "--infos", settings.infos, "--checkpoint", settings.checkpoint,
            "--controllers", ",".join(settings.controllers), "--occupancy",
            ",".join(settings.occupancy), "--max-samples", str(N), "--out", str(out),

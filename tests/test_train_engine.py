@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 
 import pytest
 import torch
@@ -24,6 +23,8 @@ from worldmodel.train.distributed import (
 )
 from worldmodel.train.engine import Engine, seed_everything, warmup_cosine_factor
 from worldmodel.train.tokenizer_stage import TokenizerObjective, evaluate_tokenizer
+
+from .ports import free_port
 
 CPU1 = DistContext(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"), backend=None)
 MICRO_GRID = (8, 8, 4)
@@ -167,12 +168,6 @@ def test_resume_refuses_other_setup(tmp_path):
         engine.load_checkpoint(tmp_path / "nowhere")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
@@ -195,7 +190,7 @@ def _ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
 
 
 def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     r0 = torch.load(tmp_path / "rank0.pt")
     r1 = torch.load(tmp_path / "rank1.pt")
     seed_everything(0)
