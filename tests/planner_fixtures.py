@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from worldmodel import build_occworld, save_checkpoint
@@ -30,11 +32,13 @@ UNTIMED_SECONDS = 600.0
 UNTIMED_MPC = {"osqp": {"time_limit": UNTIMED_SECONDS}, "casadi": {"time_limit": UNTIMED_SECONDS}}
 
 
+def with_solver_options(config, **fields):
+    """``config`` (an :class:`controllers.MPCConfig`) with ``fields`` replaced in both back
+    ends' options (``OSQPOptions`` and ``CasadiOptions``), e.g. ``time_limit=...``."""
+    return dataclasses.replace(config, osqp=dataclasses.replace(config.osqp, **fields),
+                               casadi=dataclasses.replace(config.casadi, **fields))  # fmt: skip
+
+
 def untimed(config):
     """``config`` (an :class:`controllers.MPCConfig`) without a binding wall-clock limit."""
-    import dataclasses
-
-    return dataclasses.replace(
-        config, osqp=dataclasses.replace(config.osqp, time_limit=UNTIMED_SECONDS),
-        casadi=dataclasses.replace(config.casadi, time_limit=UNTIMED_SECONDS),
-    )  # fmt: skip
+    return with_solver_options(config, time_limit=UNTIMED_SECONDS)

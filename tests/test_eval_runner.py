@@ -46,9 +46,9 @@ def _metrics(results):
 def _same(a, b):
     """Every metric equal, except wall-clock solve times (they are measurements).
 
-    MPC rows agree to the solver's tolerance: the settings remove the wall-clock limits,
-    but OSQP keeps the ADMM step size it adapted in the previous solve, so the last
-    digits depend on which samples one process solved before.
+    MPC rows are compared to 1e-2: the settings remove the wall-clock limits and a solve
+    does not depend on the solves before it (test_mpc), so what is left between processes
+    is float rounding.
     """
     assert a.keys() == b.keys()
     for row in a:

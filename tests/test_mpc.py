@@ -37,7 +37,7 @@ from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
 from occplan.errors import ConfigError, DataError
 
-from .planner_fixtures import untimed
+from .planner_fixtures import untimed, with_solver_options
 
 CFG = untimed(MPCConfig())  # behaviour tests: no wall-clock limit binds (tested on its own)
 BACKENDS = ("osqp", "casadi")
@@ -196,10 +196,7 @@ def test_back_ends_agree_on_a_unique_optimum(controllers):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_wall_clock_limit_reports_its_status_and_falls_back(backend):
     # a near-zero limit: the solve stops at its first check, says why, returns no NaN
-    tiny = 1e-6
-    cfg = dataclasses.replace(CFG, osqp=dataclasses.replace(CFG.osqp, time_limit=tiny),
-                              casadi=dataclasses.replace(CFG.casadi, time_limit=tiny))  # fmt: skip
-    ctrl = build_controller(cfg, backend)
+    ctrl = build_controller(with_solver_options(CFG, time_limit=1e-6), backend)
     x0 = VehicleState(v=8.0)
     res = ctrl.solve(x0, straight_reference(8.0), make_maps([(18.0, 22.0, -1.0, 1.0)]))
     check_plan(res, x0)
@@ -228,9 +225,7 @@ def test_a_solve_does_not_depend_on_the_solves_before_it(backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_zero_iterations_forces_the_fallback(free_maps, backend):
-    cfg = dataclasses.replace(CFG, osqp=dataclasses.replace(CFG.osqp, max_iterations=0),
-                              casadi=dataclasses.replace(CFG.casadi, max_iterations=0))  # fmt: skip
-    ctrl = build_controller(cfg, backend)
+    ctrl = build_controller(with_solver_options(CFG, max_iterations=0), backend)
     x0 = VehicleState(v=6.0)
     res = ctrl.solve(x0, straight_reference(6.0), free_maps)
     check_plan(res, x0)
