@@ -199,3 +199,50 @@ def test_bf16_autocast_is_opt_in(model):
     assert torch.allclose(bf16.disp_modes, fp32.disp_modes, atol=0.1)
     with pytest.raises(ValueError, match="autocast_dtype"):
         Forecaster(model, autocast_dtype=torch.float64)
+
+
+def test_ego_residual_starts_at_constant_velocity():
+    """With ego_residual an untrained model repeats the last history displacement in every
+    mode (the decoder's last layer starts at zero); the reference's head does not."""
+    torch.manual_seed(0)
+    m = build_occworld(small_config(ego_residual=True)).eval()
+    occ, disp, cmd = inputs()
+    fc = Forecaster(m).forecast(occ, disp, cmd, steps=4)
+    cv = disp[:, -1:, None, :].expand(2, 4, 3, 2)
+    assert torch.equal(fc.disp_modes, cv)
+    torch.manual_seed(0)
+    plain = build_occworld(small_config()).eval()
+    assert not torch.allclose(Forecaster(plain).forecast(occ, disp, cmd, steps=4).disp_modes,
+                              cv, atol=1e-2)
+
+
+def test_ego_residual_adds_each_frames_input_displacement():
+    """Teacher forcing and the cached rollout both add the query frame's own input
+    displacement (not another frame's) to the decoded correction."""
+    torch.manual_seed(0)
+    m = build_occworld(small_config(ego_residual=True)).eval()
+    torch.nn.init.normal_(m.transformer.ego_decoder[-1].weight, std=0.1)  # non-zero correction
+    occ, disp, cmd = inputs()
+    idx, _ = m.tokenizer.encode(occ.flatten(0, 1))
+    idx = idx.view(2, 5, *idx.shape[1:])
+    tr = m.transformer
+    _, modes = tr(idx, disp, cmd)
+    ego_out = tr.forward_codes(tr.lookup(idx), tr.encode_ego(disp, cmd))[1]
+    correction = tr.ego_decoder(ego_out).view(2, 5, 3, 2)
+    assert torch.allclose(modes, correction + disp[:, :, None, :], atol=1e-6)
+    # the rollout = teacher forcing on the history extended by its own fed-back outputs
+    fc = Forecaster(m).forecast(occ, disp, cmd, steps=3)
+    ext_idx = torch.cat([idx, fc.code_indices[:, :2]], 1)
+    ext_disp = torch.cat([disp, fc.disp[:, :2]], 1)
+    ext_cmd = torch.cat([cmd, cmd[:, -1:].expand(2, 2, 3)], 1)
+    _, ext_modes = tr(ext_idx, ext_disp, ext_cmd)
+    assert torch.allclose(fc.disp_modes, ext_modes[:, 4:], atol=1e-5)
+
+
+def test_checkpoint_config_without_ego_residual_loads_as_the_reference_head():
+    """Checkpoints written before the option existed keep the reference's ego head."""
+    from worldmodel.config import config_from_dict, config_to_dict
+
+    d = config_to_dict(small_config())
+    del d["transformer"]["ego_residual"]
+    assert config_from_dict(d).transformer.ego_residual is False

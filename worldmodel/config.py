@@ -91,6 +91,10 @@ class TransformerConfig:
     temporal_attention: bool = True  # False: Table-4 "w/o temporal" (no scene temporal attn)
     use_ego: bool = True  # False: Table-4 "w/o ego" (no ego token, no displacement output)
     ego_temporal_attention: bool = True  # False: ego token without temporal attention
+    # True: each decoded mode is the frame's input displacement plus the decoder's output
+    # (a constant-velocity prior; the decoder's last layer starts at zero, so an untrained
+    # model extrapolates the last displacement). occplan extension, not in the reference.
+    ego_residual: bool = False
     norm_eps: float = 1e-5  # LayerNorm epsilon
 
     def __post_init__(self) -> None:

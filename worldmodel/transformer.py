@@ -274,6 +274,9 @@ class WorldTransformer(nn.Module):
             self.ego_out = nn.Linear(ch[0], e)
             self.ego_decoder = nn.Sequential(
                 nn.Linear(e, e), nn.ReLU(), nn.Linear(e, NUM_COMMANDS * DISP_DIM))
+            if config.ego_residual:  # start at the constant-velocity prior
+                nn.init.zeros_(self.ego_decoder[-1].weight)
+                nn.init.zeros_(self.ego_decoder[-1].bias)
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
@@ -288,10 +291,14 @@ class WorldTransformer(nn.Module):
             command = default_command(disp.shape[:-1], disp)
         return self.ego_encoder(torch.cat([disp, command.to(disp.dtype)], dim=-1))
 
-    def decode_ego(self, ego_out: Tensor) -> Tensor:
-        """(B, T, E) ego outputs -> (B, T, 3, 2) displacement [m] per command mode."""
-        modes = self.ego_decoder(ego_out)
-        return modes.reshape(*ego_out.shape[:-1], NUM_COMMANDS, DISP_DIM)
+    def decode_ego(self, ego_out: Tensor, disp: Tensor) -> Tensor:
+        """(B, T, E) ego outputs of frames whose input displacements are ``disp`` (B, T, 2)
+        [m] -> (B, T, 3, 2) displacement [m] of the next frame per command mode
+        (with ``ego_residual``: ``disp`` plus the decoded correction)."""
+        modes = self.ego_decoder(ego_out).reshape(*ego_out.shape[:-1], NUM_COMMANDS, DISP_DIM)
+        if self.config.ego_residual:
+            modes = modes + disp.to(modes.dtype).unsqueeze(-2)
+        return modes
 
     # --- the two paths ------------------------------------------------------------------
     def kv_path(self, codes: Tensor, ego: Tensor | None, t0: int) -> KVCache:
@@ -437,7 +444,7 @@ class WorldTransformer(nn.Module):
         self.check_inputs(indices, disp, command)
         codes = self.lookup(indices.long())
         logits, ego_out = self.forward_codes(codes, self.encode_ego(disp, command))
-        modes = self.decode_ego(ego_out) if ego_out is not None else None
+        modes = self.decode_ego(ego_out, disp) if ego_out is not None else None
         return logits.permute(0, 1, 3, 4, 2), modes
 
     def check_inputs(self, indices: Tensor, disp: Tensor, command: Tensor | None) -> None:
