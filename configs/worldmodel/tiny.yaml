@@ -20,5 +20,6 @@ transformer:
   ffn_mult: 4
   max_frames: 15
   ego_dim: 32              # = channels[0]
+  ego_residual: true       # modes = input displacement + correction (paper: false)
 num_history: 5
 num_future: 6
