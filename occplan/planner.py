@@ -63,14 +63,19 @@ CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
 
-PLANNING_LIMIT_MARGINS = {"max_accel": 1.8, "min_accel": -5.0, "max_lateral_accel": 3.3}
-"""Vehicle limits the planner's MPC plans within [m/s^2], tighter than the vehicle's
-(2.5, -6.0, 4.0 soft). A plan is judged afterwards from its 0.5 s waypoints (the
-evaluation's kinematic-feasibility and comfort checks differentiate them with a 3-point
-Savitzky-Golay filter, whose end-point estimates overshoot the true acceleration by up to
-about 30 %); planning with this margin keeps the sampled plan within the vehicle's limits.
-Measured: without it 83 % of MPC plans passed the check on a synthetic val subset, with
-it 100 % (README, Evaluation)."""
+PLANNING_LIMIT_MARGINS = {"max_accel": 1.8, "min_accel": -5.0, "max_lateral_accel": 3.3,
+                          "max_steer": 0.45}
+"""Vehicle limits the planner's MPC plans within ([m/s^2]; steering [rad]), tighter than
+the vehicle's (2.5, -6.0, 4.0 soft; 0.5). A plan is judged afterwards from its 0.5 s
+waypoints (the evaluation's kinematic-feasibility and comfort checks differentiate them
+with a 3-point Savitzky-Golay filter, whose end-point estimates overshoot the true
+acceleration by up to about 30 %); planning with this margin keeps the sampled plan
+within the vehicle's limits. Measured: without the acceleration margins 83 % of MPC plans
+passed the check on a synthetic val subset, with them 100 %. The steering margin came
+with the residual-ego-head checkpoint, whose faster references ask for sharper swerves:
+on 120 val windows (seed 1234) 1 - 4 plans per GT / copy row read a steering angle above
+0.5 rad from the waypoints (feasible 95.0 - 98.3 %); planning within 0.45 rad every
+forecast row and 4 of the 6 MPC rows are 100 % feasible (README, Evaluation)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
 PLANNING_LATERAL_WEIGHT = 50.0
 """Weight of the lateral acceleration beyond its soft limit (MPC default 5): with 5, the
