@@ -150,3 +150,50 @@ def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _same(_metrics(ref), _metrics(EvalResults.from_json(out / "metrics.json")))
+
+
+def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micro_checkpoint,
+                                                            tmp_path, capsys):  # fmt: skip
+    """`occplan eval-forecast`: files, rows, and Copy & Paste's per-class IoU and mIoU against
+    a count of the voxels done here."""
+    import numpy as np
+
+    from occplan.constants import CLASS_NAMES
+    from occplan.data.dataset import WindowDataset
+    from occplan.eval.results import EvalResults
+
+    out = tmp_path / "fc"
+    rc = main(["eval-forecast", "--data-root", str(synthetic_data.data_root), "--infos",
+               str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),
+               "--max-samples", "2", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    assert "Per-class IoU" in capsys.readouterr().out
+    res = EvalResults.from_json(out / "forecast_metrics.json")
+    assert [r.controller for r in res.rows] == ["world model", "copy & paste"]
+    table = (out / "forecast_table.md").read_text()
+    assert all(f"| {name} |" in table for name in CLASS_NAMES[:17])
+
+    ds = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path,
+                       load_future_occ=True)  # fmt: skip
+    tp, union = np.zeros((6, 17)), np.zeros((6, 17))
+    for i in range(2):
+        s = ds[i]
+        for f in range(6):
+            pred, gt = s.history_occ[-1], s.future_occ[f]
+            for c in range(17):
+                tp[f, c] += np.sum((pred == c) & (gt == c))
+                union[f, c] += np.sum((pred == c) | (gt == c))
+    got = res.metadata["class_iou"]
+    for h, f in (("1s", 1), ("2s", 3), ("3s", 5)):
+        ious = []
+        for c in range(17):
+            value = got["copy & paste"][CLASS_NAMES[c]][h]
+            if union[f, c] == 0:
+                assert value is None
+            else:
+                ious.append(100 * tp[f, c] / union[f, c])
+                assert value == pytest.approx(ious[-1], abs=1e-4)
+            wm = got["world model"][CLASS_NAMES[c]][h]
+            assert wm is None or 0.0 <= wm <= 100.0
+        copy_row = res.rows[1].metrics
+        assert copy_row[f"occ.miou.{h}"] == pytest.approx(np.mean(ious), abs=1e-9)

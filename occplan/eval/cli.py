@@ -56,7 +56,8 @@ def register(sub) -> None:
     q = sub.add_parser("eval-forecast", help="forecast mIoU / IoU at 1/2/3 s beside "
                                              "Copy & Paste")  # fmt: skip
     add_data_args(q)
-    q.add_argument("--out", default=None, help="write metrics.json / table.md here")
+    q.add_argument("--out", default=None, help="write forecast_metrics.json / "
+                   "forecast_table.md here")
     q.set_defaults(func=cmd_eval_forecast)
 
 
@@ -96,13 +97,13 @@ def cmd_eval(args) -> int:
 def cmd_eval_forecast(args) -> int:
     import torch
 
-    from occplan.eval.forecast_eval import evaluate_forecast
+    from occplan.eval.forecast_eval import evaluate_forecast, forecast_markdown
 
     if args.threads:
         torch.set_num_threads(args.threads)
     results = evaluate_forecast(args.data_root, args.infos, args.checkpoint, args.protocol,
                                 args.max_samples, args.device, out_dir=args.out)  # fmt: skip
-    print(results.to_markdown())
+    print(forecast_markdown(results))
     return 0
 
 

@@ -4,7 +4,10 @@ The world model forecasts the six future frames of every window from its five
 history frames; the published protocol (``occplan.eval.occupancy``) scores them
 against the GT frames, each in its own ego frame, at 1 / 2 / 3 s, in both the
 parity and the default convention. Copy & Paste (the current frame repeated) is
-scored on the same windows: the baseline a world model must beat.
+scored on the same windows: the baseline a world model must beat. Per-class IoU
+at 1 / 2 / 3 s (default convention) of both rows goes into the metadata
+(``class_iou``) and a second table: the mIoU alone does not say which objects a
+forecast keeps.
 """
 
 from __future__ import annotations
@@ -14,8 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from occplan.atomic import atomic_write_text
+from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
 from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
-from occplan.eval.results import EvalResults
+from occplan.eval.results import HORIZONS, EvalResults, at_frames
+
+ROWS = ("world model", "copy & paste")
 
 
 def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str = "clean",
@@ -39,13 +45,47 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
         occ, _ = planner.forecast(np.asarray(s.history_occ), np.asarray(s.history_disp), hist_cmd)
         forecast_acc.add(occ, s.future_occ)
         copy_acc.add(copy_paste_forecast(s.history_occ[-1]), s.future_occ)
+    accs = dict(zip(ROWS, (forecast_acc, copy_acc), strict=True))
     results = EvalResults(metadata={"data_root": str(data_root), "infos": str(infos),
                                     "checkpoint": str(checkpoint), "protocol": protocol,
-                                    "samples": n})  # fmt: skip
-    results.add_row("world model", "forecast", forecast_acc.summary(), forecast_acc.counts())
-    results.add_row("copy & paste", "current frame", copy_acc.summary(), copy_acc.counts())
+                                    "samples": n, "class_iou": class_iou(accs)})  # fmt: skip
+    results.add_row(ROWS[0], "forecast", forecast_acc.summary(), forecast_acc.counts())
+    results.add_row(ROWS[1], "current frame", copy_acc.summary(), copy_acc.counts())
     if out_dir is not None:
         out_dir = Path(out_dir)
         results.to_json(out_dir / "forecast_metrics.json")
-        atomic_write_text(out_dir / "forecast_table.md", results.to_markdown())
+        atomic_write_text(out_dir / "forecast_table.md", forecast_markdown(results))
     return results
+
+
+def class_iou(accumulators: dict[str, OccupancyMetricAccumulator]) -> dict:
+    """Per-class IoU [%] (default convention) at 1 / 2 / 3 s of each row:
+    ``{row: {class name: {"1s": v, "2s": v, "3s": v}}}``, None where the class is in
+    neither the GT nor the prediction of that frame."""
+    out = {}
+    for row, acc in accumulators.items():
+        per_class = acc.per_frame(parity=False)["class_iou"]  # (6, 17) [%]
+        out[row] = {}
+        for c in range(NUM_SEMANTIC_CLASSES):
+            at = at_frames(per_class[:, c])
+            out[row][CLASS_NAMES[c]] = {h: (None if np.isnan(at[h]) else round(at[h], 4))
+                                        for h in HORIZONS}  # fmt: skip
+    return out
+
+
+def class_iou_markdown(table: dict) -> str:
+    """One line per class, the rows' 1 / 2 / 3 s IoU side by side ("-": class absent)."""
+    rows = list(table)
+    head = ["class"] + [f"{r} IoU (%) {h}" for r in rows for h in HORIZONS]
+    lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
+    for name in table[rows[0]]:
+        cells = [name] + ["-" if table[r][name][h] is None else f"{table[r][name][h]:.2f}"
+                          for r in rows for h in HORIZONS]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def forecast_markdown(results: EvalResults) -> str:
+    """The mIoU / IoU table, then the per-class IoU table."""
+    return (results.to_markdown() + "\nPer-class IoU (default convention):\n\n"
+            + class_iou_markdown(results.metadata["class_iou"]))
