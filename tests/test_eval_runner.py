@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from occplan.cli import main
+from occplan.constants import CLASS_NAMES
+from occplan.data.dataset import WindowDataset
 from occplan.errors import DataError
 from occplan.eval.records import record_path
+from occplan.eval.results import EvalResults
 from occplan.eval.runner import EvalSettings, evaluate
 
 from .planner_fixtures import UNTIMED_MPC, write_micro_checkpoint
@@ -156,12 +160,6 @@ def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micr
                                                             tmp_path, capsys):  # fmt: skip
     """`occplan eval-forecast`: files, rows, and Copy & Paste's per-class IoU and mIoU against
     a count of the voxels done here."""
-    import numpy as np
-
-    from occplan.constants import CLASS_NAMES
-    from occplan.data.dataset import WindowDataset
-    from occplan.eval.results import EvalResults
-
     out = tmp_path / "fc"
     rc = main(["eval-forecast", "--data-root", str(synthetic_data.data_root), "--infos",
                str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),

@@ -19,7 +19,7 @@ import numpy as np
 from occplan.atomic import atomic_write_text
 from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
 from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
-from occplan.eval.results import HORIZONS, EvalResults, at_frames
+from occplan.eval.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
 
 ROWS = ("world model", "copy & paste")
 
@@ -77,12 +77,9 @@ def class_iou_markdown(table: dict) -> str:
     """One line per class, the rows' 1 / 2 / 3 s IoU side by side ("-": class absent)."""
     rows = list(table)
     head = ["class"] + [f"{r} IoU (%) {h}" for r in rows for h in HORIZONS]
-    lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
-    for name in table[rows[0]]:
-        cells = [name] + ["-" if table[r][name][h] is None else f"{table[r][name][h]:.2f}"
-                          for r in rows for h in HORIZONS]  # fmt: skip
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    body = [[name] + [format_cell(table[r][name][h]) for r in rows for h in HORIZONS]
+            for name in table[rows[0]]]  # fmt: skip
+    return markdown_table(head, body)
 
 
 def forecast_markdown(results: EvalResults) -> str:

@@ -314,17 +314,24 @@ class EvalResults:
             else:
                 columns.append((fam.label, f))
         header = ["Controller", "Occupancy"] + [c for c, _ in columns]
-        lines = [
-            "| " + " | ".join(header) + " |",
-            "|" + "|".join(["---"] * 2 + ["---:"] * len(columns)) + "|",
-        ]
-        for r in self.rows:
-            cells = [r.controller, r.occupancy_source]
-            for _, key in columns:
-                v = r.metrics.get(key)
-                cells.append("-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}")
-            lines.append("| " + " | ".join(cells) + " |")
-        return "\n".join(lines) + "\n"
+        body = [[r.controller, r.occupancy_source]
+                + [format_cell(r.metrics.get(key), digits) for _, key in columns]
+                for r in self.rows]  # fmt: skip
+        return markdown_table(header, body, labels=2)
+
+
+def format_cell(value: float | None, digits: int = 2) -> str:
+    """A table cell: the number with ``digits`` decimals, "-" for None / NaN / inf."""
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def markdown_table(header: Sequence[str], body: Iterable[Sequence[str]], labels: int = 1) -> str:
+    """A Markdown table of string cells; the first ``labels`` columns left-aligned, the
+    others (numbers) right-aligned."""
+    lines = ["| " + " | ".join(header) + " |",
+             "|" + "|".join(["---"] * labels + ["---:"] * (len(header) - labels)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return "\n".join(lines) + "\n"
 
 
 def _family_keys(fam: MetricFamily) -> Iterable[str]:
