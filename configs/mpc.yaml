@@ -45,6 +45,7 @@ osqp:                   # SQP on OSQP
   qp_max_iter: 150      # ADMM iterations per QP (inexact is fine: steps are checked)
   qp_eps: 0.001         # OSQP eps_abs = eps_rel
   qp_rho: 0.1           # OSQP initial ADMM step (adaptive)
+  qp_scaling: 2         # OSQP Ruiz equilibration passes (redone on every QP update)
   time_limit: 0.2       # [s] wall time per solve, checked between QPs
 casadi:                 # IPOPT on per-step cubic B-spline windows of the SDF / off-road distance
   max_iterations: 60    # IPOPT max_iter (0 forces the fallback)

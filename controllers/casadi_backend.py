@@ -38,6 +38,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from controllers.kernels import warm_up
 from controllers.lookup import DiscLookup
 from controllers.problem import (
     STATUS_INFEASIBLE_START,
@@ -128,7 +129,9 @@ class CasadiController:
         self.setup(config)
 
     def setup(self, config: MPCConfig) -> None:
-        """Build the NLP (symbolic graph, derivatives, IPOPT instance) for ``config``."""
+        """Build the NLP (symbolic graph, derivatives, IPOPT instance) for ``config``;
+        loads the compiled kernels (:func:`controllers.kernels.warm_up`)."""
+        warm_up()
         self.config = config
         self.footprint = fp = default_footprint(config)
         self.n, self.d = n, d = config.num_steps, fp.offsets.shape[0]

@@ -1,22 +1,25 @@
 """Fused cost-map lookup for the MPC's disc centres (planning frame, metres).
 
-The OSQP back end queries, at every iterate, the clearance SDF and the
-off-road distance (values and gradients) of the same N * D disc centres at the
-same times. :class:`DiscLookup` does both in one pass: the time rule's map
-indices are computed once per solve (``CostMaps.frame_indices``), the bilinear
-weights once per call, and the four fields are gathered with flat indices.
-It reproduces :meth:`occplan.costmap.CostMaps.lookup` and
-:meth:`~occplan.costmap.CostMaps.offroad_lookup` exactly (same cell-centre
-convention, border clamping, +sdf_clip outside the map for the SDF, border
-extension for the off-road distance, union rule = min SDF / max off-road);
-``tests/test_mpc_lookup.py`` checks the agreement.
+The back ends query, at every iterate, the clearance SDF and the off-road
+distance (values and gradients) of the same N * D disc centres at the same
+times. :class:`DiscLookup` does it in one compiled pass
+(:func:`controllers.kernels.map_fields`): the time rule's map indices are
+computed once per solve (``CostMaps.frame_indices``), and each point's six
+fields come from one set of bilinear weights. It reproduces
+:meth:`occplan.costmap.CostMaps.lookup` and
+:meth:`~occplan.costmap.CostMaps.offroad_lookup` (same cell-centre convention,
+border clamping, +sdf_clip outside the map for the SDF, border extension for
+the off-road distance, union rule = min SDF / max off-road);
+``tests/test_mpc.py::test_fused_lookup_matches_costmaps`` checks the agreement.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controllers.kernels import disc_fields, map_fields
 from occplan.costmap import CostMaps
+from occplan.errors import DataError
 
 
 class DiscLookup:
@@ -26,53 +29,44 @@ class DiscLookup:
         self.maps = costmaps
         k, h, w = costmaps.shape
         self.h, self.w = h, w
-        k0, k1 = costmaps.frame_indices(np.asarray(times, dtype=np.float64))
+        times = np.asarray(times, dtype=np.float64)
+        self.size = times.shape[0]
+        k0, k1 = costmaps.frame_indices(times)
         self.union = costmaps.time_rule == "union" and bool(np.any(k0 != k1))
-        self.base0 = k0.astype(np.intp) * (h * w)
-        self.base1 = k1.astype(np.intp) * (h * w)
+        self.base0 = k0.astype(np.int64) * (h * w)
+        self.base1 = k1.astype(np.int64) * (h * w)
         self.sdf = costmaps.sdf.reshape(-1)
         self.grad = costmaps.grad.reshape(-1, 2)
         self.off = costmaps.offroad_dist.reshape(-1)
         self.off_grad = costmaps.offroad_grad.reshape(-1, 2)
-        self.origin = costmaps.origin
-        self.res = costmaps.resolution
-        self.clip = costmaps.sdf_clip
+        self.grid = np.array([*costmaps.origin, costmaps.resolution, costmaps.sdf_clip],
+                             dtype=np.float64)  # fmt: skip
+        self._args = (self.base0, self.base1, self.union, self.sdf, self.grad, self.off,
+                      self.off_grad, h, w, self.grid)  # fmt: skip
+
+    def fields(self, xy: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Points xy (M, 2) [m] -> fields (M, 6): sdf, sdf grad (2), offroad, offroad grad (2)."""
+        xy = np.ascontiguousarray(xy, dtype=np.float64)
+        if xy.shape != (self.size, 2):
+            raise DataError(f"DiscLookup: expected points ({self.size}, 2), got {xy.shape}")
+        out = np.empty((self.size, 6)) if out is None else out
+        return map_fields(xy, *self._args, out)
+
+    def disc_fields(self, states: np.ndarray, offsets: np.ndarray,
+                    out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """Fields (N*D, 6), step-major, at the disc centres (``offsets`` (D,) [m] ahead of the
+        rear axle) of states 1..N of ``states`` (N+1, 5); the query times must be the
+        steps' times repeated D times."""
+        if (states.shape[0] - 1) * offsets.shape[0] != self.size:
+            raise DataError(
+                f"DiscLookup: {states.shape[0] - 1} steps x {offsets.shape[0]} discs do not match "
+                f"its {self.size} query times"
+            )
+        out = np.empty((self.size, 6)) if out is None else out
+        return disc_fields(np.ascontiguousarray(states, dtype=np.float64), offsets, *self._args,
+                           out)  # fmt: skip
 
     def __call__(self, xy: np.ndarray):
         """Points xy (M, 2) [m] -> sdf (M,), sdf grad (M, 2), offroad (M,), offroad grad (M, 2)."""
-        h, w = self.h, self.w
-        u = (xy[:, 0] - self.origin[0]) * (1.0 / self.res) - 0.5  # continuous cell index
-        v = (xy[:, 1] - self.origin[1]) * (1.0 / self.res) - 0.5
-        inside = (u >= -0.5) & (u <= h - 0.5) & (v >= -0.5) & (v <= w - 0.5)
-        np.clip(u, 0.0, h - 1.0, out=u)
-        np.clip(v, 0.0, w - 1.0, out=v)
-        i0 = np.minimum(u.astype(np.intp), max(h - 2, 0))  # u >= 0: truncation = floor
-        j0 = np.minimum(v.astype(np.intp), max(w - 2, 0))
-        fu, fv = u - i0, v - j0
-        di, dj = (w if h > 1 else 0), (1 if w > 1 else 0)
-        gu, gv = 1.0 - fu, 1.0 - fv
-        # corner weights (M, 1, 4) in the order 00, 01, 10, 11
-        wts = np.stack([gu * gv, gu * fv, fu * gv, fu * fv], axis=1)[:, None, :]
-        cell = i0 * w + j0
-        offs = np.stack([cell, cell + dj, cell + di, cell + di + dj], axis=1)  # (M, 4)
-
-        def gather(base):
-            idx = base[:, None] + offs
-            s = np.matmul(wts, self.sdf[idx][:, :, None])[:, 0, 0]
-            o = np.matmul(wts, self.off[idx][:, :, None])[:, 0, 0]
-            g = np.matmul(wts, self.grad[idx])[:, 0]
-            og = np.matmul(wts, self.off_grad[idx])[:, 0]
-            return s, g, o, og
-
-        s, g, o, og = gather(self.base0)
-        if self.union:
-            s1, g1, o1, og1 = gather(self.base1)
-            take = s1 < s
-            s = np.where(take, s1, s)
-            g = np.where(take[:, None], g1, g)
-            take = o1 > o
-            o = np.where(take, o1, o)
-            og = np.where(take[:, None], og1, og)
-        s = np.where(inside, s, self.clip)
-        g[~inside] = 0.0
-        return s, g, o, og
+        f = self.fields(xy)
+        return f[:, 0], f[:, 1:3], f[:, 3], f[:, 4:6]

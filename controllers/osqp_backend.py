@@ -46,6 +46,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from controllers.kernels import osqp_linearise, warm_up
 from controllers.problem import (
     SLACK_TOLERANCE,
     STATUS_INFEASIBLE_START,
@@ -76,7 +77,6 @@ from controllers.vehicle import (
     IYAW,
     STATE_DIM,
     VehicleState,
-    bicycle_step_jacobians,
     lateral_accel,
     saturate_controls,
 )
@@ -128,7 +128,9 @@ class OSQPController:
     # --- structure ----------------------------------------------------------------
 
     def setup(self, config: MPCConfig) -> None:
-        """Index layout, P's and A's sparsity, the constant values and the OSQP workspace."""
+        """Index layout, P's and A's sparsity, the constant values and the OSQP workspace;
+        loads the compiled kernels (:func:`controllers.kernels.warm_up`)."""
+        warm_up()
         self.config = config
         n, d = config.num_steps, self.footprint.offsets.shape[0]
         dt, w = config.dt, config.weights
@@ -166,8 +168,9 @@ class OSQPController:
         p_vals.append(np.zeros(4 * n))
         p_rows, p_cols = np.concatenate(p_rows), np.concatenate(p_cols)
         self._p_base = np.concatenate(p_vals)  # COO order
-        self._p_diag = xs[:, None] + np.arange(STATE_DIM)  # COO position of state diagonals
-        self._p_off = nz + 2 * (n - 1) + np.arange(4 * n).reshape(n, 4)  # GN couplings
+        # COO positions of the state diagonals and of the Gauss-Newton couplings
+        self._p_diag = np.ascontiguousarray(xs[:, None] + np.arange(STATE_DIM), dtype=np.int64)
+        self._p_off = nz + 2 * (n - 1) + np.arange(4 * n, dtype=np.int64).reshape(n, 4)
         self._P_template, self._P_perm = _csc_pattern(p_rows, p_cols, (nz, nz), "P")
         self.q0 = np.zeros(nz)
         self.q0[self.ix_s :] = w.slack
@@ -214,7 +217,8 @@ class OSQPController:
         opts = self.config.osqp
         settings = dict(verbose=False, warm_starting=True, polishing=False, rho=opts.qp_rho,
                         max_iter=opts.qp_max_iter, eps_abs=opts.qp_eps, eps_rel=opts.qp_eps,
-                        adaptive_rho=True, check_termination=10)  # fmt: skip
+                        adaptive_rho=True, check_termination=10,
+                        scaling=opts.qp_scaling)  # fmt: skip
         # Structure only: the values are replaced before the first QP. The P placeholder
         # is positive definite (Gauss-Newton blocks at 1e-3 of the identity's weight).
         p_setup = self._p_base.copy()
@@ -226,29 +230,39 @@ class OSQPController:
         self._solver = osqp.OSQP()
         self._solver.setup(P=self._P_template, q=self.q0, A=A_setup, l=l0, u=l0 + 1.0,
                            **settings)  # fmt: skip
+        self._constant_bounds()
+        # output buffers of the linearisation (OSQP copies the values on update)
+        self._buffers = {"Px": np.empty(self._P_perm.size), "Ax": np.empty(self._A_perm.size),
+                         "q": np.empty(nz), "l": np.empty(m), "u": np.empty(m),
+                         "act_c": np.empty(nd, dtype=np.bool_), "act_o": np.empty(nd, np.bool_),
+                         "act_l": np.empty(n, dtype=np.bool_)}  # fmt: skip
 
     # --- per iteration --------------------------------------------------------------
 
     def _bounds_template(self, pb: Problem) -> None:
-        """The parts of l, u that stay fixed during one solve (start state, speed /
-        steering bounds, control bounds, slack >= 0, one-sided rows)."""
+        """The parts of l, u that stay fixed during one solve: the start state and the
+        speed / steering bounds reachable from it, on top of the constant rows (control
+        bounds, slack >= 0, one-sided rows) prepared by :meth:`_constant_bounds`."""
+        n, r0 = self.n, self.row_id
+        lo, hi = self._lo0, self._hi0
+        lo[r0 : r0 + STATE_DIM] = hi[r0 : r0 + STATE_DIM] = pb.x0
+        blo, bhi = reachable_bounds(pb.x0, n, self.config.dt, self.config.limits)  # (N, 2)
+        rows = r0 + STATE_DIM * np.arange(1, n + 1)
+        lo[rows + IV], hi[rows + IV] = blo[:, 0], bhi[:, 0]
+        lo[rows + ISTEER], hi[rows + ISTEER] = blo[:, 1], bhi[:, 1]
+
+    def _constant_bounds(self) -> None:
+        """l, u templates (``_lo0``, ``_hi0``) with the rows that never change: control
+        bounds, slack >= 0, everything else unbounded (filled per solve / iteration)."""
         cfg, lim = self.config, self.config.limits
-        n = self.n
+        n, r0 = self.n, self.row_id
+        nx = (n + 1) * STATE_DIM
         lo = np.full(self.m, -_INF)
         hi = np.full(self.m, _INF)
-        r0 = self.row_id
-        nx = (n + 1) * STATE_DIM
-        xlo = lo[r0 : r0 + nx].reshape(n + 1, STATE_DIM)  # views
-        xhi = hi[r0 : r0 + nx].reshape(n + 1, STATE_DIM)
-        xlo[0] = xhi[0] = pb.x0
-        blo, bhi = reachable_bounds(pb.x0, n, cfg.dt, lim)  # (N, 2) for (v, steer)
-        xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
-        xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
         lo[r0 + nx : r0 + self.ix_s] = np.tile([lim.min_accel, -lim.max_steer_rate], n)
         hi[r0 + nx : r0 + self.ix_s] = np.tile([lim.max_accel, lim.max_steer_rate], n)
         lo[r0 + self.ix_s : r0 + self.nz] = 0.0
         self._lo0, self._hi0 = lo, hi
-        self._xview = (slice(r0 + STATE_DIM, r0 + nx),)  # rows of states 1..N
         self._clear_pad = self.footprint.radius + cfg.safety_margin + _QP_MARGIN_PAD
         self._buf_pad = self.footprint.radius + cfg.clearance_buffer
 
@@ -259,76 +273,26 @@ class OSQPController:
         The dynamics and the hard clearance are linearised into constraints; the
         squared-hinge terms (clearance buffer, off-road, lateral excess) become
         Gauss-Newton quadratics of their linearised residuals, active where the
-        iterate's residual is positive (an inactive hinge is zero and flat).
+        iterate's residual is positive (an inactive hinge is zero and flat):
+        ``weight * (h . x - c)^2 -> P += 2 weight h h', q -= 2 weight c h``.
+        Compiled: :func:`controllers.kernels.osqp_linearise` (``tests/test_mpc_kernels.py``
+        compares it with a numpy transcription).
         """
-        cfg, lim, fp, w = self.config, self.config.limits, self.footprint, self.config.weights
-        n, dt = self.n, cfg.dt
-        nd = n * self.d
-        nxt, Aj, Bj = bicycle_step_jacobians(xbar[:-1], ubar, dt, lim.wheelbase)
-        # A x + B u - f(xbar, ubar): the dynamics rows equal this
-        c_aff = (np.einsum("kij,kj->ki", Aj, xbar[:-1]) + np.einsum("kij,kj->ki", Bj, ubar)
-                 - nxt)  # fmt: skip
-        sdf, grad, offd, offg, _ = pb.fields(xbar)  # (N, D), (N, D, 2), ...
-        yaw = xbar[1:, IYAW][:, None]
-        off = fp.offsets[None, :]
-        dcx, dcy = -off * np.sin(yaw), off * np.cos(yaw)  # d centre / d yaw (N, D)
-        gcoef = np.empty((n, self.d, 3))
-        gcoef[..., :2] = grad
-        gcoef[..., 2] = grad[..., 0] * dcx + grad[..., 1] * dcy
-        ocoef = np.empty((n, self.d, 3))
-        ocoef[..., :2] = offg
-        ocoef[..., 2] = offg[..., 0] * dcx + offg[..., 1] * dcy
-        xyz = xbar[1:, None, :3]  # (N, 1, 3) x, y, yaw
-        g_aff = np.sum(gcoef * xyz, axis=-1) - sdf  # sdf_lin = gcoef . x - g_aff  (N, D)
-        o_aff = np.sum(ocoef * xyz, axis=-1) - offd
-        v, st = xbar[1:, IV], xbar[1:, ISTEER]
-        tn = np.tan(st)
-        lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
-        lat = lateral_accel(xbar[1:], lim.wheelbase)
-        l_aff = lv * v + ls * st - lat  # lat_lin = lv v + ls st - l_aff
-
-        # Gauss-Newton terms: weight * (h . x - c)^2 -> P += 2 weight h h', q -= 2 weight c h
-        self._active = _active_hinges(sdf, offd, lat, self._buf_pad, lim.max_lateral_accel)
-        wc = np.where(self._active[0], 2 * dt * w.clearance, 0.0)  # (N, D)
-        wo = np.where(self._active[1], 2 * dt * w.offroad, 0.0)
-        h3 = (np.einsum("kd,kdi,kdj->kij", wc, gcoef, gcoef)
-              + np.einsum("kd,kdi,kdj->kij", wo, ocoef, ocoef))  # fmt: skip
-        c_buf = self._buf_pad + g_aff
-        q3 = -np.einsum("kd,kdi->ki", wc * c_buf, gcoef) - np.einsum("kd,kdi->ki", wo * o_aff,
-                                                                        ocoef)  # fmt: skip
-        sign = np.sign(lat)
-        wl = np.where(self._active[2], 2 * dt * w.lateral, 0.0)
-        c_lat = sign * l_aff + lim.max_lateral_accel
-        pv = self._p_base.copy()
-        diag = self._p_diag
-        pv[diag[:, IX]] += h3[:, 0, 0]
-        pv[diag[:, IY]] += h3[:, 1, 1]
-        pv[diag[:, IYAW]] += h3[:, 2, 2]
-        pv[diag[:, IV]] += wl * lv * lv
-        pv[diag[:, ISTEER]] += wl * ls * ls
-        po = self._p_off
-        pv[po[:, 0]], pv[po[:, 1]], pv[po[:, 2]] = h3[:, 0, 1], h3[:, 0, 2], h3[:, 1, 2]
-        pv[po[:, 3]] = wl * lv * ls
-        q = q_ref.copy()
-        qx = q[STATE_DIM : (n + 1) * STATE_DIM].reshape(n, STATE_DIM)  # view
-        qx[:, :3] += q3
-        qx[:, IV] -= wl * c_lat * sign * lv
-        qx[:, ISTEER] -= wl * c_lat * sign * ls
-
-        vals, sl = self._vals, self._val_slices
-        vals[sl["A"]] = Aj[:, self._a_r, self._a_c].ravel()
-        vals[sl["B"]] = Bj[:, self._b_r, self._b_c].ravel()
-        vals[sl["clear"]] = gcoef.ravel()
-
-        lo, hi = self._lo0.copy(), self._hi0.copy()
-        lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
-        xlo = lo[self._xview].reshape(n, STATE_DIM)
-        xhi = hi[self._xview].reshape(n, STATE_DIM)
-        tp, ty = trust
-        xlo[:, :2], xhi[:, :2] = xbar[1:, :2] - tp, xbar[1:, :2] + tp
-        xlo[:, IYAW], xhi[:, IYAW] = xbar[1:, IYAW] - ty, xbar[1:, IYAW] + ty
-        lo[self.row_clear : self.row_clear + nd] = self._clear_pad + g_aff.ravel()
-        return pv[self._P_perm], vals[self._A_perm], q, lo, hi
+        cfg, lim = self.config, self.config.limits
+        fld = pb.fields(xbar)[4]  # (N*D, 6) at the iterate's disc centres
+        sl = self._val_slices
+        b = self._buffers
+        osqp_linearise(xbar, ubar, fld, self.footprint.offsets, cfg.dt, pb.weights,
+                       lim.wheelbase, lim.max_lateral_accel, self._buf_pad, self._clear_pad,
+                       trust[0], trust[1], self._p_base, self._p_diag, self._p_off,
+                       self._P_perm, q_ref, self._lo0, self._hi0, self.row_id + STATE_DIM,
+                       self.row_clear, sl["A"].start, sl["B"].start, sl["clear"].start,
+                       self._vals, self._A_perm, b["Px"], b["Ax"], b["q"], b["l"], b["u"],
+                       b["act_c"], b["act_o"], b["act_l"])  # fmt: skip
+        n, d = self.n, self.d
+        self._active = (b["act_c"].reshape(n, d).copy(), b["act_o"].reshape(n, d).copy(),
+                        b["act_l"].copy())  # fmt: skip
+        return b["Px"], b["Ax"], b["q"], b["l"], b["u"]
 
     def _model_exact(self, pb: Problem, z: np.ndarray, x_lin: np.ndarray, x_new: np.ndarray,
                      trust: tuple) -> bool:  # fmt: skip

@@ -31,13 +31,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controllers.kernels import COST_TERMS, limits_vector, plan_cost, pure_pursuit, weights_vector
 from controllers.lookup import DiscLookup
 from controllers.reference import interpolate_reference, waypoint_times
 from controllers.vehicle import (
     CONTROL_DIM,
-    IACCEL,
     ISTEER,
-    ISTEER_RATE,
     IV,
     IYAW,
     STATE_DIM,
@@ -45,9 +44,7 @@ from controllers.vehicle import (
     VehicleLimits,
     VehicleState,
     footprint_discs,
-    lateral_accel,
     saturate_controls,
-    saturated_step,
 )
 from occplan.constants import KEYFRAME_DT, NUM_FUTURE
 from occplan.costmap import CostMaps
@@ -107,6 +104,8 @@ class OSQPOptions:
     qp_max_iter: int = 150  # ADMM iterations per QP (an inexact QP is fine: steps are checked)
     qp_eps: float = 1e-3  # OSQP eps_abs = eps_rel
     qp_rho: float = 0.1  # OSQP initial ADMM step (adaptive)
+    qp_scaling: int = 2  # OSQP Ruiz equilibration passes, redone on every QP's update (10 is
+    # OSQP's default: same ADMM iterations here, 0.25 ms more per QP)
     time_limit: float = 0.2  # [s] wall time for the whole solve (checked between QPs)
 
 
@@ -245,18 +244,21 @@ class Problem:
         self._shift_lookup = None
         self._cache_key = None
         self._cache_val = None
+        lim = self.config.limits
+        self.lim = limits_vector(lim)
+        self.weights = weights_vector(self.config.weights)
 
     def fields(self, states: np.ndarray):
         """Map values at the disc centres of states 1..N (states (N+1, 5)):
         sdf (N, D) [m], sdf grad (N, D, 2), offroad (N, D) [m], offroad grad (N, D, 2),
-        centres (N, D, 2) [m]. The last call is cached (an iterate is evaluated, then
-        linearised)."""
+        all views of one (N*D, 6) array (:meth:`DiscLookup.disc_fields`). The last call
+        is cached (an iterate is evaluated, then linearised)."""
         if self._cache_key is states:
             return self._cache_val
-        centers = self.footprint.centers(states[1:])  # (N, D, 2)
-        n, d = centers.shape[:2]
-        s, g, o, og = self._lookup(centers.reshape(-1, 2))
-        val = (s.reshape(n, d), g.reshape(n, d, 2), o.reshape(n, d), og.reshape(n, d, 2), centers)
+        fld = self._lookup.disc_fields(states, self.footprint.offsets)
+        n, d = states.shape[0] - 1, self.footprint.offsets.shape[0]
+        f3 = fld.reshape(n, d, 6)
+        val = (f3[..., 0], f3[..., 1:3], f3[..., 3], f3[..., 4:6], fld)
         self._cache_key, self._cache_val = states, val
         return val
 
@@ -278,28 +280,16 @@ def make_problem(config: MPCConfig, footprint: Footprint, initial_state: Vehicle
 
 def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
                   ) -> tuple[dict[str, float], float]:  # fmt: skip
-    """Cost terms of a plan (states (N+1, 5), controls (N, 2)) and its slack_max [m]."""
-    cfg, w = problem.config, problem.config.weights
-    dt, lim = cfg.dt, cfg.limits
-    x = states[1:]
-    ref = problem.ref
-    pos_err = np.sum((x[:, :2] - ref[:, :2]) ** 2, axis=1)
-    tracking = dt * np.sum(w.position * pos_err + w.yaw * (x[:, IYAW] - ref[:, 2]) ** 2
-                           + w.speed * (x[:, IV] - ref[:, 3]) ** 2) + w.terminal * pos_err[-1]
-    a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
-    effort = dt * np.sum(w.accel * a**2 + w.steer_rate * r**2)
-    smooth = dt * np.sum(w.jerk * (np.diff(a) / dt) ** 2 + w.steer_accel * (np.diff(r) / dt) ** 2)
-    lat_excess = np.maximum(0.0, np.abs(lateral_accel(x, lim.wheelbase)) - lim.max_lateral_accel)
-    lateral = dt * w.lateral * np.sum(lat_excess**2)
-    sdf, _, offd, _, _ = problem.fields(states)
-    rad = problem.footprint.radius
-    clearance = dt * w.clearance * np.sum(np.maximum(0.0, rad + cfg.clearance_buffer - sdf) ** 2)
-    offroad = dt * w.offroad * np.sum(np.maximum(offd, 0.0) ** 2)
-    slack = np.maximum(0.0, rad + cfg.safety_margin - sdf)
-    terms = {"tracking": tracking, "effort": effort, "smoothness": smooth, "lateral": lateral,
-             "clearance": clearance, "offroad": offroad,
-             "slack": w.slack * np.sum(slack)}  # fmt: skip
-    return {k: float(v) for k, v in terms.items()}, float(slack.max(initial=0.0))
+    """Cost terms of a plan (states (N+1, 5), controls (N, 2)) and its slack_max [m]
+    (:func:`controllers.kernels.plan_cost`, the formulas of the module docstring)."""
+    cfg = problem.config
+    fld = problem.fields(states)[4]
+    terms = np.empty(len(COST_TERMS))
+    slack_max = plan_cost(states, np.ascontiguousarray(controls, dtype=np.float64), problem.ref,
+                          fld, cfg.dt, problem.weights, cfg.limits.wheelbase,
+                          cfg.limits.max_lateral_accel, problem.footprint.radius,
+                          cfg.clearance_buffer, cfg.safety_margin, terms)  # fmt: skip
+    return dict(zip(COST_TERMS, terms.tolist(), strict=True)), float(slack_max)
 
 
 # --- reference tracker (initial guess and fallback) -----------------------------------
@@ -318,56 +308,14 @@ def track_reference(problem: Problem, braking: bool = False, ref: np.ndarray | N
     saturated to the limits, so the plan is always feasible. Scalar Python (the
     steps are sequential). Returns (states (N+1, 5), controls (N, 2)).
     """
-    cfg, lim = problem.config, problem.config.limits
-    dt, n, L = cfg.dt, cfg.num_steps, lim.wheelbase
-    ref_steps = problem.ref if ref is None else ref  # (N, 4) x, y, yaw, v
-    path = np.concatenate([problem.x0[None, :2], ref_steps[:, :2]], axis=0)
-    seg = np.diff(path, axis=0)
-    seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    arc = np.concatenate([[0.0], np.cumsum(seg_len)]).tolist()
-    px, py = path[:, 0].tolist(), path[:, 1].tolist()
-    ref = ref_steps.tolist()
-    # direction of the straight extension beyond the end (last non-degenerate segment)
-    nz = np.flatnonzero(seg_len > 1e-6)
-    ext = (seg[nz[-1]] / seg_len[nz[-1]]).tolist() if nz.size else [math.cos(problem.x0[IYAW]),
-                                                                      math.sin(problem.x0[IYAW])]
-    m = len(px)
-    controls = np.zeros((n, CONTROL_DIM))
+    cfg = problem.config
+    n = cfg.num_steps
+    ref_steps = problem.ref if ref is None else np.ascontiguousarray(ref, dtype=np.float64)
+    controls = np.empty((n, CONTROL_DIM))
     states = np.empty((n + 1, STATE_DIM))
-    states[0] = problem.x0
-    x = tuple(float(c) for c in problem.x0)
-    i = 0
-    for k in range(n):
-        xx, yy, yaw, v, steer = x
-        # nearest vertex, searched forward from the previous one
-        best = (px[i] - xx) ** 2 + (py[i] - yy) ** 2
-        while i + 1 < m:
-            d2 = (px[i + 1] - xx) ** 2 + (py[i + 1] - yy) ** 2
-            if d2 > best:
-                break
-            best, i = d2, i + 1
-        s_t = arc[i] + max(cfg.min_lookahead, v * cfg.lookahead_time)
-        if s_t >= arc[-1]:
-            tx, ty = px[-1] + ext[0] * (s_t - arc[-1]), py[-1] + ext[1] * (s_t - arc[-1])
-        else:
-            j = i
-            while arc[j + 1] < s_t:
-                j += 1
-            f = (s_t - arc[j]) / max(arc[j + 1] - arc[j], 1e-9)
-            tx, ty = px[j] + f * (px[j + 1] - px[j]), py[j] + f * (py[j + 1] - py[j])
-        dxp, dyp = tx - xx, ty - yy
-        alpha = math.atan2(dyp, dxp) - yaw
-        ld = max(math.hypot(dxp, dyp), 1e-3)
-        steer_des = math.atan(2.0 * L * math.sin(alpha) / ld)
-        if braking:
-            accel = -cfg.fallback_decel
-        else:
-            rk = ref[k]
-            along = (rk[0] - xx) * math.cos(yaw) + (rk[1] - yy) * math.sin(yaw)
-            accel = (rk[3] - v) / KEYFRAME_DT + 0.5 * along
-        a, r, x = saturated_step(x, accel, (steer_des - steer) / dt, dt, lim)
-        controls[k] = (a, r)
-        states[k + 1] = x
+    pure_pursuit(problem.x0, ref_steps, cfg.dt, problem.lim, cfg.lookahead_time,
+                 cfg.min_lookahead, KEYFRAME_DT, braking, cfg.fallback_decel, controls,
+                 states)  # fmt: skip
     return states, controls
 
 
@@ -443,10 +391,11 @@ def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:
 
 def initial_start_blocked(problem: Problem) -> bool:
     """True if a disc centre of the start pose lies inside an obstacle (SDF < 0 at t_1)."""
-    centers = problem.footprint.centers(problem.x0)  # (D, 2)
-    t = np.full(centers.shape[0], problem.config.step_times[0])
-    sdf, _ = problem.costmaps.lookup(t, centers)
-    return bool(np.min(sdf) < 0.0)
+    d = problem.footprint.offsets.shape[0]
+    start = np.repeat(problem.x0[None], 2, axis=0)  # "states 1..1" = the start pose
+    fld = DiscLookup(problem.costmaps, problem.disc_times[:d]).disc_fields(
+        start, problem.footprint.offsets)
+    return bool(np.min(fld[:, 0]) < 0.0)
 
 
 def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.kernels import limits_vector, saturated_rollout
 from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH
 from occplan.errors import ConfigError, DataError
 
@@ -293,54 +294,17 @@ def saturate_controls(initial_state: np.ndarray, controls: np.ndarray, dt: float
     such that the next steering stays within +-max_steer. Controls already
     inside the limits are returned unchanged. A start state outside the speed /
     steering bounds is brought back as fast as the rate limits allow.
+    Compiled (:func:`controllers.kernels.saturated_rollout`).
     Returns (controls (T, 2), states (T + 1, 5)).
     """
-    u = np.array(controls, dtype=np.float64)
-    n = u.shape[0]
-    x0 = np.asarray(initial_state, dtype=np.float64)
-    # Fast path: clip each control to its own bounds; if the resulting speed and
-    # steering stay inside theirs, the state-dependent clips below are all inactive.
-    a = np.clip(u[:, IACCEL], limits.min_accel, limits.max_accel)
-    r = np.clip(u[:, ISTEER_RATE], -limits.max_steer_rate, limits.max_steer_rate)
-    v = x0[IV] + np.cumsum(dt * a)
-    s = x0[ISTEER] + np.cumsum(dt * r)
-    margin = 1e-9  # keep clear of the bounds: there the loop's clipping decides
-    if (np.all(v >= limits.min_speed + margin) and np.all(v <= limits.max_speed - margin)
-            and np.all(np.abs(s) <= limits.max_steer - margin)):  # fmt: skip
-        u = np.stack([a, r], axis=-1)
-        return u, _rollout(x0, a, r, dt, limits.wheelbase)
-    out = np.empty((n + 1, STATE_DIM))
-    out[0] = initial_state
-    state = tuple(float(c) for c in out[0])
-    ul = u.tolist()
-    for k in range(n):
-        ul[k][0], ul[k][1], state = saturated_step(state, ul[k][0], ul[k][1], dt, limits)
-        out[k + 1] = state
-    return np.asarray(ul, dtype=np.float64).reshape(n, CONTROL_DIM), out
-
-
-def saturated_step(state: tuple, accel: float, steer_rate: float, dt: float,
-                   limits: VehicleLimits) -> tuple[float, float, tuple]:  # fmt: skip
-    """Scalar :func:`bicycle_step` after clipping the controls as :func:`saturate_controls`.
-
-    state: 5 floats; returns (accel, steer_rate, next state). Plain floats: about
-    20x faster than numpy for one 5-vector.
-    """
-    x, y, yaw, v, s = state
-    a_min, a_max, r_max = limits.min_accel, limits.max_accel, limits.max_steer_rate
-    a_lo = max(a_min, min((limits.min_speed - v) / dt, a_max))
-    a_hi = min(a_max, max((limits.max_speed - v) / dt, a_min))
-    a = min(max(accel, a_lo), a_hi)
-    r_lo = max(-r_max, min((-limits.max_steer - s) / dt, r_max))
-    r_hi = min(r_max, max((limits.max_steer - s) / dt, -r_max))
-    r = min(max(steer_rate, r_lo), r_hi)
-    h = 0.5 * dt
-    vm = v + h * a
-    w = vm * math.tan(s + h * r) / limits.wheelbase
-    ym = yaw + h * w
-    nxt = (x + dt * vm * math.cos(ym), y + dt * vm * math.sin(ym), yaw + dt * w, v + dt * a,
-           s + dt * r)  # fmt: skip
-    return a, r, nxt
+    u = np.ascontiguousarray(controls, dtype=np.float64)
+    if u.ndim != 2 or u.shape[1] != CONTROL_DIM:
+        raise DataError(f"saturate_controls: expected controls (T, 2), got {u.shape}")
+    x0 = np.ascontiguousarray(initial_state, dtype=np.float64)
+    u_out = np.empty_like(u)
+    states = np.empty((u.shape[0] + 1, STATE_DIM))
+    saturated_rollout(x0, u, dt, limits_vector(limits), u_out, states)
+    return u_out, states
 
 
 def limit_violation(states: np.ndarray, controls: np.ndarray, limits: VehicleLimits) -> float:
