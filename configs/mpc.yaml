@@ -54,3 +54,4 @@ casadi:                 # IPOPT on per-step cubic B-spline windows of the SDF / 
   spline_cells: [16, 16]  # nodes (x, y) of each step's window
   spline_resolution: 0.8  # [m] node spacing
   exact_hessian: true   # false: L-BFGS
+  compile: auto         # NLP functions as C, built once by the system compiler and cached; never: interpreted

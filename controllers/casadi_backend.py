@@ -40,6 +40,7 @@ import numpy as np
 
 from controllers.kernels import warm_up
 from controllers.lookup import DiscLookup
+from controllers.nlp_compile import compiled_solver
 from controllers.problem import (
     STATUS_INFEASIBLE_START,
     STATUS_MAX_ITERATIONS,
@@ -190,10 +191,13 @@ class CasadiController:
             "acceptable_iter": 3, "print_level": 0, "sb": "yes", "mu_strategy": "adaptive",
             "hessian_approximation": "exact" if opts.exact_hessian else "limited-memory",
         }  # fmt: skip
-        self._solver = ca.nlpsol(
-            "mpc", "ipopt", {"x": wvar, "p": pvar, "f": J, "g": g},
-            {"ipopt": ipopt, "print_time": False, "error_on_fail": False},
-        )  # fmt: skip
+        nlp_opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
+        self._solver = ca.nlpsol("mpc", "ipopt", {"x": wvar, "p": pvar, "f": J, "g": g}, nlp_opts)
+        self.compiled = False
+        if opts.compile == "auto":
+            fast = compiled_solver(self._solver, "mpc", nlp_opts)
+            if fast is not None:
+                self._solver, self.compiled = fast, True
         n_dyn = STATE_DIM * n
         self._lbg = np.concatenate(
             [np.zeros(n_dyn), np.full(n * d, rad + config.safety_margin + _NLP_MARGIN_PAD)]
@@ -231,8 +235,8 @@ class CasadiController:
         if self._node_lookup is None or self._node_lookup[0] != key:
             times = np.repeat(cfg.step_times, nodes.shape[0])
             self._node_lookup = (key, DiscLookup(pb.costmaps, times), pb.costmaps)
-        sdf, _, off, _ = self._node_lookup[1](pts.reshape(-1, 2))
-        return np.concatenate([pb.ref.ravel(), sdf, off, origin.ravel(), [spacing]])
+        vals = self._node_lookup[1].values(pts.reshape(-1, 2))  # (N * cx * cy, 2)
+        return np.concatenate([pb.ref.ravel(), vals[:, 0], vals[:, 1], origin.ravel(), [spacing]])
 
     def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
               warm_start: MPCResult | None = None) -> MPCResult:  # fmt: skip

@@ -140,6 +140,35 @@ def disc_fields(states, offsets, base0, base1, union, sdf, grad, off, off_grad, 
     return out
 
 
+@njit(**_JIT)
+def map_values(xy, base0, base1, union, sdf, off, h, w, grid, out):
+    """SDF and off-road distance (M, 2) into ``out`` at points xy (M, 2) [m]: the values of
+    :func:`map_fields` without the gradients (a third of the memory traffic)."""
+    inv = 1.0 / grid[2]
+    for m in range(xy.shape[0]):
+        u = (xy[m, 0] - grid[0]) * inv - 0.5
+        v = (xy[m, 1] - grid[1]) * inv - 0.5
+        inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
+        u = min(max(u, 0.0), h - 1.0)
+        v = min(max(v, 0.0), w - 1.0)
+        i0 = min(int(u), max(h - 2, 0))
+        j0 = min(int(v), max(w - 2, 0))
+        fu, fv = u - i0, v - j0
+        gu, gv = 1.0 - fu, 1.0 - fv
+        w00, w01, w10, w11 = gu * gv, gu * fv, fu * gv, fu * fv
+        c = base0[m] + i0 * w + j0
+        s0 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
+        o0 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
+        if union:
+            c = base1[m] + i0 * w + j0
+            s1 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
+            o1 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
+            s0, o0 = min(s0, s1), max(o0, o1)
+        out[m, 0] = s0 if inside else grid[3]
+        out[m, 1] = o0
+    return out
+
+
 # --- vehicle model --------------------------------------------------------------------
 
 
@@ -497,6 +526,7 @@ def warm_up() -> None:
     lim = np.array([-6.0, 2.5, 0.6, 0.0, 20.0, 0.5, 2.6])
     weights = np.ones(12)
     map_fields(np.zeros((n * d, 2)), *maps, fields)
+    map_values(np.zeros((n * d, 2)), base, base, False, sdf, off, h, w, grid, np.empty((n * d, 2)))
     disc_fields(states, offsets, *maps, fields)
     saturated_rollout(states[0], controls, 0.1, lim, np.empty((n, 2)), np.empty((n + 1, 5)))
     pure_pursuit(states[0], np.zeros((n, 4)), 0.1, lim, 0.6, 2.0, 0.5, False, 6.0,
@@ -514,5 +544,6 @@ def warm_up() -> None:
     _LOADED = True
 
 
-KERNELS = (map_fields, disc_fields, saturated_rollout, pure_pursuit, plan_cost, osqp_linearise)
+KERNELS = (map_fields, map_values, disc_fields, saturated_rollout, pure_pursuit, plan_cost,
+           osqp_linearise)  # fmt: skip
 """Every compiled entry point (for tests and diagnostics)."""

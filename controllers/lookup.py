@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.kernels import disc_fields, map_fields
+from controllers.kernels import disc_fields, map_fields, map_values
 from occplan.costmap import CostMaps
 from occplan.errors import DataError
 
@@ -35,10 +35,10 @@ class DiscLookup:
         self.union = costmaps.time_rule == "union" and bool(np.any(k0 != k1))
         self.base0 = k0.astype(np.int64) * (h * w)
         self.base1 = k1.astype(np.int64) * (h * w)
-        self.sdf = costmaps.sdf.reshape(-1)
-        self.grad = costmaps.grad.reshape(-1, 2)
-        self.off = costmaps.offroad_dist.reshape(-1)
-        self.off_grad = costmaps.offroad_grad.reshape(-1, 2)
+        self.sdf = np.ascontiguousarray(costmaps.sdf).reshape(-1)
+        self.grad = np.ascontiguousarray(costmaps.grad).reshape(-1, 2)
+        self.off = np.ascontiguousarray(costmaps.offroad_dist).reshape(-1)
+        self.off_grad = np.ascontiguousarray(costmaps.offroad_grad).reshape(-1, 2)
         self.grid = np.array([*costmaps.origin, costmaps.resolution, costmaps.sdf_clip],
                              dtype=np.float64)  # fmt: skip
         self._args = (self.base0, self.base1, self.union, self.sdf, self.grad, self.off,
@@ -51,6 +51,14 @@ class DiscLookup:
             raise DataError(f"DiscLookup: expected points ({self.size}, 2), got {xy.shape}")
         out = np.empty((self.size, 6)) if out is None else out
         return map_fields(xy, *self._args, out)
+
+    def values(self, xy: np.ndarray) -> np.ndarray:
+        """Points xy (M, 2) [m] -> (M, 2): sdf, offroad (the fields without gradients)."""
+        xy = np.ascontiguousarray(xy, dtype=np.float64)
+        if xy.shape != (self.size, 2):
+            raise DataError(f"DiscLookup: expected points ({self.size}, 2), got {xy.shape}")
+        return map_values(xy, self.base0, self.base1, self.union, self.sdf, self.off, self.h,
+                          self.w, self.grid, np.empty((self.size, 2)))  # fmt: skip
 
     def disc_fields(self, states: np.ndarray, offsets: np.ndarray,
                     out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip

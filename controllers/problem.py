@@ -56,6 +56,8 @@ SLACK_TOLERANCE = 1e-3
 # conflict, ramped in over SHIFT_RAMP [s].
 SHIFTS = (-3.0, -1.5, 1.5, 3.0)
 SHIFT_RAMP = 1.0
+# CasadiOptions.compile values.
+COMPILE_MODES = ("auto", "never")
 # Status strings of MPCResult.
 STATUS_SOLVED = "solved"
 STATUS_MAX_ITERATIONS = "max_iterations"
@@ -119,6 +121,12 @@ class CasadiOptions:
     spline_cells: tuple[int, int] = (16, 16)  # nodes (x, y) of each step's spline window
     spline_resolution: float = 0.8  # [m] node spacing (>= the cost-map resolution)
     exact_hessian: bool = True  # False: L-BFGS Hessian approximation
+    compile: str = "auto"  # "auto": NLP functions as C built by the system compiler, cached
+    # (controllers.nlp_compile; interpreted when there is no compiler); "never": interpreted
+
+    def __post_init__(self):
+        if self.compile not in COMPILE_MODES:
+            raise ConfigError(f"CasadiOptions.compile: {self.compile!r} not in {COMPILE_MODES}")
 
 
 @dataclass(frozen=True)

@@ -126,7 +126,9 @@ def test_fused_lookup_matches_costmaps(time_rule):
     rng = np.random.default_rng(0)
     xy = np.column_stack([rng.uniform(-45, 45, 300), rng.uniform(-45, 45, 300)])
     t = rng.uniform(0, 3.5, 300)
-    s, g, o, og = DiscLookup(maps, t)(xy)
+    lookup = DiscLookup(maps, t)
+    s, g, o, og = lookup(xy)
+    np.testing.assert_array_equal(lookup.values(xy), np.column_stack([s, o]))  # no-gradient path
     s_ref, g_ref = maps.lookup(t, xy)
     o_ref, og_ref = maps.offroad_lookup(t, xy)
     np.testing.assert_allclose(s, s_ref, atol=1e-6)
@@ -415,3 +417,32 @@ def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point():
     grad_fd = np.array([(cost(flat + eps * e) - cost(flat - eps * e)) / (2 * eps)
                         for e in np.eye(flat.size)])  # fmt: skip
     np.testing.assert_allclose(grad_model, grad_fd, rtol=1e-5, atol=1e-4)
+
+
+def test_compiled_nlp_solves_like_the_interpreted_one():
+    """The CasADi back end's C-compiled NLP functions give IPOPT the same problem."""
+    from controllers.nlp_compile import compiler
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    compiled = build_controller(CFG, "casadi")
+    plain_cfg = dataclasses.replace(CFG, casadi=dataclasses.replace(CFG.casadi, compile="never"))
+    plain = build_controller(plain_cfg, "casadi")
+    assert compiled.compiled and not plain.compiled
+    for boxes, v in (([(18.0, 22.0, -1.0, 1.0)], 8.0), ([(10.0, 13.0, 0.5, 2.5)], 6.0)):
+        args = (VehicleState(v=v), straight_reference(v), make_maps(boxes))
+        a, b = compiled.solve(*args), plain.solve(*args)
+        assert a.status == b.status == STATUS_SOLVED and a.iterations == b.iterations
+        np.testing.assert_allclose(a.states, b.states, atol=1e-6)
+
+
+@pytest.mark.parametrize("cc", ["/nonexistent/cc", "false"])
+def test_without_a_working_compiler_the_nlp_runs_interpreted(cc, monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", cc)  # not found / exits 1
+    monkeypatch.setenv("OCCPLAN_CACHE_DIR", str(tmp_path))  # nothing cached
+    with pytest.warns(RuntimeWarning, match="interpreted"):
+        ctrl = build_controller(CFG, "casadi")
+    assert not ctrl.compiled
+    res = ctrl.solve(VehicleState(v=8.0), straight_reference(8.0), make_maps())
+    assert res.success
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()]  # no half-built library left
