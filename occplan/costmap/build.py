@@ -13,14 +13,15 @@ Pipeline (all vectorised over the K frames):
 2. **Warp** (:func:`warp_bev`): nearest-neighbour inverse mapping. Each output cell
    centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
    (x, y, yaw only) and takes the column it falls in; the affine index map is
-   evaluated in 16-bit fixed point. Cells that fall outside frame k's grid are free
+   evaluated in 16-bit fixed point (per-row and per-column terms in numpy, the
+   gather compiled: :func:`occplan.costmap.kernels.warp_codes`). Cells that fall outside frame k's grid are free
    and drivable: unknown is not penalised (the ego path stays near each frame's own
    origin, well inside its grid). Nearest-neighbour resampling can shift a
    boundary by up to half a cell diagonal (0.28 m at 0.4 m) and, under rotation,
    drop or duplicate single cells of one-cell-thin structures; the MPC's clearance
    margin should cover this.
 3. **Fields** (:mod:`occplan.costmap.distance`): the obstacle SDF and the off-road
-   distance of every map in one uint8 pass, then their gradients.
+   distance of every map (compiled uint8 passes), then their gradients.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import numpy as np
 from occplan.constants import GRID_SHAPE, KEYFRAME_DT, NUM_CLASSES
 from occplan.costmap.config import CostMapConfig
 from occplan.costmap.distance import grid_gradient, signed_distance
+from occplan.costmap.kernels import warp_codes
 from occplan.costmap.maps import CostMaps, _as_array
 from occplan.errors import ConfigError, DataError
 
@@ -222,28 +224,11 @@ def warp_bev(
              np.rint(s * dy * scale),  # u_j (K, W)
              np.rint((-s * dx - config.source_grid_min[1]) * scale) + one,  # v_i (K, H)
              np.rint(c * dy * scale)]  # v_j (K, W)  # fmt: skip
-    # int32 unless a fine source grid with far poses could overflow the sums
-    bound = max(np.abs(terms[0]).max() + np.abs(terms[1]).max(),
-                np.abs(terms[2]).max() + np.abs(terms[3]).max())  # fmt: skip
-    itype = np.int32 if bound < 2**31 - 1 else np.int64
-    u_i, u_j, v_i, v_j = (a.astype(itype) for a in terms)
-    px, py = nx + 2, ny + 2  # padded source grid
-    ix = u_i[:, :, None] + u_j[:, None, :]  # (K, H, W) fixed point
-    ix >>= _FIXED_BITS  # arithmetic shift = floor
-    np.clip(ix, 0, px - 1, out=ix)  # outside the grid -> the unknown ring
-    iy = v_i[:, :, None] + v_j[:, None, :]
-    iy >>= _FIXED_BITS
-    np.clip(iy, 0, py - 1, out=iy)
-    ix *= py
-    ix += iy
-    ix += (np.arange(k, dtype=itype) * (px * py))[:, None, None]
-    table = np.full((k, px, py), _DRIVABLE_BIT, dtype=np.uint8)  # unknown: free, drivable
-    table[:, 1:-1, 1:-1] = code_src
-    code = np.take(table.reshape(-1), ix, mode="wrap")  # indices clipped into range above
+    u_i, u_j, v_i, v_j = (a.astype(np.int64) for a in terms)
     if out is None:
-        out = np.empty((2,) + code.shape, dtype=bool)
-    np.bitwise_and(code, _OBSTACLE_BIT, out=out[0].view(np.uint8))
-    np.right_shift(code, 1, out=out[1].view(np.uint8))
+        out = np.empty((2, k, h, w), dtype=bool)
+    warp_codes(np.ascontiguousarray(code_src), u_i, u_j, v_i, v_j, _FIXED_BITS,
+               int(_DRIVABLE_BIT), out)  # unknown (the padding ring): free, drivable  # fmt: skip
     return out[0], out[1]
 
 
