@@ -140,32 +140,78 @@ def disc_fields(states, offsets, base0, base1, union, sdf, grad, off, off_grad, 
     return out
 
 
+@njit(inline="always", **_JIT)
+def _values_point(px, py, b0, b1, union, sdf, off, h, w, grid):
+    """(sdf, off-road distance) at point (px, py) [m]: the values of :func:`_lookup_point`."""
+    inv = 1.0 / grid[2]
+    u = (px - grid[0]) * inv - 0.5
+    v = (py - grid[1]) * inv - 0.5
+    inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
+    u = min(max(u, 0.0), h - 1.0)
+    v = min(max(v, 0.0), w - 1.0)
+    i0 = min(int(u), max(h - 2, 0))
+    j0 = min(int(v), max(w - 2, 0))
+    fu, fv = u - i0, v - j0
+    gu, gv = 1.0 - fu, 1.0 - fv
+    w00, w01, w10, w11 = gu * gv, gu * fv, fu * gv, fu * fv
+    c = b0 + i0 * w + j0
+    s0 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
+    o0 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
+    if union:
+        c = b1 + i0 * w + j0
+        s1 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
+        o1 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
+        s0, o0 = min(s0, s1), max(o0, o1)
+    return (s0 if inside else grid[3]), o0
+
+
 @njit(**_JIT)
 def map_values(xy, base0, base1, union, sdf, off, h, w, grid, out):
     """SDF and off-road distance (M, 2) into ``out`` at points xy (M, 2) [m]: the values of
     :func:`map_fields` without the gradients (a third of the memory traffic)."""
-    inv = 1.0 / grid[2]
     for m in range(xy.shape[0]):
-        u = (xy[m, 0] - grid[0]) * inv - 0.5
-        v = (xy[m, 1] - grid[1]) * inv - 0.5
-        inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
-        u = min(max(u, 0.0), h - 1.0)
-        v = min(max(v, 0.0), w - 1.0)
-        i0 = min(int(u), max(h - 2, 0))
-        j0 = min(int(v), max(w - 2, 0))
-        fu, fv = u - i0, v - j0
-        gu, gv = 1.0 - fu, 1.0 - fv
-        w00, w01, w10, w11 = gu * gv, gu * fv, fu * gv, fu * fv
-        c = base0[m] + i0 * w + j0
-        s0 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
-        o0 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
-        if union:
-            c = base1[m] + i0 * w + j0
-            s1 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
-            o1 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
-            s0, o0 = min(s0, s1), max(o0, o1)
-        out[m, 0] = s0 if inside else grid[3]
-        out[m, 1] = o0
+        out[m, 0], out[m, 1] = _values_point(xy[m, 0], xy[m, 1], base0[m], base1[m], union, sdf,
+                                             off, h, w, grid)  # fmt: skip
+    return out
+
+
+@njit(**_JIT)
+def shifted_costs(states, ref, shifts, ramp, offsets, base0, base1, union, sdf, off, h, w, grid,
+                  dt, weights, radius, buffer, margin, out):  # fmt: skip
+    """Position-tracking and map terms of laterally shifted copies of a plan, into out (C,).
+
+    Candidate c moves state k of states (N+1, 5) by ``shifts[c] * ramp[k]`` [m] along the
+    normal (-sin yaw, cos yaw), yaw unchanged; its cost is the tracking of positions
+    against ref (N, 4) plus the clearance, off-road and slack terms at its disc centres
+    (``controllers.problem.shifted_guess``). The map bases are those of the N * D
+    step-major disc queries.
+    """
+    n = states.shape[0] - 1
+    d = offsets.shape[0]
+    for c in range(shifts.shape[0]):
+        pos = last = clear = offr = slack = 0.0
+        for k in range(1, n + 1):
+            yaw = states[k, 2]
+            cs, sn = math.cos(yaw), math.sin(yaw)
+            shift = shifts[c] * ramp[k]
+            x, y = states[k, 0] - shift * sn, states[k, 1] + shift * cs
+            ex, ey = x - ref[k - 1, 0], y - ref[k - 1, 1]
+            last = ex * ex + ey * ey
+            pos += last
+            for j in range(d):
+                m = (k - 1) * d + j
+                sd, od = _values_point(x + cs * offsets[j], y + sn * offsets[j], base0[m],
+                                       base1[m], union, sdf, off, h, w, grid)  # fmt: skip
+                short = radius + buffer - sd
+                if short > 0.0:
+                    clear += short * short
+                if od > 0.0:
+                    offr += od * od
+                if radius + margin - sd > 0.0:
+                    slack += radius + margin - sd
+        out[c] = (dt * weights[W_POSITION] * pos + weights[W_TERMINAL] * last
+                  + dt * weights[W_CLEARANCE] * clear + dt * weights[W_OFFROAD] * offr
+                  + weights[W_SLACK] * slack)  # fmt: skip
     return out
 
 
@@ -527,6 +573,9 @@ def warm_up() -> None:
     weights = np.ones(12)
     map_fields(np.zeros((n * d, 2)), *maps, fields)
     map_values(np.zeros((n * d, 2)), base, base, False, sdf, off, h, w, grid, np.empty((n * d, 2)))
+    shifted_costs(states, np.zeros((n, 4)), np.zeros(5), np.zeros(n + 1), offsets, base, base,
+                  False, sdf, off, h, w, grid, 0.1, weights, 1.0, 0.5, 0.1,
+                  np.empty(5))  # fmt: skip
     disc_fields(states, offsets, *maps, fields)
     saturated_rollout(states[0], controls, 0.1, lim, np.empty((n, 2)), np.empty((n + 1, 5)))
     pure_pursuit(states[0], np.zeros((n, 4)), 0.1, lim, 0.6, 2.0, 0.5, False, 6.0,
@@ -544,6 +593,6 @@ def warm_up() -> None:
     _LOADED = True
 
 
-KERNELS = (map_fields, map_values, disc_fields, saturated_rollout, pure_pursuit, plan_cost,
-           osqp_linearise)  # fmt: skip
+KERNELS = (map_fields, map_values, shifted_costs, disc_fields, saturated_rollout, pure_pursuit,
+           plan_cost, osqp_linearise)  # fmt: skip
 """Every compiled entry point (for tests and diagnostics)."""

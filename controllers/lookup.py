@@ -53,12 +53,14 @@ class DiscLookup:
         return map_fields(xy, *self._args, out)
 
     def values(self, xy: np.ndarray) -> np.ndarray:
-        """Points xy (M, 2) [m] -> (M, 2): sdf, offroad (the fields without gradients)."""
+        """Points xy (M, 2) [m] at the first M <= size query times -> (M, 2): sdf, offroad
+        (the fields without gradients)."""
         xy = np.ascontiguousarray(xy, dtype=np.float64)
-        if xy.shape != (self.size, 2):
-            raise DataError(f"DiscLookup: expected points ({self.size}, 2), got {xy.shape}")
-        return map_values(xy, self.base0, self.base1, self.union, self.sdf, self.off, self.h,
-                          self.w, self.grid, np.empty((self.size, 2)))  # fmt: skip
+        m = xy.shape[0]
+        if xy.ndim != 2 or xy.shape[1] != 2 or m > self.size:
+            raise DataError(f"DiscLookup: expected points (M <= {self.size}, 2), got {xy.shape}")
+        return map_values(xy, self.base0[:m], self.base1[:m], self.union, self.sdf, self.off,
+                          self.h, self.w, self.grid, np.empty((m, 2)))  # fmt: skip
 
     def disc_fields(self, states: np.ndarray, offsets: np.ndarray,
                     out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip

@@ -31,7 +31,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.kernels import COST_TERMS, limits_vector, plan_cost, pure_pursuit, weights_vector
+from controllers.kernels import (
+    COST_TERMS,
+    limits_vector,
+    plan_cost,
+    pure_pursuit,
+    shifted_costs,
+    weights_vector,
+)
 from controllers.lookup import DiscLookup
 from controllers.reference import interpolate_reference, waypoint_times
 from controllers.vehicle import (
@@ -249,7 +256,6 @@ class Problem:
 
     def __post_init__(self):
         self._lookup = DiscLookup(self.costmaps, self.disc_times)
-        self._shift_lookup = None
         self._cache_key = None
         self._cache_val = None
         lim = self.config.limits
@@ -334,35 +340,26 @@ def shifted_guess(problem: Problem, states: np.ndarray, controls: np.ndarray, co
 
     Breaks the symmetry of an obstacle centred on the path, where the SDF gradient
     has no lateral component. A shift moves positions only, so candidates differ in
-    the position-tracking and map terms alone; all candidates are looked up at once.
-    The shifted copies are not dynamically consistent: they only serve as a
-    linearisation point / initial guess. ``cost`` is unused (kept for the callers).
+    the position-tracking and map terms alone (compiled:
+    :func:`controllers.kernels.shifted_costs`). The shifted copies are not
+    dynamically consistent: they only serve as a linearisation point / initial
+    guess. ``cost`` is unused (kept for the callers).
     """
-    cfg, w, fp = problem.config, problem.config.weights, problem.footprint
+    cfg, fp, lk = problem.config, problem.footprint, problem._lookup
     n = states.shape[0] - 1
-    t = cfg.dt * np.arange(n + 1)
-    ramp = np.minimum(t / SHIFT_RAMP, 1.0)
-    normal = np.stack([-np.sin(states[:, IYAW]), np.cos(states[:, IYAW])], axis=-1)
+    ramp = np.minimum(cfg.dt * np.arange(n + 1) / SHIFT_RAMP, 1.0)
     shifts = np.asarray((0.0, *SHIFTS))  # (C,) candidate 0 = no shift
-    cands = np.repeat(states[None], shifts.size, axis=0)  # (C, N+1, 5)
-    cands[..., :2] += (shifts[:, None, None] * ramp[None, :, None]) * normal[None]
-    if problem._shift_lookup is None:
-        problem._shift_lookup = DiscLookup(problem.costmaps, np.tile(problem.disc_times,
-                                                                       shifts.size))
-    centers = fp.centers(cands[:, 1:])  # (C, N, D, 2)
-    sdf, _, offd, _ = problem._shift_lookup(centers.reshape(-1, 2))
-    sdf = sdf.reshape(shifts.size, -1)
-    offd = offd.reshape(shifts.size, -1)
-    rad = fp.radius
-    pos_err = np.sum((cands[:, 1:, :2] - problem.ref[None, :, :2]) ** 2, axis=-1)  # (C, N)
-    part = (cfg.dt * w.position * pos_err.sum(-1) + w.terminal * pos_err[:, -1]
-            + cfg.dt * w.clearance * np.sum(np.maximum(0.0, rad + cfg.clearance_buffer - sdf)
-                                            ** 2, axis=-1)
-            + cfg.dt * w.offroad * np.sum(np.maximum(offd, 0.0) ** 2, axis=-1)
-            + w.slack * np.sum(np.maximum(0.0, rad + cfg.safety_margin - sdf), axis=-1)
-            )  # fmt: skip
+    part = shifted_costs(np.ascontiguousarray(states, dtype=np.float64), problem.ref, shifts,
+                         ramp, fp.offsets, lk.base0, lk.base1, lk.union, lk.sdf, lk.off, lk.h,
+                         lk.w, lk.grid, cfg.dt, problem.weights, fp.radius, cfg.clearance_buffer,
+                         cfg.safety_margin, np.empty(shifts.size))  # fmt: skip
     best = int(np.argmin(part))
-    return states if best == 0 else cands[best]
+    if best == 0:
+        return states
+    normal = np.stack([-np.sin(states[:, IYAW]), np.cos(states[:, IYAW])], axis=-1)
+    guess = states.copy()
+    guess[:, :2] += (shifts[best] * ramp)[:, None] * normal
+    return guess
 
 
 def shifted_start(problem: Problem, states: np.ndarray, controls: np.ndarray, cost: float,
@@ -399,11 +396,8 @@ def waypoints_from_states(states: np.ndarray, dt: float) -> np.ndarray:
 
 def initial_start_blocked(problem: Problem) -> bool:
     """True if a disc centre of the start pose lies inside an obstacle (SDF < 0 at t_1)."""
-    d = problem.footprint.offsets.shape[0]
-    start = np.repeat(problem.x0[None], 2, axis=0)  # "states 1..1" = the start pose
-    fld = DiscLookup(problem.costmaps, problem.disc_times[:d]).disc_fields(
-        start, problem.footprint.offsets)
-    return bool(np.min(fld[:, 0]) < 0.0)
+    centers = problem.footprint.centers(problem.x0)  # (D, 2), queried at step 1's time
+    return bool(np.min(problem._lookup.values(centers)[:, 0]) < 0.0)
 
 
 def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,

@@ -139,6 +139,26 @@ def plan_cost_reference(pb, states, controls):
     return terms, float(slack.max(initial=0.0))
 
 
+def shifted_costs_reference(pb, states, shifts, ramp):
+    """Tracking + map terms of laterally shifted plans, numpy on ``CostMaps`` lookups."""
+    cfg, w, fp = pb.config, pb.config.weights, pb.footprint
+    normal = np.stack([-np.sin(states[:, IYAW]), np.cos(states[:, IYAW])], axis=-1)
+    out = []
+    for shift in shifts:
+        cand = states.copy()
+        cand[:, :2] += (shift * ramp)[:, None] * normal
+        pos_err = np.sum((cand[1:, :2] - pb.ref[:, :2]) ** 2, axis=-1)
+        centers = fp.centers(cand[1:]).reshape(-1, 2)
+        sdf, _ = pb.costmaps.lookup(pb.disc_times, centers)
+        offd, _ = pb.costmaps.offroad_lookup(pb.disc_times, centers)
+        out.append(cfg.dt * w.position * pos_err.sum() + w.terminal * pos_err[-1]
+                   + cfg.dt * w.clearance * np.sum(np.maximum(0, fp.radius + cfg.clearance_buffer
+                                                              - sdf) ** 2)
+                   + cfg.dt * w.offroad * np.sum(np.maximum(offd, 0) ** 2)
+                   + w.slack * np.sum(np.maximum(0, fp.radius + cfg.safety_margin - sdf)))
+    return np.asarray(out)  # fmt: skip
+
+
 def linearise_reference(ctrl, pb, xbar, ubar, trust, q_ref):
     """The OSQP back end's QP values in numpy (the former ``_linearise``)."""
     cfg, lim, fp, w = ctrl.config, ctrl.config.limits, ctrl.footprint, ctrl.config.weights
@@ -269,6 +289,23 @@ def test_osqp_linearisation_matches_numpy(seed):
     for a, b in zip(active, active_ref, strict=True):
         np.testing.assert_array_equal(a, b)
     assert [a.any() for a in active] == [True, True, True], "hinges not all exercised"
+
+
+@pytest.mark.parametrize("time_rule", ["nearest", "union"])
+def test_shifted_costs_match_numpy(time_rule):
+    maps = make_maps([(14, 18, -1.0, 1.0)], road=(-4, 4), time_rule=time_rule)
+    ctrl = build_controller(CFG, "osqp")
+    pb = make_problem(CFG, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
+    _, x = random_plan(np.random.default_rng(1))
+    shifts = np.array([0.0, -3.0, -1.5, 1.5, 3.0])
+    ramp = np.minimum(CFG.dt * np.arange(x.shape[0]) / 1.0, 1.0)
+    lk, fp = pb._lookup, pb.footprint
+    got = K.shifted_costs(x, pb.ref, shifts, ramp, fp.offsets, lk.base0, lk.base1, lk.union,
+                          lk.sdf, lk.off, lk.h, lk.w, lk.grid, CFG.dt, pb.weights, fp.radius,
+                          CFG.clearance_buffer, CFG.safety_margin, np.empty(5))  # fmt: skip
+    want = shifted_costs_reference(pb, x, shifts, ramp)
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert np.ptp(want) > 1.0  # the shifts change the cost (obstacle and road edges in reach)
 
 
 def test_solves_use_the_types_warm_up_compiled():

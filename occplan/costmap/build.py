@@ -14,12 +14,12 @@ Pipeline (all vectorised over the K frames):
    centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
    (x, y, yaw only) and takes the column it falls in; the affine index map is
    evaluated in 16-bit fixed point (per-row and per-column terms in numpy, the
-   gather compiled: :func:`occplan.costmap.kernels.warp_codes`). Cells that fall outside frame k's grid are free
-   and drivable: unknown is not penalised (the ego path stays near each frame's own
-   origin, well inside its grid). Nearest-neighbour resampling can shift a
-   boundary by up to half a cell diagonal (0.28 m at 0.4 m) and, under rotation,
-   drop or duplicate single cells of one-cell-thin structures; the MPC's clearance
-   margin should cover this.
+   gather compiled: :func:`occplan.costmap.kernels.warp_codes`). Cells that fall
+   outside frame k's grid are free and drivable: unknown is not penalised (the ego
+   path stays near each frame's own origin, well inside its grid).
+   Nearest-neighbour resampling can shift a boundary by up to half a cell diagonal
+   (0.28 m at 0.4 m) and, under rotation, drop or duplicate single cells of
+   one-cell-thin structures; the MPC's clearance margin should cover this.
 3. **Fields** (:mod:`occplan.costmap.distance`): the obstacle SDF and the off-road
    distance of every map (compiled uint8 passes), then their gradients.
 """
