@@ -69,11 +69,37 @@ def weights_vector(weights) -> np.ndarray:
 
 
 @njit(inline="always", **_JIT)
+def _cell_weights(px, py, h, w, grid):
+    """Bilinear set-up of point (px, py) [m]: (flat cell of the lower corner, corner weights
+    w00, w01, w10, w11, inside the map extent). Same convention as ``CostMaps._bilinear``:
+    continuous cell-centre index, clamped to the outermost centres, lower corner capped at
+    H-2 / W-2."""
+    inv = 1.0 / grid[2]
+    u = (px - grid[0]) * inv - 0.5
+    v = (py - grid[1]) * inv - 0.5
+    inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
+    u = min(max(u, 0.0), h - 1.0)
+    v = min(max(v, 0.0), w - 1.0)
+    i0 = min(int(u), max(h - 2, 0))
+    j0 = min(int(v), max(w - 2, 0))
+    fu, fv = u - i0, v - j0
+    gu, gv = 1.0 - fu, 1.0 - fv
+    return i0 * w + j0, gu * gv, gu * fv, fu * gv, fu * fv, inside
+
+
+@njit(inline="always", **_JIT)
+def _bilinear1(field, c, wdth, w00, w01, w10, w11):
+    """Four-corner weighted sum of a flat field at cell c (row length wdth)."""
+    return (w00 * field[c] + w01 * field[c + 1] + w10 * field[c + wdth]
+            + w11 * field[c + wdth + 1])  # fmt: skip
+
+
+@njit(inline="always", **_JIT)
 def _bilinear6(cell, wdth, w00, w01, w10, w11, sdf, grad, off, off_grad, out, m):
     """out[m] = the four-corner weighted sum of the six fields at flat cell ``cell``."""
     c01, c10, c11 = cell + 1, cell + wdth, cell + wdth + 1
-    out[m, 0] = w00 * sdf[cell] + w01 * sdf[c01] + w10 * sdf[c10] + w11 * sdf[c11]
-    out[m, 3] = w00 * off[cell] + w01 * off[c01] + w10 * off[c10] + w11 * off[c11]
+    out[m, 0] = _bilinear1(sdf, cell, wdth, w00, w01, w10, w11)
+    out[m, 3] = _bilinear1(off, cell, wdth, w00, w01, w10, w11)
     for i in range(2):
         out[m, 1 + i] = (w00 * grad[cell, i] + w01 * grad[c01, i] + w10 * grad[c10, i]
                          + w11 * grad[c11, i])  # fmt: skip
@@ -85,24 +111,11 @@ def _bilinear6(cell, wdth, w00, w01, w10, w11, sdf, grad, off, off_grad, out, m)
 def _lookup_point(px, py, b0, b1, union, sdf, grad, off, off_grad, h, w, grid, out, m, tmp):
     """Fields of point (px, py) [m] into out[m] (module docstring); tmp (1, 6) scratch.
 
-    Same convention as ``CostMaps._bilinear``: continuous cell-centre index,
-    clamped to the outermost centres, lower corner capped at H-2 / W-2; outside
-    the map extent the SDF is +sdf_clip with a zero gradient, the off-road
-    distance extends the border. Union rule: smaller SDF, larger off-road
-    distance (ties keep the first map), each with its own gradient.
+    Outside the map extent the SDF is +sdf_clip with a zero gradient, the off-road
+    distance extends the border (:func:`_cell_weights` clamps). Union rule: smaller
+    SDF, larger off-road distance (ties keep the first map), each with its own gradient.
     """
-    inv = 1.0 / grid[2]
-    u = (px - grid[0]) * inv - 0.5
-    v = (py - grid[1]) * inv - 0.5
-    inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
-    u = min(max(u, 0.0), h - 1.0)
-    v = min(max(v, 0.0), w - 1.0)
-    i0 = min(int(u), max(h - 2, 0))
-    j0 = min(int(v), max(w - 2, 0))
-    fu, fv = u - i0, v - j0
-    gu, gv = 1.0 - fu, 1.0 - fv
-    w00, w01, w10, w11 = gu * gv, gu * fv, fu * gv, fu * fv
-    cell = i0 * w + j0
+    cell, w00, w01, w10, w11, inside = _cell_weights(px, py, h, w, grid)
     _bilinear6(b0 + cell, w, w00, w01, w10, w11, sdf, grad, off, off_grad, out, m)
     if union:
         _bilinear6(b1 + cell, w, w00, w01, w10, w11, sdf, grad, off, off_grad, tmp, 0)
@@ -143,25 +156,12 @@ def disc_fields(states, offsets, base0, base1, union, sdf, grad, off, off_grad, 
 @njit(inline="always", **_JIT)
 def _values_point(px, py, b0, b1, union, sdf, off, h, w, grid):
     """(sdf, off-road distance) at point (px, py) [m]: the values of :func:`_lookup_point`."""
-    inv = 1.0 / grid[2]
-    u = (px - grid[0]) * inv - 0.5
-    v = (py - grid[1]) * inv - 0.5
-    inside = u >= -0.5 and u <= h - 0.5 and v >= -0.5 and v <= w - 0.5
-    u = min(max(u, 0.0), h - 1.0)
-    v = min(max(v, 0.0), w - 1.0)
-    i0 = min(int(u), max(h - 2, 0))
-    j0 = min(int(v), max(w - 2, 0))
-    fu, fv = u - i0, v - j0
-    gu, gv = 1.0 - fu, 1.0 - fv
-    w00, w01, w10, w11 = gu * gv, gu * fv, fu * gv, fu * fv
-    c = b0 + i0 * w + j0
-    s0 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
-    o0 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
+    cell, w00, w01, w10, w11, inside = _cell_weights(px, py, h, w, grid)
+    s0 = _bilinear1(sdf, b0 + cell, w, w00, w01, w10, w11)
+    o0 = _bilinear1(off, b0 + cell, w, w00, w01, w10, w11)
     if union:
-        c = b1 + i0 * w + j0
-        s1 = w00 * sdf[c] + w01 * sdf[c + 1] + w10 * sdf[c + w] + w11 * sdf[c + w + 1]
-        o1 = w00 * off[c] + w01 * off[c + 1] + w10 * off[c + w] + w11 * off[c + w + 1]
-        s0, o0 = min(s0, s1), max(o0, o1)
+        s0 = min(s0, _bilinear1(sdf, b1 + cell, w, w00, w01, w10, w11))
+        o0 = max(o0, _bilinear1(off, b1 + cell, w, w00, w01, w10, w11))
     return (s0 if inside else grid[3]), o0
 
 
