@@ -19,8 +19,8 @@ configurations that differ in solver options share one library.
 
 Cache directory: ``$OCCPLAN_CACHE_DIR``, else ``$XDG_CACHE_HOME/occplan``, else
 ``~/.cache/occplan``; subdirectory ``casadi/``. Compiler: ``$CC``, else ``cc``.
-Without a compiler (or if the build fails) the interpreted solver is used, with
-one warning.
+Without a compiler (or if the build fails, or a cached library does not load) the
+interpreted solver is used, with one warning; a library that does not load is removed.
 """
 
 from __future__ import annotations
@@ -88,4 +88,18 @@ def compiled_solver(solver: ca.Function, name: str, options: dict) -> ca.Functio
                               f"{detail.strip()[:300]}; running them interpreted (slower)",
                               RuntimeWarning, stacklevel=3)  # fmt: skip
                 return None
-    return ca.nlpsol(name, "ipopt", str(library), options)
+    return load_library(library, name, options)
+
+
+def load_library(library: Path, name: str, options: dict) -> ca.Function | None:
+    """``nlpsol`` with IPOPT from a compiled NLP library, or None (with a warning) if it
+    does not load (built for another machine, damaged): the file is then removed so
+    that the next setup builds it again."""
+    try:
+        return ca.nlpsol(name, "ipopt", str(library), options)
+    except RuntimeError as err:
+        warnings.warn(f"occplan: the compiled CasADi NLP {library} does not load "
+                      f"({str(err).strip()[:200]}); removed, running the NLP interpreted",
+                      RuntimeWarning, stacklevel=3)  # fmt: skip
+        library.unlink(missing_ok=True)
+        return None

@@ -446,3 +446,13 @@ def test_without_a_working_compiler_the_nlp_runs_interpreted(cc, monkeypatch, tm
     res = ctrl.solve(VehicleState(v=8.0), straight_reference(8.0), make_maps())
     assert res.success
     assert not [p for p in tmp_path.rglob("*") if p.is_file()]  # no half-built library left
+
+
+def test_a_cached_nlp_library_that_does_not_load_is_removed(tmp_path):
+    from controllers.nlp_compile import load_library
+
+    bad = tmp_path / "occplan_mpc_nlp_0000000000000000.so"
+    bad.write_bytes(b"not a shared library")
+    with pytest.warns(RuntimeWarning, match="does not load"):
+        assert load_library(bad, "mpc", {"print_time": False}) is None
+    assert not bad.exists()
