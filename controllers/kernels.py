@@ -218,6 +218,26 @@ def shifted_costs(states, ref, shifts, ramp, offsets, base0, base1, union, sdf, 
 # --- vehicle model --------------------------------------------------------------------
 
 
+@njit(inline="always", **_JIT)
+def _clipped_step(x, y, yaw, v, s, accel, rate, dt, lim):
+    """Clip (accel, rate) by the rule of :func:`saturated_rollout` at state (x, y, yaw, v, s)
+    and take one bicycle step: returns (accel, rate, x, y, yaw, v, s)."""
+    a_min, a_max, r_max = lim[L_MIN_ACCEL], lim[L_MAX_ACCEL], lim[L_MAX_STEER_RATE]
+    v_min, v_max, s_max, wb = lim[L_MIN_SPEED], lim[L_MAX_SPEED], lim[L_MAX_STEER], lim[L_WHEELBASE]
+    a_lo = max(a_min, min((v_min - v) / dt, a_max))
+    a_hi = min(a_max, max((v_max - v) / dt, a_min))
+    a = min(max(accel, a_lo), a_hi)
+    r_lo = max(-r_max, min((-s_max - s) / dt, r_max))
+    r_hi = min(r_max, max((s_max - s) / dt, -r_max))
+    r = min(max(rate, r_lo), r_hi)
+    h = 0.5 * dt
+    vm = v + h * a
+    om = vm * math.tan(s + h * r) / wb
+    ym = yaw + h * om
+    return (a, r, x + dt * vm * math.cos(ym), y + dt * vm * math.sin(ym), yaw + dt * om,
+            v + dt * a, s + dt * r)  # fmt: skip
+
+
 @njit(**_JIT)
 def saturated_rollout(x0, controls, dt, lim, u_out, x_out):
     """Clip controls (N, 2) step by step so speed and steering stay within ``lim`` and
@@ -230,27 +250,12 @@ def saturated_rollout(x0, controls, dt, lim, u_out, x_out):
     :func:`controllers.vehicle.bicycle_step` (midpoint rule). Controls inside the
     limits pass unchanged.
     """
-    a_min, a_max, r_max = lim[L_MIN_ACCEL], lim[L_MAX_ACCEL], lim[L_MAX_STEER_RATE]
-    v_min, v_max, s_max, wb = lim[L_MIN_SPEED], lim[L_MAX_SPEED], lim[L_MAX_STEER], lim[L_WHEELBASE]
     x, y, yaw, v, s = x0[0], x0[1], x0[2], x0[3], x0[4]
     for i in range(5):
         x_out[0, i] = x0[i]
-    h = 0.5 * dt
     for k in range(controls.shape[0]):
-        a_lo = max(a_min, min((v_min - v) / dt, a_max))
-        a_hi = min(a_max, max((v_max - v) / dt, a_min))
-        a = min(max(controls[k, 0], a_lo), a_hi)
-        r_lo = max(-r_max, min((-s_max - s) / dt, r_max))
-        r_hi = min(r_max, max((s_max - s) / dt, -r_max))
-        r = min(max(controls[k, 1], r_lo), r_hi)
-        vm = v + h * a
-        om = vm * math.tan(s + h * r) / wb
-        ym = yaw + h * om
-        x = x + dt * vm * math.cos(ym)
-        y = y + dt * vm * math.sin(ym)
-        yaw = yaw + dt * om
-        v = v + dt * a
-        s = s + dt * r
+        a, r, x, y, yaw, v, s = _clipped_step(x, y, yaw, v, s, controls[k, 0], controls[k, 1],
+                                              dt, lim)  # fmt: skip
         u_out[k, 0], u_out[k, 1] = a, r
         x_out[k + 1, 0], x_out[k + 1, 1], x_out[k + 1, 2] = x, y, yaw
         x_out[k + 1, 3], x_out[k + 1, 4] = v, s
@@ -278,12 +283,10 @@ def pure_pursuit(x0, ref, dt, lim, lookahead_time, min_lookahead, key_dt, brakin
         arc[i + 1] = arc[i] + ln
         if ln > 1e-6:
             ex, ey = sx / ln, sy / ln
-    a_min, a_max, r_max = lim[L_MIN_ACCEL], lim[L_MAX_ACCEL], lim[L_MAX_STEER_RATE]
-    v_min, v_max, s_max, wb = lim[L_MIN_SPEED], lim[L_MAX_SPEED], lim[L_MAX_STEER], lim[L_WHEELBASE]
+    wb = lim[L_WHEELBASE]
     x, y, yaw, v, s = x0[0], x0[1], x0[2], x0[3], x0[4]
     for i in range(5):
         x_out[0, i] = x0[i]
-    hdt = 0.5 * dt
     i = 0
     for k in range(n):
         best = (px[i] - x) ** 2 + (py[i] - y) ** 2  # nearest vertex, searched forward
@@ -310,21 +313,8 @@ def pure_pursuit(x0, ref, dt, lim, lookahead_time, min_lookahead, key_dt, brakin
         else:
             along = (ref[k, 0] - x) * math.cos(yaw) + (ref[k, 1] - y) * math.sin(yaw)
             accel = (ref[k, 3] - v) / key_dt + 0.5 * along
-        rate = (steer_des - s) / dt
-        a_lo = max(a_min, min((v_min - v) / dt, a_max))
-        a_hi = min(a_max, max((v_max - v) / dt, a_min))
-        a = min(max(accel, a_lo), a_hi)
-        r_lo = max(-r_max, min((-s_max - s) / dt, r_max))
-        r_hi = min(r_max, max((s_max - s) / dt, -r_max))
-        r = min(max(rate, r_lo), r_hi)
-        vm = v + hdt * a
-        om = vm * math.tan(s + hdt * r) / wb
-        ym = yaw + hdt * om
-        x = x + dt * vm * math.cos(ym)
-        y = y + dt * vm * math.sin(ym)
-        yaw = yaw + dt * om
-        v = v + dt * a
-        s = s + dt * r
+        a, r, x, y, yaw, v, s = _clipped_step(x, y, yaw, v, s, accel, (steer_des - s) / dt, dt,
+                                              lim)  # fmt: skip
         u_out[k, 0], u_out[k, 1] = a, r
         x_out[k + 1, 0], x_out[k + 1, 1], x_out[k + 1, 2] = x, y, yaw
         x_out[k + 1, 3], x_out[k + 1, 4] = v, s

@@ -213,7 +213,6 @@ class OSQPController:
         self._z0, self._y0 = np.zeros(nz), np.zeros(m)  # per-solve ADMM start (primal, dual)
         self._vals = np.ones(rows.size)
         self._vals[self._val_slices["neg_eye"]] = -1.0
-        self._a_r, self._a_c, self._b_r, self._b_c = a_r, a_c, b_r, b_c
         opts = self.config.osqp
         settings = dict(verbose=False, warm_starting=True, polishing=False, rho=opts.qp_rho,
                         max_iter=opts.qp_max_iter, eps_abs=opts.qp_eps, eps_rel=opts.qp_eps,

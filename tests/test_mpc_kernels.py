@@ -16,6 +16,7 @@ import pytest
 
 from controllers import MPCConfig, VehicleLimits, VehicleState, build_controller, simulate
 from controllers import kernels as K
+from controllers.osqp_backend import _A_PATTERN, _B_PATTERN
 from controllers.problem import (
     evaluate_cost,
     make_problem,
@@ -209,8 +210,10 @@ def linearise_reference(ctrl, pb, xbar, ubar, trust, q_ref):
     qx[:, IV] -= wl * c_lat * sign * lv
     qx[:, ISTEER] -= wl * c_lat * sign * ls
     vals, sl = ctrl._vals.copy(), ctrl._val_slices
-    vals[sl["A"]] = Aj[:, ctrl._a_r, ctrl._a_c].ravel()
-    vals[sl["B"]] = Bj[:, ctrl._b_r, ctrl._b_c].ravel()
+    a_r, a_c = np.array(_A_PATTERN).T
+    b_r, b_c = np.array(_B_PATTERN).T
+    vals[sl["A"]] = Aj[:, a_r, a_c].ravel()
+    vals[sl["B"]] = Bj[:, b_r, b_c].ravel()
     vals[sl["clear"]] = gcoef.ravel()
     lo, hi = ctrl._lo0.copy(), ctrl._hi0.copy()
     lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
