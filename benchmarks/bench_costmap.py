@@ -35,7 +35,7 @@ from occplan.constants import (
     VOXEL_SIZE,
 )
 from occplan.costmap import CostMapConfig, build_costmaps, grid_gradient, signed_distance
-from occplan.costmap.build import bev_codes, warp_bev
+from occplan.costmap.build import padded_bev_codes, warp_bev
 from occplan.geometry import se2
 
 NUM_STEPS = 6
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         for occ, poses in scenes:
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
-                code = bev_codes(occ, cfg)
+                code = padded_bev_codes(occ, cfg)
                 t1 = time.perf_counter()
                 warp_bev(code, poses, cfg, out=masks)
                 t2 = time.perf_counter()

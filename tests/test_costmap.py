@@ -378,12 +378,22 @@ def good_inputs(k=2):
     return occ, np.tile(np.eye(4), (k, 1, 1))
 
 
+def _with_voxel(occ, index, value):
+    occ = occ.copy()
+    occ[index] = value
+    return occ
+
+
 @pytest.mark.parametrize(
     "mutate, match",
     [
         (lambda o, p: (o.astype(np.int64), p), "dtype"),
         (lambda o, p: (o[..., 0], p), "shape"),
         (lambda o, p: (np.where(o == FREE, 18, o).astype(np.uint8), p), "class id 18"),
+        # one voxel out of range, in a layer outside the height band, read in the same pass
+        (lambda o, p: (_with_voxel(o, (1, 199, 0, 15), 18), p), "class id 18"),
+        (lambda o, p: (_with_voxel(o, (0, 3, 5, 2), 200), p), "class id 200"),  # bit 7 set
+        (lambda o, p: (_with_voxel(o[..., :12], (0, 3, 5, 2), 18), p), "class id 18"),  # Z % 8
         (lambda o, p: (o, p[:1]), "shape"),
         (lambda o, p: (o, p * 1.1), "rigid"),
         (lambda o, p: (o, p @ np.diag([1.0, -1.0, 1.0, 1.0])), "rigid"),  # a reflection
@@ -417,6 +427,16 @@ def test_container_rejects_inconsistent_fields():
         CostMaps(**{**fields, "sdf": np.abs(maps.sdf)})
     with pytest.raises(DataError, match="NaN"):
         CostMaps(**{**fields, "grad": np.full_like(maps.grad, np.nan)})
+    sdf = maps.sdf.copy()
+    sdf[1, 2, 3] = -np.inf
+    with pytest.raises(DataError, match="sdf: holds NaN or inf"):
+        CostMaps(**{**fields, "sdf": sdf})
+    with pytest.raises(DataError, match="times: holds NaN or inf"):
+        CostMaps(**{**fields, "times": np.array([0.5, np.inf])})
+    sdf = maps.sdf.copy()
+    sdf[1, 14, 14] = 0.1  # an obstacle cell
+    with pytest.raises(DataError, match="in 1 cells"):
+        CostMaps(**{**fields, "sdf": sdf})
     with pytest.raises(DataError, match="bool"):
         CostMaps(**{**fields, "obstacle": maps.obstacle.astype(np.uint8)})
     with pytest.raises(DataError, match="shape"):

@@ -4,6 +4,8 @@ equals the scipy EDT, and lookups at cell centres return the grid."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -71,6 +73,13 @@ def test_build_from_random_occupancy_and_pose(seed, k, xy, yaw):
     assert np.all(np.isfinite(maps.sdf)) and np.all(np.isfinite(maps.grad))
     assert np.all((maps.sdf < 0) == maps.obstacle)
     assert np.all((maps.offroad_dist < 0) == maps.drivable)
+    # build_costmaps skips the container's checks: the validating constructor accepts
+    # what it built, with the same field types
+    values = {f.name: getattr(maps, f.name) for f in dataclasses.fields(CostMaps)}
+    checked = CostMaps(**values)
+    for name, value in values.items():
+        assert type(getattr(checked, name)) is type(value), name
+        np.testing.assert_array_equal(getattr(checked, name), value)
     q = rng.uniform(-50, 50, size=(32, 2))
     sdf, grad = maps.lookup(rng.uniform(0, 3, 32), q)
     assert np.all(np.isfinite(sdf)) and np.all(np.isfinite(grad))

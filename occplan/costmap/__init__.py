@@ -11,7 +11,7 @@ Public API::
 ``docs/costmap.md`` explains frames, the SDF convention, the time rule and speed.
 """
 
-from occplan.costmap.build import bev_masks, build_costmaps, warp_bev
+from occplan.costmap.build import bev_masks, build_costmaps, padded_bev_codes, warp_bev
 from occplan.costmap.config import TIME_RULES, CostMapConfig
 from occplan.costmap.distance import grid_gradient, signed_distance
 from occplan.costmap.maps import CostMaps
@@ -25,6 +25,7 @@ __all__ = [
     "bev_masks",
     "build_costmaps",
     "grid_gradient",
+    "padded_bev_codes",
     "sdf_grid",
     "signed_distance",
     "warp_bev",

@@ -5,11 +5,10 @@ Pipeline (all vectorised over the K frames):
 1. **Column masks** (:func:`bev_masks`), in each frame's own ego frame: a column is
    *obstacle* if a voxel of an obstacle class has its centre in the height band
    [z_min, z_max], *drivable* if a voxel of a drivable class does. The fast path
-   copies the 8-layer groups that touch the band out contiguously, compares the
-   uint8 class ids against runs of class ids and reduces over height by reading 8
-   bool layers as one uint64 (no table look-up per voxel, no reduction over a short
-   axis); :func:`bev_masks_reference` is the plain numpy formulation it is tested
-   against.
+   reads the 8 layers of a column as one uint64 and tests its 8 class ids against
+   each run of consecutive class ids at once (compiled, byte-parallel arithmetic:
+   :func:`occplan.costmap.kernels.column_codes`); :func:`bev_masks_reference` is the
+   plain numpy formulation it is tested against.
 2. **Warp** (:func:`warp_bev`): nearest-neighbour inverse mapping. Each output cell
    centre (planning frame) is mapped into frame k with ``inverse(T_plan_ego_k)``
    (x, y, yaw only) and takes the column it falls in; the affine index map is
@@ -31,8 +30,8 @@ import numpy as np
 from occplan.constants import GRID_SHAPE, KEYFRAME_DT, NUM_CLASSES
 from occplan.costmap.config import CostMapConfig
 from occplan.costmap.distance import grid_gradient, signed_distance
-from occplan.costmap.kernels import warp_codes
-from occplan.costmap.maps import CostMaps, _as_array
+from occplan.costmap.kernels import column_codes, warp_codes
+from occplan.costmap.maps import CostMaps, _as_array, _map_times
 from occplan.errors import ConfigError, DataError
 
 RIGID_TOL = 1e-4  # tolerance on R^T R = I, det R = 1 and the last row (0, 0, 0, 1) of a pose
@@ -41,6 +40,7 @@ _FIXED_BITS = 16  # fractional bits of the fixed-point warp index
 _LAYERS_PER_WORD = 8  # uint8 voxel layers read as one uint64
 _OBSTACLE_BIT = np.uint8(1)  # BEV code bits used while warping
 _DRIVABLE_BIT = np.uint8(2)
+_UNKNOWN_CODE = _DRIVABLE_BIT  # cells outside a source frame's grid: free and drivable
 
 
 def build_costmaps(
@@ -70,21 +70,21 @@ def build_costmaps(
     poses = _validate_poses(poses, k)
     if times is None:
         times = KEYFRAME_DT * np.arange(1, k + 1)
-    times = _as_array(times, "build_costmaps: times", np.float64, shape=(k,))
+    times = _map_times(times, "build_costmaps: times", k)
     h, w = config.shape
     # All outputs live in one block: one large allocation that the allocator reuses
     # from call to call, instead of several whose fresh pages fault on first write
     # (measured: ~2000 page faults, ~3 ms, per build otherwise).
     masks, fields, grads = _carve([((2, k, h, w), np.bool_), ((2 * k, h, w), np.float32),
                                    ((2 * k, h, w, 2), np.float32)])  # fmt: skip
-    code_src = bev_codes(occ, config)
-    obstacle, drivable = warp_bev(code_src, poses, config, out=masks)
+    obstacle, drivable = warp_bev(padded_bev_codes(occ, config), poses, config, out=masks)
     signed_distance(masks.reshape(2 * k, h, w), config.resolution, config.sdf_clip, out=fields)
     grid_gradient(fields, config.resolution, out=grads)
-    return CostMaps(
+    return CostMaps._built(
         times=times, obstacle=obstacle, drivable=drivable, sdf=fields[:k], grad=grads[:k],
-        origin=config.origin, resolution=config.resolution, time_rule=config.time_rule,
-        sdf_clip=config.sdf_clip, offroad_dist=fields[k:], offroad_grad=grads[k:],
+        origin=tuple(float(v) for v in config.origin), resolution=float(config.resolution),
+        time_rule=config.time_rule, sdf_clip=float(config.sdf_clip), offroad_dist=fields[k:],
+        offroad_grad=grads[k:],
     )  # fmt: skip
 
 
@@ -94,75 +94,45 @@ def build_costmaps(
 def bev_masks(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
     """Obstacle and drivable column masks (K, X, Y) bool of occupancy (K, X, Y, Z) uint8
     (each frame in its own ego frame; module docstring)."""
-    code = bev_codes(_validate_occ(occ), config)
+    code = padded_bev_codes(_validate_occ(occ), config)[:, 1:-1, 1:-1]
     return (code & _OBSTACLE_BIT).astype(bool), (code & _DRIVABLE_BIT).astype(bool)
 
 
-def bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
-    """(K, X, Y) uint8: bit 0 obstacle column, bit 1 drivable column.
+def padded_bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
+    """(K, X + 2, Y + 2) uint8: bit 0 obstacle column, bit 1 drivable column, inside a
+    one-cell ring of ``_UNKNOWN_CODE`` (what the warp reads outside the source grid).
 
-    Fast path (Z a multiple of 8): per frame and per group of 8 layers touching the
-    height band, the group is copied out as one contiguous uint64 per column, compared
-    (as uint8 class ids) against runs of class ids, masked to the band, and each
-    column's 8 bool results are tested at once as one uint64. Otherwise
-    :func:`bev_masks_reference`.
+    Fast path (Z a multiple of 8): each column's 8-layer groups that touch the height
+    band are read as uint64 words and tested against the runs of consecutive class
+    ids of each group at once, byte-parallel
+    (:func:`occplan.costmap.kernels.column_codes`, which also finds class ids out of
+    range in the same pass). Otherwise :func:`bev_masks_reference`. Raises
+    :class:`DataError` if ``occ`` holds a class id >= NUM_CLASSES.
     """
     k, nx, ny, nz = occ.shape
     z_lo, z_hi = height_band(nz, config)
     if nz % _LAYERS_PER_WORD:
+        _check_class_ids(occ)
         obstacle, drivable = bev_masks_reference(occ, config)
-        return obstacle.view(np.uint8) | (drivable.view(np.uint8) << 1)
-    band = np.zeros(nz, dtype=bool)
-    band[z_lo:z_hi] = True
-    band_words = band.view(np.uint64)  # (Z / 8,): 0x01 bytes on band layers
-    full_word = np.ones(_LAYERS_PER_WORD, dtype=bool).view(np.uint64)[0]
-    used = np.flatnonzero(band_words)
+        code = np.full((k, nx + 2, ny + 2), _UNKNOWN_CODE, dtype=np.uint8)
+        code[:, 1:-1, 1:-1] = obstacle.view(np.uint8) | (drivable.view(np.uint8) << 1)
+        return code
+    band = np.zeros(nz, dtype=np.uint8)
+    band[z_lo:z_hi] = 0x80
+    runs, bits = [], []
+    for bit, classes in ((_OBSTACLE_BIT, config.obstacle_classes),
+                         (_DRIVABLE_BIT, config.drivable_classes)):  # fmt: skip
+        for run in _class_runs(classes):
+            runs.append(run)
+            bits.append(bit)
     words = np.ascontiguousarray(occ).view(np.uint64)  # (K, X, Y, Z / 8)
-    group = np.empty((nx, ny), dtype=np.uint64)  # 8 layers of one frame, contiguous
-    layers = group.view(np.uint8).reshape(nx, ny, _LAYERS_PER_WORD)
-    hit = np.empty((nx, ny, _LAYERS_PER_WORD), dtype=bool)
-    tmp = np.empty_like(hit)
-    hit_words = hit.view(np.uint64).reshape(nx, ny)
-    # np.empty, not np.zeros: every element is written, and calloc's lazily mapped zero
-    # pages would page-fault on that first write.
-    masks = np.empty((2, k, nx, ny), dtype=bool)  # obstacle, drivable
-    column = np.empty((nx, ny), dtype=bool)
-    runs_of = [_class_runs(c) for c in (config.obstacle_classes, config.drivable_classes)]
-    partial = [band_words[w] != full_word for w in used]
-    for f in range(k):
-        for n, (w, part) in enumerate(zip(used, partial, strict=True)):
-            group[...] = words[f, :, :, w]
-            for m, runs in enumerate(runs_of):
-                if not runs:
-                    masks[m, f] = False
-                    continue
-                _in_runs(layers, runs, hit, tmp)
-                if part:
-                    hit_words &= band_words[w]
-                if n == 0:
-                    np.not_equal(hit_words, 0, out=masks[m, f])
-                else:
-                    np.not_equal(hit_words, 0, out=column)
-                    masks[m, f] |= column
-    code = np.empty((k, nx, ny), dtype=np.uint8)
-    np.add(masks[1].view(np.uint8), masks[1].view(np.uint8), out=code)  # drivable -> bit 1
-    code |= masks[0].view(np.uint8)
+    code = np.empty((k, nx + 2, ny + 2), dtype=np.uint8)
+    runs = np.array(runs, dtype=np.int64).reshape(-1, 2)  # (R, 2) first, last class id
+    bad = column_codes(words, band.view(np.uint64), runs, np.array(bits, dtype=np.uint8),
+                       _UNKNOWN_CODE, NUM_CLASSES, code)  # fmt: skip
+    if bad:
+        _check_class_ids(occ)
     return code
-
-
-def _in_runs(ids: np.ndarray, runs: list[tuple[int, int]], out: np.ndarray, tmp: np.ndarray):
-    """out = ids in the class-id runs [(first, last), ...] (same shape, bool), one or two
-    comparisons per run."""
-    for n, (first, last) in enumerate(runs):
-        dst = out if n == 0 else tmp
-        if first == last:
-            np.equal(ids, first, out=dst)
-        elif first == 0:
-            np.less_equal(ids, last, out=dst)
-        else:  # (ids - first) mod 256 <= last - first
-            np.less_equal(ids - np.uint8(first), np.uint8(last - first), out=dst)
-        if n:
-            out |= tmp
 
 
 def bev_masks_reference(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -201,13 +171,14 @@ def _class_runs(classes: tuple[int, ...]) -> list[tuple[int, int]]:
 
 
 def warp_bev(
-    code_src: np.ndarray, poses: np.ndarray, config: CostMapConfig, out: np.ndarray | None = None
+    padded: np.ndarray, poses: np.ndarray, config: CostMapConfig, out: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-neighbour inverse warp of BEV codes (K, X, Y) uint8 (bit 0 obstacle,
-    bit 1 drivable; frame k in its ego frame) onto the planning-frame output grid:
+    """Nearest-neighbour inverse warp of BEV codes (:func:`padded_bev_codes`: (K, X + 2,
+    Y + 2) uint8, bit 0 obstacle, bit 1 drivable, frame k in its ego frame, with a ring
+    of the code of cells outside the grid) onto the planning-frame output grid:
     obstacle and drivable masks (K, H, W) bool (module docstring), written into
     ``out`` (2, K, H, W) bool if given."""
-    k, nx, ny = code_src.shape
+    k = padded.shape[0]
     h, w = config.shape
     scale = float(1 << _FIXED_BITS) / config.source_voxel_size
     x = config.x_range[0] + config.resolution * (np.arange(h) + 0.5)  # (H,) planning frame
@@ -216,9 +187,9 @@ def warp_bev(
     c, s = np.cos(yaw), np.sin(yaw)
     dx = x[None, :] - poses[:, 0, 3][:, None]  # (K, H)
     dy = y[None, :] - poses[:, 1, 3][:, None]  # (K, W)
-    # p_ego_k = R_k^T (p_plan - t_k); index into the source grid padded by one ring of
-    # "unknown" cells = (p_ego_k - grid_min) / voxel + 1: the sum of a term in i and a
-    # term in j, each rounded to fixed point.
+    # p_ego_k = R_k^T (p_plan - t_k); index into the padded source grid
+    # = (p_ego_k - grid_min) / voxel + 1: the sum of a term in i and a term in j, each
+    # rounded to fixed point.
     one = float(1 << _FIXED_BITS)
     terms = [np.rint((c * dx - config.source_grid_min[0]) * scale) + one,  # u_i (K, H)
              np.rint(s * dy * scale),  # u_j (K, W)
@@ -227,8 +198,7 @@ def warp_bev(
     u_i, u_j, v_i, v_j = (a.astype(np.int64) for a in terms)
     if out is None:
         out = np.empty((2, k, h, w), dtype=bool)
-    warp_codes(np.ascontiguousarray(code_src), u_i, u_j, v_i, v_j, _FIXED_BITS,
-               int(_DRIVABLE_BIT), out)  # unknown (the padding ring): free, drivable  # fmt: skip
+    warp_codes(np.ascontiguousarray(padded), u_i, u_j, v_i, v_j, _FIXED_BITS, out)
     return out[0], out[1]
 
 
@@ -255,10 +225,13 @@ def _validate_occ(occ) -> np.ndarray:
             f"build_costmaps: occ shape {occ.shape}, expected (K, X, Y, Z) with K >= 1, e.g. "
             f"(6, {GRID_SHAPE[0]}, {GRID_SHAPE[1]}, {GRID_SHAPE[2]})"
         )
+    return occ
+
+
+def _check_class_ids(occ: np.ndarray):
     top = int(occ.max())
     if top >= NUM_CLASSES:
         raise DataError(f"build_costmaps: occ holds class id {top}, expected 0..{NUM_CLASSES - 1}")
-    return occ
 
 
 def _validate_poses(poses, k: int) -> np.ndarray:

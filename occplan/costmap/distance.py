@@ -10,13 +10,13 @@ a non-R cell: exact for grid-aligned edges, within half a cell otherwise. Values
 saturate at +-clip. Cells beyond the grid border belong to neither side.
 
 The fast path (:func:`signed_distance`) computes the distance only up to the clip
-radius, in one compiled pass per map (:func:`occplan.costmap.kernels.signed_distance_codes`):
+radius, in compiled uint8 passes per map (:func:`occplan.costmap.kernels.signed_distance_codes`),
+where r = floor(clip / resolution + 0.5) bounds the offsets of every distance that
+does not saturate:
 
-1. along axis 1 (y), the 1D distance g to the nearest cell of each side, capped
-   at ``r + 1`` cells (two sweeps per row);
-2. along axis 0 (x), ``d2(i) = min_{|di| <= r} g(i + di)^2 + di^2``, where
-   r = floor(clip / resolution + 0.5) bounds the offsets of every distance that
-   does not saturate;
+1. along axis 0 (x), the 1D distance g to the nearest cell of each side, capped
+   at ``r + 1`` cells (``min_{|di| <= r}`` of the side's target map + |di|);
+2. along axis 1 (y), ``d2(j) = min_{|dj| <= r} g(j + dj)^2 + dj^2``;
 3. one table look-up turns (squared distance, side) into the clipped metres.
 
 It equals scipy's exact EDT wherever the distance is within the clip radius
@@ -26,6 +26,7 @@ computation, also used when the clip radius exceeds what the code table holds.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -59,6 +60,7 @@ def signed_distance(
         result[...] = signed_distance_reference(mask, resolution, clip)
         return result
     maps = np.ascontiguousarray(mask.reshape((-1,) + mask.shape[-2:]))  # (N, H, W)
+    maps = maps.view(np.uint8)  # 0 / 1: the kernel computes with the values
     signed_distance_codes(maps, r, _code_table(resolution, clip, lim2), result.reshape(maps.shape))
     return result
 
@@ -92,13 +94,17 @@ def signed_distance_reference(mask: np.ndarray, resolution: float, clip: float) 
     return np.clip(out, -clip, clip).astype(np.float32).reshape(mask.shape)
 
 
+@functools.lru_cache(maxsize=16)
 def _code_table(resolution: float, clip: float, lim2: int) -> np.ndarray:
-    """(256,) float32: code = squared distance [cells^2] | 128 if inside -> signed metres."""
+    """(256,) float32, read-only: code = squared distance [cells^2] | 128 if inside ->
+    signed metres."""
     d2 = np.arange(256) & 127
     dist = np.clip(resolution * (np.sqrt(d2) - 0.5), 0.0, clip)
     dist[d2 > lim2] = clip  # not exact there, but saturated: lim2 from clip_radius
     inside = np.arange(256) >= 128
-    return np.where(inside, -dist, dist).astype(np.float32)
+    table = np.where(inside, -dist, dist).astype(np.float32)
+    table.flags.writeable = False
+    return table
 
 
 def grid_gradient(

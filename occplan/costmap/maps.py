@@ -45,12 +45,13 @@ pose and ``times[0] = 0``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from occplan.costmap.config import DEFAULT_SDF_CLIP, TIME_RULES
 from occplan.costmap.distance import grid_gradient, signed_distance
+from occplan.costmap.kernels import nonfinite_count, signed_field_errors
 from occplan.errors import DataError
 
 
@@ -87,12 +88,8 @@ class CostMaps:
     """(K, H, W, 2) float32 [1] d offroad_dist / d(x, y)."""
 
     def __post_init__(self):
-        times = _as_array(self.times, "CostMaps.times", np.float64, ndim=1)
+        times = _map_times(self.times, "CostMaps.times")
         k = times.shape[0]
-        if k == 0:
-            raise DataError("CostMaps.times: need at least one map, got K = 0")
-        if k > 1 and not np.all(np.diff(times) > 0):
-            raise DataError(f"CostMaps.times: must be strictly increasing, got {times.tolist()}")
         obstacle = _as_array(self.obstacle, "CostMaps.obstacle", bool, ndim=3)
         if obstacle.shape[0] != k or min(obstacle.shape[1:]) < 2:
             raise DataError(
@@ -138,6 +135,19 @@ class CostMaps:
             set_(self, name, value)
 
     # --- construction --------------------------------------------------------------
+
+    @classmethod
+    def _built(cls, **values) -> CostMaps:
+        """A CostMaps from every field, without the checks of ``__post_init__``: only for
+        :func:`occplan.costmap.build_costmaps`, whose outputs meet them by construction
+        (float32 fields from a table of finite values within +-sdf_clip, negative exactly
+        on their masks; gradients of them; validated times, config values). The checks
+        would re-read the 5.8 MB of six steps' maps (~2 ms per build); the tests check
+        that the validating constructor accepts every build."""
+        maps = object.__new__(cls)
+        for f in fields(cls):
+            object.__setattr__(maps, f.name, values[f.name])
+        return maps
 
     @classmethod
     def from_masks(
@@ -289,14 +299,29 @@ class CostMaps:
 
 
 def _check_field(dist: np.ndarray, region: np.ndarray, clip: float, name: str, rname: str):
-    """A signed distance field must be < 0 exactly on its region and within +-clip."""
-    if np.any((dist < 0) != region):
+    """A finite signed distance field must be < 0 exactly on its region and within +-clip
+    (one compiled pass: :func:`occplan.costmap.kernels.signed_field_errors`)."""
+    dist_flat = np.ascontiguousarray(dist).reshape(-1)
+    region_flat = np.ascontiguousarray(region).reshape(-1).view(np.uint8)
+    sign, beyond = signed_field_errors(dist_flat, region_flat, np.float32(clip * (1 + 1e-6)))
+    if sign:
         raise DataError(
-            f"CostMaps.{name}: sign disagrees with the {rname} mask ({name} < 0 <=> {rname})"
+            f"CostMaps.{name}: sign disagrees with the {rname} mask ({name} < 0 <=> {rname}) "
+            f"in {sign} cells"
         )
-    worst = max(float(dist.max()), -float(dist.min()))
-    if worst > clip * (1 + 1e-6):
+    if beyond:
+        worst = float(np.abs(dist).max())
         raise DataError(f"CostMaps.{name}: |value| reaches {worst:.3f} m > sdf_clip {clip} m")
+
+
+def _map_times(times, name: str, k: int | None = None) -> np.ndarray:
+    """Map times (K,) float64 [s]: finite, at least one (``k`` if given), strictly increasing."""
+    times = _as_array(times, name, np.float64, ndim=1, shape=None if k is None else (k,))
+    if times.shape[0] == 0:
+        raise DataError(f"{name}: need at least one map, got K = 0")
+    if times.shape[0] > 1 and not np.all(np.diff(times) > 0):
+        raise DataError(f"{name}: must be strictly increasing, got {times.tolist()}")
+    return times
 
 
 def _as_array(value, name, dtype, ndim=None, shape=None) -> np.ndarray:
@@ -313,14 +338,25 @@ def _as_array(value, name, dtype, ndim=None, shape=None) -> np.ndarray:
     if shape is not None and value.shape != tuple(shape):
         raise DataError(f"{name}: shape {value.shape}, expected {tuple(shape)}")
     value = value.astype(dtype, copy=False)
-    # min and max propagate NaN and expose inf, without a temporary mask array
-    if (
-        value.dtype.kind == "f"
-        and value.size
-        and not (np.isfinite(value.min()) and np.isfinite(value.max()))
-    ):
+    if value.dtype.kind == "f" and value.size and _nonfinite(value):
         raise DataError(f"{name}: holds NaN or inf")
     return value
+
+
+_EXPONENT_BITS = {
+    np.dtype(np.float32): (np.uint32, np.uint32(0x7F800000)),
+    np.dtype(np.float64): (np.uint64, np.uint64(0x7FF0000000000000)),
+}
+
+
+def _nonfinite(value: np.ndarray) -> bool:
+    """Whether a float array holds inf or NaN: one compiled pass over its bits for float32
+    / float64 (:func:`occplan.costmap.kernels.nonfinite_count`), numpy otherwise."""
+    bits = _EXPONENT_BITS.get(value.dtype)
+    if bits is None:
+        return not bool(np.isfinite(value).all())
+    word, exponent = bits
+    return nonfinite_count(np.ascontiguousarray(value).reshape(-1).view(word), exponent) > 0
 
 
 def _query_times(t, m: int | None = None) -> np.ndarray:
