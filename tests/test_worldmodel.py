@@ -239,10 +239,42 @@ def test_ego_residual_adds_each_frames_input_displacement():
     assert torch.allclose(fc.disp_modes, ext_modes[:, 4:], atol=1e-5)
 
 
+def test_acceleration_prior_extrapolates_the_speed_change():
+    """ego_acceleration: an untrained model's rollout is the constant-acceleration
+    extrapolation of the last two history displacements (speed clipped at zero, direction
+    kept), in every mode; teacher forcing uses each frame's own previous displacement."""
+    from worldmodel.transformer import acceleration_prior
+
+    d = torch.tensor([[3.0, 4.0]])  # speed 5
+    assert torch.allclose(acceleration_prior(d, torch.tensor([[0.0, 4.0]])), d * 6 / 5)
+    assert torch.equal(acceleration_prior(d, torch.tensor([[0.0, 11.0]])), torch.zeros(1, 2))
+    assert torch.equal(acceleration_prior(torch.zeros(1, 2), torch.zeros(1, 2)),
+                       torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="ego_residual"):
+        small_config(ego_acceleration=True)
+    torch.manual_seed(0)
+    m = build_occworld(small_config(ego_residual=True, ego_acceleration=True)).eval()
+    occ, disp, cmd = inputs()
+    disp = disp.clone()
+    disp[0, -2:] = torch.tensor([[2.0, 0.0], [2.5, 0.0]])  # accelerating: +0.5 m per frame
+    disp[1, -2:] = torch.tensor([[0.0, 2.0], [0.0, 1.2]])  # braking: 1.2, 0.4, then stopped
+    fc = Forecaster(m).forecast(occ, disp, cmd, steps=4)
+    expect = torch.tensor([[[3.0, 0.0], [3.5, 0.0], [4.0, 0.0], [4.5, 0.0]],
+                           [[0.0, 0.4], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    assert torch.allclose(fc.disp_modes, expect[:, :, None].expand(2, 4, 3, 2), atol=1e-6)
+    idx, _ = m.tokenizer.encode(occ.flatten(0, 1))
+    _, modes = m.transformer(idx.view(2, 5, *idx.shape[1:]), disp, cmd)
+    prev = torch.cat([disp[:, :1], disp[:, :-1]], 1)
+    assert torch.allclose(modes, acceleration_prior(disp, prev)[:, :, None].expand(2, 5, 3, 2),
+                          atol=1e-6)
+
+
 def test_checkpoint_config_without_ego_residual_loads_as_the_reference_head():
     """Checkpoints written before the option existed keep the reference's ego head."""
     from worldmodel.config import config_from_dict, config_to_dict
 
     d = config_to_dict(small_config())
     del d["transformer"]["ego_residual"]
+    del d["transformer"]["ego_acceleration"]
     assert config_from_dict(d).transformer.ego_residual is False
+    assert config_from_dict(d).transformer.ego_acceleration is False

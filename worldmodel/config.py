@@ -95,11 +95,17 @@ class TransformerConfig:
     # (a constant-velocity prior; the decoder's last layer starts at zero, so an untrained
     # model extrapolates the last displacement). occplan extension, not in the reference.
     ego_residual: bool = False
+    # With ego_residual, True: the prior extrapolates the speed change too (constant
+    # acceleration along the frame's displacement: speed 2 |d_t| - |d_t-1|, at least 0;
+    # the first frame of a sequence keeps its speed). occplan extension.
+    ego_acceleration: bool = False
     norm_eps: float = 1e-5  # LayerNorm epsilon
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2:
             raise ValueError(f"channels needs at least 2 scales, got {self.channels}")
+        if self.ego_acceleration and not self.ego_residual:
+            raise ValueError("ego_acceleration needs ego_residual (it is a residual prior)")
         for name in ("num_heads", "temporal_layers", "ego_layers", "ffn_mult", "max_frames",
                      "ego_dim"):
             if getattr(self, name) < 1:

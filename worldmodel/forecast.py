@@ -156,6 +156,7 @@ class Forecaster:
             cache = tr.kv_path(codes[:, :-1], ego[:, :-1] if use_ego else None, 0)
         q_codes, q_ego = codes[:, -1:], (ego[:, -1:] if use_ego else None)
         q_disp = disp[:, -1:] if use_ego else None  # input displacement of the query frame
+        q_prev = (disp[:, -2:-1] if t_hist > 1 else q_disp) if use_ego else None  # frame before
         for step in range(steps):
             t = t_hist - 1 + step  # absolute index of the query frame
             if self.use_cache:  # keys/values of frame t, then its query path
@@ -169,11 +170,11 @@ class Forecaster:
             new_codes = tr.lookup(idx)
             new_ego = None
             if use_ego:
-                modes = tr.decode_ego(ego_out, q_disp)  # (B, 1, 3, 2)
+                modes = tr.decode_ego(ego_out, q_disp, q_prev)  # (B, 1, 3, 2)
                 step_modes.append(modes)
                 sel = modes[torch.arange(b, device=dev), :, mode]  # (B, 1, 2)
                 new_ego = tr.encode_ego(sel, future_cmd)
-                q_disp = sel
+                q_prev, q_disp = q_disp, sel
             if step == steps - 1:
                 break
             if not self.use_cache:

@@ -230,6 +230,15 @@ class KVCache:
                        self.length + other.length)
 
 
+def acceleration_prior(disp: Tensor, prev_disp: Tensor, eps: float = 1e-6) -> Tensor:
+    """Constant-acceleration extrapolation of a displacement (..., 2) [m] per frame: the
+    direction of ``disp``, the speed extrapolated from ``prev_disp`` (..., 2) and clipped
+    at zero, ``|d| -> max(2 |d| - |d_prev|, 0)`` (a stopping car stays stopped)."""
+    speed = disp.norm(dim=-1, keepdim=True)
+    target = torch.relu(2.0 * speed - prev_disp.norm(dim=-1, keepdim=True))
+    return disp * (target / speed.clamp_min(eps))
+
+
 class WorldTransformer(nn.Module):
     """OccWorld's generative transformer, ego encoder and ego decoder.
 
@@ -291,13 +300,20 @@ class WorldTransformer(nn.Module):
             command = default_command(disp.shape[:-1], disp)
         return self.ego_encoder(torch.cat([disp, command.to(disp.dtype)], dim=-1))
 
-    def decode_ego(self, ego_out: Tensor, disp: Tensor) -> Tensor:
+    def decode_ego(self, ego_out: Tensor, disp: Tensor, prev_disp: Tensor | None = None
+                   ) -> Tensor:  # fmt: skip
         """(B, T, E) ego outputs of frames whose input displacements are ``disp`` (B, T, 2)
         [m] -> (B, T, 3, 2) displacement [m] of the next frame per command mode
-        (with ``ego_residual``: ``disp`` plus the decoded correction)."""
+        (with ``ego_residual``: the prior plus the decoded correction; the prior is
+        ``disp``, or with ``ego_acceleration`` :func:`acceleration_prior` of ``disp`` and
+        ``prev_disp`` (B, T, 2), the displacements of the frames before, default ``disp``)."""
         modes = self.ego_decoder(ego_out).reshape(*ego_out.shape[:-1], NUM_COMMANDS, DISP_DIM)
         if self.config.ego_residual:
-            modes = modes + disp.to(modes.dtype).unsqueeze(-2)
+            prior = disp.to(modes.dtype)
+            if self.config.ego_acceleration:
+                prev = prior if prev_disp is None else prev_disp.to(modes.dtype)
+                prior = acceleration_prior(prior, prev)
+            modes = modes + prior.unsqueeze(-2)
         return modes
 
     # --- the two paths ------------------------------------------------------------------
@@ -444,7 +460,10 @@ class WorldTransformer(nn.Module):
         self.check_inputs(indices, disp, command)
         codes = self.lookup(indices.long())
         logits, ego_out = self.forward_codes(codes, self.encode_ego(disp, command))
-        modes = self.decode_ego(ego_out, disp) if ego_out is not None else None
+        modes = None
+        if ego_out is not None:
+            prev = torch.cat([disp[:, :1], disp[:, :-1]], dim=1)  # frame 0: its own
+            modes = self.decode_ego(ego_out, disp, prev)
         return logits.permute(0, 1, 3, 4, 2), modes
 
     def check_inputs(self, indices: Tensor, disp: Tensor, command: Tensor | None) -> None:

@@ -20,6 +20,7 @@ transformer:
   ffn_mult: 4
   max_frames: 15
   ego_dim: 32              # = channels[0]
-  ego_residual: true       # modes = input displacement + correction (paper: false)
+  ego_residual: true       # modes = prior + correction (paper: false)
+  ego_acceleration: true   # prior = constant-acceleration extrapolation (else constant velocity)
 num_history: 5
 num_future: 6
