@@ -25,8 +25,10 @@ from occplan.costmap import (
     bev_masks,
     build_costmaps,
     grid_gradient,
+    padded_bev_codes,
     sdf_grid,
     signed_distance,
+    warp_bev,
     window_nodes,
 )
 from occplan.costmap.build import bev_masks_reference
@@ -259,6 +261,20 @@ def test_warp_identity_pose_is_a_copy():
     occ[0, cars, 4] = CAR
     maps = build_costmaps(occ, np.eye(4)[None], cfg)
     np.testing.assert_array_equal(maps.obstacle[0], cars)
+
+
+def test_warp_rejects_codes_without_the_unknown_ring():
+    cfg = CostMapConfig()
+    occ = np.full((1, 200, 200, 16), FREE, dtype=np.uint8)
+    occ[0, 50:60, 50:60, 4] = CAR
+    padded = padded_bev_codes(occ, cfg)
+    assert padded.shape == (1, 202, 202)
+    obstacle, _ = warp_bev(padded, np.eye(4)[None], cfg)
+    np.testing.assert_array_equal(obstacle[0], occ[0, :, :, 4] == CAR)
+    with pytest.raises(DataError, match="ring of unknown cells"):
+        warp_bev(padded[:, 1:-1, 1:-1], np.eye(4)[None], cfg)  # the bare column codes
+    with pytest.raises(DataError, match="padded_bev_codes output"):
+        warp_bev(padded.astype(np.int64), np.eye(4)[None], cfg)
 
 
 # --- time rule and lookups ---------------------------------------------------------

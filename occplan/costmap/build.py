@@ -178,6 +178,7 @@ def warp_bev(
     of the code of cells outside the grid) onto the planning-frame output grid:
     obstacle and drivable masks (K, H, W) bool (module docstring), written into
     ``out`` (2, K, H, W) bool if given."""
+    padded = _validate_padded(padded)
     k = padded.shape[0]
     h, w = config.shape
     scale = float(1 << _FIXED_BITS) / config.source_voxel_size
@@ -226,6 +227,21 @@ def _validate_occ(occ) -> np.ndarray:
             f"(6, {GRID_SHAPE[0]}, {GRID_SHAPE[1]}, {GRID_SHAPE[2]})"
         )
     return occ
+
+
+def _validate_padded(padded) -> np.ndarray:
+    """Codes from :func:`padded_bev_codes`: (K, X + 2, Y + 2) uint8 whose one-cell ring is
+    ``_UNKNOWN_CODE`` (codes without the ring would warp one cell off)."""
+    if not isinstance(padded, np.ndarray) or padded.dtype != np.uint8 or padded.ndim != 3 \
+            or min(padded.shape[1:]) < 3:
+        raise DataError(f"warp_bev: expected padded_bev_codes output, (K, X + 2, Y + 2) uint8, "
+                        f"got {getattr(padded, 'dtype', type(padded).__name__)} "
+                        f"{getattr(padded, 'shape', '')}")  # fmt: skip
+    ring = (padded[:, 0], padded[:, -1], padded[:, :, 0], padded[:, :, -1])
+    if any(np.any(edge != _UNKNOWN_CODE) for edge in ring):
+        raise DataError("warp_bev: codes lack the ring of unknown cells around each frame: "
+                        "pass padded_bev_codes(occ, config), not the bare column codes")
+    return padded
 
 
 def _check_class_ids(occ: np.ndarray):
