@@ -134,9 +134,14 @@ def test_two_stages_through_the_cli(mini_split, tmp_path, capsys):
     tcfg.write_text(MICRO_TRAIN)
     r1, r2 = tmp_path / "r1", tmp_path / "r2"
     assert _cli("tokenizer", cfg, tcfg, root, infos, r1) == 0
-    assert "recon_miou" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "recon_miou" in printed.out
     record = json.loads((r1 / "run.json").read_text())
     assert record["steps"] == 2 and 0 <= record["val"]["recon_miou"] <= 1
+    # 18 classes embedded in 2 dimensions: some rows lie inside the hull, and it says so
+    unreachable = record["unreachable_classes"]
+    assert unreachable and record["val"]["unreachable_classes"] == len(unreachable)
+    assert f"never predict {len(unreachable)} classes" in printed.err
     tok = r1 / "tokenizer.safetensors"
     assert _cli("worldmodel", cfg, tcfg, root, infos, r2, "--tokenizer", str(tok)) == 0
     out = capsys.readouterr().out

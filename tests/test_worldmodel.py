@@ -18,6 +18,7 @@ from worldmodel import (
     count_parameters,
     load_occworld_config,
 )
+from worldmodel.tokenizer import unreachable_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 GRID = (16, 16, 4)
@@ -73,6 +74,22 @@ def test_tokenizer_shapes_and_single_decode_path(model):
     assert torch.equal(idx, out.indices)
     assert torch.allclose(tok.decode(idx), tok.decode(codes))
     assert torch.allclose(tok.decode(idx), out.logits, atol=1e-5)  # straight-through value
+
+
+def test_unreachable_classes_are_the_embeddings_inside_the_hull(model):
+    angles = torch.arange(6) * (2 * torch.pi / 6)
+    table = torch.stack([angles.cos(), angles.sin()], dim=1).double()  # hexagon: all vertices
+    inner = 0.5 * (table[0] + table[1])  # midpoint of an edge: never the argmax
+    table = torch.cat([table, inner[None], 0.1 * table[3:4]])  # rows 6 and 7 inside
+    assert unreachable_rows(table.numpy()) == [6, 7]
+    winners = (torch.randn(20000, 2, dtype=torch.float64) @ table.t()).argmax(dim=1)
+    assert set(winners.unique().tolist()) == set(range(6))  # what the LP says, sampled
+    table[6] *= 1.2  # pushed out of the hull, it wins the directions around its edge
+    assert unreachable_rows(table.numpy()) == [7]
+    tok = model.tokenizer
+    assert tok.unreachable_classes() == unreachable_rows(tok.class_embed.weight.detach().numpy())
+    with pytest.raises(ValueError, match=r"finite \(C, D\) table"):
+        unreachable_rows([1.0, float("nan")])
 
 
 def test_quantizer_matches_brute_force_nearest(model):

@@ -10,13 +10,39 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from einops import rearrange
+from scipy.optimize import linprog
 from torch import Tensor, nn
 
 from occplan.errors import DataError
 from worldmodel.config import TokenizerConfig
+
+
+def unreachable_rows(table, tol: float = 1e-7) -> list[int]:
+    """Rows c of ``table`` (C, D) that maximise no linear function strictly.
+
+    One linear program per row: maximise t subject to <h, e_j - e_c> + t <= 0 for all
+    j != c, with h in [-1, 1]^D and t <= 1; row c is reachable iff the optimum t > tol.
+    """
+    table = np.asarray(table, dtype=np.float64)
+    if table.ndim != 2 or not np.isfinite(table).all():
+        raise ValueError(f"unreachable_rows: expected a finite (C, D) table, got shape "
+                         f"{table.shape}")
+    rows, dim = table.shape
+    unreachable = []
+    for c in range(rows):
+        others = np.delete(table, c, axis=0) - table[c]
+        if others.shape[0] == 0:
+            continue
+        a_ub = np.hstack([others, np.ones((others.shape[0], 1))])
+        res = linprog(np.r_[np.zeros(dim), -1.0], A_ub=a_ub, b_ub=np.zeros(others.shape[0]),
+                      bounds=[(-1.0, 1.0)] * dim + [(None, 1.0)], method="highs")
+        if res.status != 0 or -res.fun <= tol:
+            unreachable.append(c)
+    return unreachable
 
 
 def group_norm(channels: int, config: TokenizerConfig) -> nn.GroupNorm:
@@ -292,6 +318,18 @@ class SceneTokenizer(nn.Module):
         h = rearrange(h, "b (z e) x y -> b x y z e", e=self.config.class_dim)
         logits = h @ self.class_embed.weight.t()  # (B, X, Y, Z, C)
         return logits.permute(0, 4, 1, 2, 3)  # (B, C, X, Y, Z)
+
+    def unreachable_classes(self) -> list[int]:
+        """Class ids that :meth:`decode` can never predict, whatever the decoder outputs.
+
+        The logits are dot products with the class-embedding rows (tied, no bias), so class
+        c can win the argmax somewhere iff some direction h has <h, e_c> > <h, e_j> for
+        every j != c, i.e. e_c is a vertex of the embeddings' convex hull. A class whose
+        row lies inside the hull (a risk when class_dim is small: with class_dim 4 the
+        first tiny checkpoints lost truck, trailer, construction vehicle and bicycle this
+        way) scores 0 IoU however long the tokenizer trains.
+        """
+        return unreachable_rows(self.class_embed.weight.detach().double().cpu().numpy())
 
     def forward(self, occ: Tensor) -> TokenizerOutput:
         """Reconstruct ``occ`` (B, X, Y, Z) through the quantized latent (training step)."""

@@ -61,7 +61,13 @@ def _print(metrics: dict[str, float]) -> None:
 def _run_tokenizer(ns: argparse.Namespace) -> int:
     from worldmodel.train.run import train_tokenizer
 
-    _print(train_tokenizer(_args(ns)))
+    metrics = train_tokenizer(_args(ns))
+    _print(metrics)
+    if metrics.get("unreachable_classes", 0) > 0:
+        print(f"warning: the tokenizer's decoder can never predict "
+              f"{int(metrics['unreachable_classes'])} classes (their embedding rows lie inside "
+              f"the others' convex hull; run.json lists them): a larger tokenizer.class_dim "
+              f"avoids it (docs/worldmodel.md, 'The tiny configuration')", file=sys.stderr)
     return 0
 
 

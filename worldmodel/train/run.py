@@ -164,6 +164,7 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
                 "class_weights": None if weights is None else [round(float(w), 4)
                                                                for w in weights],
                 "train_frames": len(train_set), "val": metrics,
+                "unreachable_classes": model.tokenizer.unreachable_classes(),
                 "tokenizer_parameters": count_parameters(model.tokenizer)}
         if ctx.is_main:
             save_checkpoint(out / TOKENIZER_FILE, model, model_cfg, extra={
@@ -237,7 +238,8 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
                 "train_windows": len(train_set), "train_scenes": len(infos),
                 "train_frames": len(frames), "token_cache_rebuilt": rebuilt,
                 "token_cache_s": cache_s, "val": metrics,
-                "tokenizer_stage": {k: stage1.get(k) for k in ("steps", "wall_s", "val")},
+                "tokenizer_stage": {k: stage1.get(k) for k in (
+                    "steps", "wall_s", "val", "unreachable_classes")},
                 "protocol": stage.protocol,
                 "transformer_parameters": count_parameters(model.transformer)}
         if ctx.is_main:

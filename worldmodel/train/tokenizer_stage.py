@@ -162,7 +162,9 @@ def evaluate_tokenizer(
 
     Returns ``recon_miou`` and ``recon_iou`` in [0, 1], ``codebook_usage`` (share of
     codes used anywhere in the split), ``codebook_perplexity`` (of the split's code
-    histogram) and ``val_frames``.
+    histogram), ``unreachable_classes`` (how many classes the decoder can never
+    predict: :meth:`~worldmodel.tokenizer.SceneTokenizer.unreachable_classes`) and
+    ``val_frames``.
     """
     was_training = tokenizer.training
     tokenizer.eval()
@@ -194,6 +196,7 @@ def evaluate_tokenizer(
         "recon_iou": float(scores["iou"][0]) / 100.0,
         "codebook_usage": float((hist > 0).double().mean()),
         "codebook_perplexity": float(perplexity),
+        "unreachable_classes": float(len(tokenizer.unreachable_classes())),
         "val_frames": float(n_frames.item()),
     }
 
