@@ -142,3 +142,14 @@ def test_cli_convert_checkpoint(tmp_path, capsys):
 
     assert main(["convert-checkpoint", str(tmp_path / "none.pth"), str(tmp_path / "o")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_shipped_checkpoint_is_tiny_yaml_and_can_predict_every_class():
+    from occplan.planner import resolve_checkpoint
+    from worldmodel import load_occworld_config
+
+    model, config, extra = load_checkpoint(resolve_checkpoint("occworld-tiny-synth"))
+    assert config == load_occworld_config(ROOT / "configs/worldmodel/tiny.yaml")
+    # a class whose embedding row lies inside the others' hull is never decoded
+    assert model.tokenizer.unreachable_classes() == []
+    assert extra["tokenizer_stage"]["unreachable_classes"] == []

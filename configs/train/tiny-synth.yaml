@@ -19,7 +19,7 @@ tokenizer:
   class_weighting: enet       # unweighted CE reconstructed no object (recon mIoU 22 %)
   class_weight_frames: 200
   loop:
-    max_steps: 2700
+    max_steps: 2500
     batch_size: 1
     log_every: 10
     checkpoint_every: 25

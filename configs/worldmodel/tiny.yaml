@@ -4,7 +4,7 @@
 tokenizer:
   grid_shape: [200, 200, 16]
   num_classes: 18
-  class_dim: 4           # paper 8
+  class_dim: 8           # = paper; with 4 the tied class embedding trapped 4 classes (MODEL_CARD.md)
   base_channels: 16      # paper 64
   channel_mult: [1, 2, 4]
   num_res_blocks: 2
