@@ -233,6 +233,33 @@ def test_ego_residual_starts_at_constant_velocity():
                               cv, atol=1e-2)
 
 
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_copy_prior_starts_as_token_copy_and_adds_to_teacher_forcing(use_cache):
+    """With a large copy logit an untrained model repeats the last frame's tokens in every
+    step (cached and uncached rollouts); teacher forcing adds the logit to each position's
+    input code and nowhere else; off, the logits are the reference's."""
+    torch.manual_seed(0)
+    m = build_occworld(small_config(code_copy_logit=50.0)).eval()
+    occ, disp, cmd = inputs()
+    fc = Forecaster(m, use_cache=use_cache).forecast(occ, disp, cmd, steps=3)
+    last, _ = m.tokenizer.encode(occ[:, -1])
+    assert torch.equal(fc.code_indices, last[:, None].expand(2, 3, *last.shape[1:]))
+    idx, _ = m.tokenizer.encode(occ.flatten(0, 1))
+    idx = idx.view(2, 5, *idx.shape[1:])
+    tr = m.transformer
+    with torch.no_grad():
+        logits, _ = tr(idx, disp, cmd)  # (B, T, H, W, K)
+        plain, _ = tr.forward_codes(tr.lookup(idx), tr.encode_ego(disp, cmd))
+    diff = logits - plain.permute(0, 1, 3, 4, 2)
+    hot = torch.nn.functional.one_hot(idx, 32).float()
+    assert torch.allclose(diff, 50.0 * hot, atol=1e-4)
+    torch.manual_seed(0)
+    off = build_occworld(small_config()).eval()
+    assert not hasattr(off.transformer, "copy_logit")
+    with pytest.raises(ValueError, match="code_copy_logit"):
+        small_config(code_copy_logit=-1.0)
+
+
 def test_ego_residual_adds_each_frames_input_displacement():
     """Teacher forcing and the cached rollout both add the query frame's own input
     displacement (not another frame's) to the decoded correction."""

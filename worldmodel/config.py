@@ -8,6 +8,7 @@ published OccWorld configuration (``configs/worldmodel/occworld.yaml``,
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -99,6 +100,10 @@ class TransformerConfig:
     # acceleration along the frame's displacement: speed 2 |d_t| - |d_t-1|, at least 0;
     # the first frame of a sequence keeps its speed). occplan extension.
     ego_acceleration: bool = False
+    # > 0: a learned logit, starting at this value, is added to each position's code of the
+    # input frame when predicting the next (a copy prior: an untrained model repeats the
+    # frame's tokens). occplan extension; 0 = off (the reference).
+    code_copy_logit: float = 0.0
     norm_eps: float = 1e-5  # LayerNorm epsilon
 
     def __post_init__(self) -> None:
@@ -106,6 +111,9 @@ class TransformerConfig:
             raise ValueError(f"channels needs at least 2 scales, got {self.channels}")
         if self.ego_acceleration and not self.ego_residual:
             raise ValueError("ego_acceleration needs ego_residual (it is a residual prior)")
+        if not (math.isfinite(self.code_copy_logit) and self.code_copy_logit >= 0):
+            raise ValueError(f"code_copy_logit must be a finite value >= 0, "
+                             f"got {self.code_copy_logit}")
         for name in ("num_heads", "temporal_layers", "ego_layers", "ffn_mult", "max_frames",
                      "ego_dim"):
             if getattr(self, name) < 1:

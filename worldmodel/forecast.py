@@ -155,6 +155,7 @@ class Forecaster:
         if self.use_cache and t_hist > 1:  # keys/values of all history frames but the last
             cache = tr.kv_path(codes[:, :-1], ego[:, :-1] if use_ego else None, 0)
         q_codes, q_ego = codes[:, -1:], (ego[:, -1:] if use_ego else None)
+        q_idx = idx_hist[:, -1:]
         q_disp = disp[:, -1:] if use_ego else None  # input displacement of the query frame
         q_prev = (disp[:, -2:-1] if t_hist > 1 else q_disp) if use_ego else None  # frame before
         for step in range(steps):
@@ -164,6 +165,7 @@ class Forecaster:
             else:
                 logits, ego_out = tr.forward_codes(codes, ego)
                 logits, ego_out = logits[:, -1:], (ego_out[:, -1:] if use_ego else None)
+            logits = tr.add_copy_prior(logits, q_idx)
             idx = logits.argmax(2)  # (B, 1, H, W)
             step_logits.append(logits)
             step_idx.append(idx)
@@ -180,7 +182,7 @@ class Forecaster:
             if not self.use_cache:
                 codes = torch.cat([codes, new_codes], 1)
                 ego = torch.cat([ego, new_ego], 1) if use_ego else None
-            q_codes, q_ego = new_codes, new_ego
+            q_codes, q_ego, q_idx = new_codes, new_ego, idx
 
         code_idx = torch.cat(step_idx, 1)  # (B, S, H, W)
         class_logits = model.tokenizer.decode(code_idx.flatten(0, 1))  # (B*S, C, X, Y, Z)

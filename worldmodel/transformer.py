@@ -286,6 +286,16 @@ class WorldTransformer(nn.Module):
             if config.ego_residual:  # start at the constant-velocity prior
                 nn.init.zeros_(self.ego_decoder[-1].weight)
                 nn.init.zeros_(self.ego_decoder[-1].bias)
+        if config.code_copy_logit > 0:
+            self.copy_logit = nn.Parameter(torch.tensor(float(config.code_copy_logit)))
+
+    def add_copy_prior(self, logits: Tensor, indices: Tensor) -> Tensor:
+        """Code logits (B, T, K, H, W) of the frames after those with ``indices`` (B, T, H, W)
+        plus the copy logit on each position's input code (unchanged when it is off)."""
+        if self.config.code_copy_logit <= 0:
+            return logits
+        hot = F.one_hot(indices.long(), self.codebook_size).permute(0, 1, 4, 2, 3)
+        return logits + self.copy_logit * hot.to(logits.dtype)
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
@@ -460,6 +470,7 @@ class WorldTransformer(nn.Module):
         self.check_inputs(indices, disp, command)
         codes = self.lookup(indices.long())
         logits, ego_out = self.forward_codes(codes, self.encode_ego(disp, command))
+        logits = self.add_copy_prior(logits, indices)
         modes = None
         if ego_out is not None:
             prev = torch.cat([disp[:, :1], disp[:, :-1]], dim=1)  # frame 0: its own

@@ -22,5 +22,6 @@ transformer:
   ego_dim: 32              # = channels[0]
   ego_residual: true       # modes = prior + correction (paper: false)
   ego_acceleration: true   # prior = constant-acceleration extrapolation (else constant velocity)
+  code_copy_logit: 5.0      # copy prior: learned logit on each input code, starts here (paper: 0, off)
 num_history: 5
 num_future: 6
