@@ -109,6 +109,73 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+# --- ego trajectories from per-step displacements ------------------------------------
+
+TRAJECTORY_RULES = ("arc", "sum")
+"""How per-step ego displacements become waypoints (:func:`chain_displacements`)."""
+ARC_REGULARIZATION = 0.5
+"""[m] sigma of the "arc" rule's turn estimate; fitted on the synthetic train split's
+constant-velocity extrapolations (0, 0.1, 0.25, 0.5, 1.0 m tried: 0.5 gave the lowest L2)."""
+ARC_MAX_TURN = 0.5
+"""[rad] largest heading change one step may add (1 rad/s at 0.5 s)."""
+
+
+def step_heading_change(disp: np.ndarray, lidar_ahead: float = LIDAR2EGO_TRANSLATION[0],
+                        sigma: float = ARC_REGULARIZATION) -> np.ndarray:  # fmt: skip
+    """Heading change [rad] (left positive) of each step whose lidar-origin displacement
+    INTO its frame, expressed in that frame, is ``disp`` (..., 2) [m] (lidar frame).
+
+    The rear axle moves on an arc: chord c, heading change 2h, so in the arrival frame it
+    moved ``c (cos h, -sin h)`` (ego frame, x forward, y left); the lidar origin,
+    ``lidar_ahead`` = a [m] ahead of it, moved that plus ``a (1 - cos 2h, sin 2h)``. Hence
+    ``e_x - 2a = cos h (c - 2a cos h)`` and ``e_y = -sin h (c - 2a cos h)`` for the ego-frame
+    displacement e: ``tan h = -e_y / (e_x - 2a)``, exact at any speed. Near ``e_x = 2a``
+    (chord 2a cos h: about 3.8 m/s at 0.5 s) the displacement does not depend on the turn,
+    so the estimate is regularised, ``h = -atan(e_y q / (q^2 + sigma^2))`` with
+    ``q = e_x - 2a``, and clipped to ``ARC_MAX_TURN``.
+    """
+    d = np.asarray(disp, dtype=np.float64)
+    e_x, e_y = d[..., 1], -d[..., 0]  # lidar (x right, y forward) -> ego (x forward, y left)
+    q = e_x - 2.0 * lidar_ahead
+    turn = -2.0 * np.arctan(e_y * q / (q * q + sigma * sigma))
+    return np.clip(turn, -ARC_MAX_TURN, ARC_MAX_TURN)
+
+
+def chain_displacements(disp: np.ndarray, rule: str = "arc",
+                        sigma: float = ARC_REGULARIZATION) -> np.ndarray:  # fmt: skip
+    """Per-step lidar-origin displacements (..., S, 2) [m] -> waypoints (..., S, 2) [m] in
+    the lidar frame of the step before the first (x right, y forward).
+
+    ``"sum"``: the cumulative sum without rotation (OccWorld's and VAD's rule; exact only
+    for displacements already expressed in that first frame, as ``gt_ego_fut_trajs``).
+
+    ``"arc"``: each displacement is the one INTO its frame, expressed in that frame (the
+    clean protocol's ego input and the world model's output in it); step k turns the frame
+    by :func:`step_heading_change`, psi_k is the sum of those up to k, and the waypoints
+    are ``sum_j R(psi_j) d_j``. Exact when the rear axle moves on arcs (piecewise constant
+    curvature), the lidar sits on the ego's centre line (nuScenes: 0.94 m ahead of the
+    rear axle) and ``sigma`` [m] (the turn estimate's regularisation) is 0.
+    """
+    d = np.asarray(disp, dtype=np.float64)
+    if d.ndim < 2 or d.shape[-1] != 2:
+        raise ValueError(f"chain_displacements: expected (..., S, 2), got {d.shape}")
+    if rule == "sum":
+        return np.cumsum(d, axis=-2)
+    if rule != "arc":
+        raise ValueError(f"chain_displacements: rule {rule!r} is not one of {TRAJECTORY_RULES}")
+    psi = np.cumsum(step_heading_change(d, sigma=sigma), axis=-1)  # (..., S) heading of frame k
+    c, s = np.cos(psi), np.sin(psi)
+    x, y = d[..., 0], d[..., 1]
+    rotated = np.stack([c * x - s * y, s * x + c * y], axis=-1)  # (..., S, 2) first frame
+    return np.cumsum(rotated, axis=-2)
+
+
+def protocol_trajectory_rule(protocol: str) -> str:
+    """The rule whose displacements a data protocol feeds: "sum" for "occworld" (the
+    reference's out-of-frame displacements, its published rule), "arc" for "clean"."""
+    return "sum" if protocol == "occworld" else "arc"
+
+
 # --- Occ3D grid ---------------------------------------------------------------------
 
 

@@ -8,6 +8,11 @@ Frames (``shared/spec/data-format.md``): occupancy is in each frame's own EGO
 frame (x forward, y left); trajectories in and out of the planner are
 lidar-origin waypoints in the current LIDAR frame (x right, y forward), 6 steps
 at 0.5 s, cumulative, as the info pickle and the published metrics use them.
+The world model's per-step displacements become waypoints by
+``PlannerConfig.trajectory_rule`` (:func:`occplan.geometry.chain_displacements`):
+``"arc"`` (default) turns each step by the heading change its displacement implies,
+``"sum"`` is the reference's plain cumulative sum (straight at any curvature; the
+``occworld`` evaluation protocol uses it, for parity).
 The MPC works on rear-axle poses in the current ego frame; the conversions live
 in :mod:`controllers.reference`.
 
@@ -53,8 +58,8 @@ from occplan.constants import (
     NUM_HISTORY,
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
-from occplan.errors import CheckpointError, DataError
-from occplan.geometry import lidar2ego_matrix, se2
+from occplan.errors import CheckpointError, ConfigError, DataError
+from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from worldmodel import Forecaster, load_checkpoint
 
 OccupancySource = Literal["forecast", "gt", "copy"]
@@ -126,6 +131,15 @@ class PlannerConfig:
     """[m] clearance below which a disc is penalised when modes are scored by cost."""
     mode_offroad_weight: float = 1.0
     """[1] weight of the off-road distance of the disc centres in the mode score."""
+    trajectory_rule: str = "arc"
+    """How the world model's per-step displacements chain into waypoints: "arc" (each
+    displacement is the one into its frame, in that frame: the clean protocol) or "sum"
+    (the reference's cumulative sum, for the occworld protocol's parity)."""
+
+    def __post_init__(self):
+        if self.trajectory_rule not in TRAJECTORY_RULES:
+            raise ConfigError(f"PlannerConfig.trajectory_rule: {self.trajectory_rule!r} is not "
+                              f"one of {TRAJECTORY_RULES}")
 
 
 @dataclass(frozen=True)
@@ -164,11 +178,6 @@ class PlanResult:
     @property
     def fallback(self) -> str | None:
         return None if self.mpc is None else self.mpc.fallback
-
-
-def cumulative_waypoints(disp: np.ndarray) -> np.ndarray:
-    """Per-step displacements (..., 6, 2) -> cumulative waypoints (..., 6, 2) (reference rule)."""
-    return np.cumsum(np.asarray(disp, dtype=np.float64), axis=-2)
 
 
 def poses_from_waypoints(traj_lidar: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
@@ -273,7 +282,7 @@ class Planner:
         out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE)
         occ = out.occ[0].cpu().numpy()
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
-        return occ, cumulative_waypoints(modes)
+        return occ, chain_displacements(modes, self.config.trajectory_rule)
 
     def plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
              command: np.ndarray | None = None, *, history_command: np.ndarray | None = None,

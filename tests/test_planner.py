@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
-from occplan.errors import CheckpointError, DataError
+from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.planner import (
     Planner,
+    PlannerConfig,
     constant_velocity_lidar,
-    cumulative_waypoints,
     default_mpc_config,
     make_controller,
 )
@@ -69,11 +70,28 @@ def test_gt_source_with_precomputed_plans_skips_the_world_model(sample):
     assert np.all(np.isfinite(r.optimized_lidar))
 
 
-def test_cv_and_cumsum_helpers():
+def test_cv_helper_and_trajectory_rule():
     disp = np.zeros((5, 2))
     disp[-1] = [0.1, 2.0]
     np.testing.assert_allclose(constant_velocity_lidar(disp)[-1], [0.6, 12.0])
-    np.testing.assert_allclose(cumulative_waypoints(np.ones((6, 2)))[:, 0], np.arange(1, 7))
+    with pytest.raises(ConfigError, match="trajectory_rule"):
+        PlannerConfig(trajectory_rule="rotate")
+
+
+@pytest.mark.parametrize("rule", ["arc", "sum"])
+def test_learned_modes_chain_the_forecast_displacements_by_the_rule(planner, sample, rule):
+    """The learned plans are the world model's displacements chained by the configured rule
+    (the occworld protocol's evaluation uses "sum", the reference's)."""
+    from occplan.geometry import chain_displacements
+
+    p = Planner(planner.forecaster, None, PlannerConfig(trajectory_rule=rule))
+    cmd = np.asarray(sample.history_command, dtype=np.float32)
+    _, modes = p.forecast(sample.history_occ, sample.history_disp, cmd)
+    out = p.forecaster.forecast(torch.from_numpy(sample.history_occ)[None],
+                                torch.from_numpy(sample.history_disp.astype(np.float32))[None],
+                                torch.from_numpy(cmd)[None], steps=6)  # fmt: skip
+    disp = out.disp_modes[0].permute(1, 0, 2).double().numpy()
+    np.testing.assert_allclose(modes, chain_displacements(disp, rule), atol=1e-6)
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -109,7 +127,7 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()
     forecast[:, 95:105, 97:103, 3:6] = CAR  # 4 m x 2.4 m around the lidar origin
-    plan = cumulative_waypoints(np.tile([0.0, 2.0], (6, 1)))  # 4 m/s straight ahead
+    plan = np.cumsum(np.tile([0.0, 2.0], (6, 1)), axis=0)  # 4 m/s straight ahead
     maps = planner.costmaps_for("forecast", current, forecast, plan, None, None)
     assert not maps.obstacle[0].any() and maps.obstacle[1:].any()
     _, _, res = planner.refine(plan, np.tile([0.0, 2.0], (5, 1)), maps, 0.0)
@@ -121,7 +139,7 @@ def test_costmaps_for_rejects_a_missing_or_misshapen_forecast():
 
     planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
-    plan = cumulative_waypoints(np.tile([0.0, 2.0], (6, 1)))
+    plan = np.cumsum(np.tile([0.0, 2.0], (6, 1)), axis=0)
     with pytest.raises(DataError, match="future occupancy of shape"):
         planner.costmaps_for("forecast", current, None, plan, None, None)
     with pytest.raises(DataError, match="future occupancy of shape"):

@@ -41,6 +41,7 @@ from occplan.eval.records import (
     write_record,
 )
 from occplan.eval.scoring import RowScorer, merge_scorers, summarize
+from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
     OCCUPANCY_SOURCES,
     Planner,
@@ -115,7 +116,9 @@ class SampleEvaluator:
         self.settings = settings
         model, _, _ = load_checkpoint(resolve_checkpoint(settings.checkpoint), map_location=device)
         forecaster = Forecaster(model.to(device))
-        pcfg = _merge(to_dict(PlannerConfig()), settings.planner_overrides)
+        # the rule of the protocol's displacements (overridable)
+        rule = {"trajectory_rule": protocol_trajectory_rule(settings.protocol)}
+        pcfg = _merge(to_dict(PlannerConfig()) | rule, settings.planner_overrides)
         pcfg = from_dict(PlannerConfig, pcfg, "planner")
         mcfg = _merge(to_dict(default_mpc_config()), settings.mpc_overrides)
         mcfg = from_dict(MPCConfig, mcfg, "mpc")

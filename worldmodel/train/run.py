@@ -29,6 +29,7 @@ from occplan.atomic import atomic_write_text
 from occplan.config import to_dict
 from occplan.data.formats import load_infos
 from occplan.errors import CheckpointError, ConfigError, DataError
+from occplan.geometry import protocol_trajectory_rule
 from worldmodel.checkpoint import load_checkpoint, save_checkpoint
 from worldmodel.config import OccWorldConfig, load_occworld_config
 from worldmodel.model import build_occworld, count_parameters
@@ -228,7 +229,8 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
                             "data_sha256": data_sha, "tokenizer_sha256": cache.tokenizer_sha256})
 
         def validate(step: int) -> dict[str, float]:
-            return evaluate_worldmodel(model, val_set, ctx, stage.loop.max_val_samples)
+            return evaluate_worldmodel(model, val_set, ctx, stage.loop.max_val_samples,
+                                       trajectory_rule=protocol_trajectory_rule(stage.protocol))
 
         metrics = engine.fit(train_set, validate if val_set is not None else None,
                              resume=out if args.resume else None, stop_at=args.stop_at)

@@ -17,7 +17,7 @@ Command of frame i: its ``pose_mode`` one-hot [right, left, straight].
 Validation runs the :class:`worldmodel.Forecaster` rollout (what the planner
 uses) from the 5 history frames and reports forecast mIoU / IoU at 1 / 2 / 3 s
 beside Copy & Paste (the current frame repeated), and the L2 of the learned
-plan (cumulative displacements of the commanded mode) beside a constant
+plan (the commanded mode's displacements chained by the planner's rule) beside a constant
 velocity extrapolation of the last history displacement.
 """
 
@@ -34,7 +34,7 @@ from occplan.constants import NUM_FUTURE
 from occplan.data.formats import labels_path, load_labels
 from occplan.errors import DataError
 from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
-from occplan.geometry import invert_se3, pose_matrix
+from occplan.geometry import chain_displacements, invert_se3, pose_matrix
 from worldmodel.train.config import WorldModelStageConfig
 from worldmodel.train.distributed import DistContext
 from worldmodel.train.losses import worldmodel_loss
@@ -211,6 +211,7 @@ def evaluate_worldmodel(
     ctx: DistContext,
     max_samples: int = 0,
     batch_size: int = 2,
+    trajectory_rule: str = "arc",
 ) -> dict[str, float]:
     """Autoregressive rollout from the history of every window, summed over ranks.
 
@@ -218,6 +219,9 @@ def evaluate_worldmodel(
     ``forecast_iou_*``, ``copy_paste_miou_*``, ``copy_paste_iou_*``, the ratios
     ``miou_vs_copy_paste`` / ``iou_vs_copy_paste`` (of the averages), ``plan_l2_*``
     (L2 at t) and ``plan_l2_avg_upto`` (VAD style), ``const_vel_l2_*``, ``val_windows``.
+    The plan chains the commanded mode's displacements by ``trajectory_rule``
+    (:func:`occplan.geometry.chain_displacements`, the planner's rule: "arc" for the
+    clean protocol, "sum" for the occworld protocol).
     """
     from torch.utils.data import DataLoader
 
@@ -251,7 +255,7 @@ def evaluate_worldmodel(
         const_vel = disp[:, -1:, :].double() * steps
         l2[1] += (const_vel - traj).norm(dim=-1).sum(0)
         if use_ego and out.disp is not None:
-            plan = out.disp.cpu().double().cumsum(dim=1)
+            plan = torch.from_numpy(chain_displacements(out.disp.cpu().numpy(), trajectory_rule))
             l2[0] += (plan - traj).norm(dim=-1).sum(0)
         count += occ.shape[0]
     model.train(was_training)
