@@ -16,6 +16,7 @@ frame is rendered in its own ego frame, as the world model's forecast would be.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -100,8 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-rule", choices=["nearest", "union"], default="nearest",
                         help="cost-map time rule (does not change the build work)")  # fmt: skip
     parser.add_argument("--stages", action="store_true", help="also time each stage")
+    parser.add_argument("--sdf-clip", type=float, default=None,
+                        help="[m] SDF saturation (default: CostMapConfig's; the planner uses "
+                             "occplan.planner.PLANNING_SDF_CLIP)")
     args = parser.parse_args(argv)
     cfg = CostMapConfig(time_rule=args.time_rule)
+    if args.sdf_clip is not None:
+        cfg = dataclasses.replace(cfg, sdf_clip=args.sdf_clip)
     rng = np.random.default_rng(args.seed)
     scenes = [draw_scene(rng) for _ in range(args.scenes)]
     for occ, poses in scenes:  # warm-up (imports, allocator)

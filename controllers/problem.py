@@ -61,6 +61,11 @@ from occplan.errors import ConfigError, DataError
 SLACK_TOLERANCE = 1e-3
 # Lateral shifts [m] tried for the first linearisation point / initial guess of a path in
 # conflict, ramped in over SHIFT_RAMP [s].
+CLIP_HEADROOM = 0.3
+"""[m] the cost maps' SDF clip must exceed the hard clearance threshold (disc radius +
+safety margin) by this much, and reach the soft one (radius + clearance buffer): free
+space must satisfy the constraint with room for the back ends' pads (OSQP 0.03 m, CasADi
+0.1 m) and the spline's smoothing, or every disc carries slack everywhere."""
 SHIFTS = (-3.0, -1.5, 1.5, 3.0)
 SHIFT_RAMP = 1.0
 # CasadiOptions.compile values.
@@ -285,6 +290,16 @@ def make_problem(config: MPCConfig, footprint: Footprint, initial_state: Vehicle
     reference = validate_reference(reference)
     if not isinstance(costmaps, CostMaps):
         raise DataError(f"costmaps: expected occplan.costmap.CostMaps, got {type(costmaps)}")
+    hard = footprint.radius + config.safety_margin
+    soft = footprint.radius + config.clearance_buffer
+    if costmaps.sdf_clip < max(hard + CLIP_HEADROOM, soft):
+        raise DataError(
+            f"costmaps: sdf_clip {costmaps.sdf_clip} m is too small for this MPC: disc radius "
+            f"{footprint.radius:.3f} m + safety_margin {config.safety_margin} m + "
+            f"{CLIP_HEADROOM} m headroom and radius + clearance_buffer {config.clearance_buffer} "
+            f"m must stay within it (free space would violate the clearance constraint); build "
+            f"the cost maps with a larger CostMapConfig.sdf_clip"
+        )
     ref = interpolate_reference(initial_state, reference, config.step_times, waypoint_times())
     d = footprint.offsets.shape[0]
     disc_times = np.repeat(config.step_times, d)

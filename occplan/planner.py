@@ -101,8 +101,15 @@ on 120 synthetic val windows (seed 1234), GT occupancy, box collision avg at t:
 0.8 % / 0.3 % with PLANNING_LATERAL_WEIGHT; 1.0 m: every plan has slack (a 2.15 m
 clearance cannot be kept in traffic) and 5 % of OSQP solves fall back."""
 PLANNING_CLEARANCE_BUFFER = 0.85
-"""[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin and
-radius (1.149 m) + buffer below the cost maps' sdf_clip, 2.0 m, where the SDF saturates)."""
+"""[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin)."""
+PLANNING_SDF_CLIP = 3.0
+"""[m] saturation of the planner's cost-map SDF (cost-map default 2.0). The hard clearance
+radius (1.149 m) + PLANNING_SAFETY_MARGIN is 1.95 m, and the CasADi back end adds 0.1 m
+inside its NLP: with the 2.0 m clip free space itself violated that constraint, so every
+CasADi solve carried slack everywhere and chased the spline's ripples (split 1234, GT
+occupancy: L2 +22 % over the learned plan against OSQP's +4 %). The solvers now refuse
+cost maps whose clip does not clear their thresholds (``controllers.problem``); 3.0 m
+costs nothing measurable (bench_costmap: 4.1 vs 4.2 ms median for 6 steps)."""
 
 
 def default_mpc_config() -> MPCConfig:
@@ -125,8 +132,9 @@ def default_mpc_config() -> MPCConfig:
 class PlannerConfig:
     """How the planner turns a forecast into a plan."""
 
-    costmap: CostMapConfig = field(default_factory=CostMapConfig)
-    """Cost-map construction (class grouping, grid, time rule)."""
+    costmap: CostMapConfig = field(
+        default_factory=lambda: CostMapConfig(sdf_clip=PLANNING_SDF_CLIP))
+    """Cost-map construction (class grouping, grid, time rule; SDF clip PLANNING_SDF_CLIP)."""
     mode_margin: float = 1.0
     """[m] clearance below which a disc is penalised when modes are scored by cost."""
     mode_offroad_weight: float = 1.0

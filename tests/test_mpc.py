@@ -53,14 +53,14 @@ def _cells(lo: float, hi: float, axis: int) -> slice:
                  int(round((hi - GRID_MIN[axis]) / VOXEL_SIZE)))  # fmt: skip
 
 
-def make_maps(boxes=(), road=ROAD, time_rule="nearest") -> CostMaps:
+def make_maps(boxes=(), road=ROAD, time_rule="nearest", sdf_clip=2.0) -> CostMaps:
     """Static scene: road |y| in road, car boxes (x0, x1, y0, y1) [m] in the ego frame."""
     occ = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
     occ[:, :, _cells(*road, 1), 2] = DRIVEABLE_SURFACE
     for x0, x1, y0, y1 in boxes:
         occ[:, _cells(x0, x1, 0), _cells(y0, y1, 1), 3:6] = CAR
     poses = np.tile(np.eye(4), (6, 1, 1))
-    return build_costmaps(occ, poses, CostMapConfig(time_rule=time_rule))
+    return build_costmaps(occ, poses, CostMapConfig(time_rule=time_rule, sdf_clip=sdf_clip))
 
 
 def straight_reference(v: float, y: float = 0.0) -> np.ndarray:
@@ -274,6 +274,19 @@ def test_bad_inputs_raise(controllers, free_maps, backend):
         ctrl.solve(VehicleState(v=5.0), ref, free_maps)
     with pytest.raises(DataError, match="costmaps"):
         ctrl.solve(VehicleState(v=5.0), straight_reference(5.0), object())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_cost_maps_whose_clip_free_space_would_violate_are_refused(free_maps, backend):
+    """radius 1.15 m + safety margin 0.8 m (the planner's) is 1.95 m: a 2.0 m SDF clip
+    leaves free space inside the clearance constraint, so the solve refuses the maps."""
+    cfg = untimed(dataclasses.replace(CFG, safety_margin=0.8, clearance_buffer=0.85))
+    ctrl = build_controller(cfg, backend)
+    assert free_maps.sdf_clip == 2.0
+    with pytest.raises(DataError, match="sdf_clip 2.0 m is too small"):
+        ctrl.solve(VehicleState(v=5.0), straight_reference(5.0), free_maps)
+    res = ctrl.solve(VehicleState(v=5.0), straight_reference(5.0), make_maps(sdf_clip=3.0))
+    assert res.status == "solved" and res.slack_max == 0.0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
