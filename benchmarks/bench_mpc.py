@@ -124,20 +124,21 @@ def main(argv=None) -> int:
                         help="'mpc': the controllers' defaults (MPCConfig); 'planner': the "
                              "settings the planner solves with (occplan.planner."
                              "default_mpc_config: tighter limits, 0.8 m clearance, lateral "
-                             "weight 50, more iterations)")
+                             "weight 50, more iterations; cost maps clipped at 3.0 m)")
     parser.add_argument("--json", default=None, help="also write the summary to this JSON file")
     args = parser.parse_args(argv)  # fmt: skip
     rng = np.random.default_rng(args.seed)
-    cm_cfg = CostMapConfig()
+    if args.config == "planner":  # the planner's MPC settings and cost maps (SDF clip 3.0 m)
+        from occplan.planner import PlannerConfig, default_mpc_config
+
+        config = dataclasses.replace(default_mpc_config(), dt=args.dt)
+        cm_cfg = PlannerConfig().costmap
+    else:
+        config = MPCConfig(dt=args.dt)
+        cm_cfg = CostMapConfig()
     t0 = time.perf_counter()
     problems = [make_problem(rng, cm_cfg) for _ in range(args.problems)]
     print(f"built {len(problems)} problems in {time.perf_counter() - t0:.1f} s (not timed)")
-    if args.config == "planner":
-        from occplan.planner import default_mpc_config
-
-        config = dataclasses.replace(default_mpc_config(), dt=args.dt)
-    else:
-        config = MPCConfig(dt=args.dt)
     print(f"config: {args.config}")
     backends = ("osqp", "casadi") if args.backend == "both" else (args.backend,)
     out = []
