@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -258,6 +259,74 @@ def test_copy_prior_starts_as_token_copy_and_adds_to_teacher_forcing(use_cache):
     assert not hasattr(off.transformer, "copy_logit")
     with pytest.raises(ValueError, match="code_copy_logit"):
         small_config(code_copy_logit=-1.0)
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_warped_copy_prior_moves_the_tokens_with_the_ego(use_cache):
+    """With code_copy_warp and a large copy logit, an untrained model driving straight at
+    one latent cell per frame forecasts the last frame's tokens moved one row towards the
+    ego per step (each place comes closer), in both rollouts and in teacher forcing; rows
+    whose source is off the grid get no copy logit."""
+
+    torch.manual_seed(0)
+    m = build_occworld(small_config(code_copy_logit=50.0, code_copy_warp=True,
+                                    ego_residual=True, ego_acceleration=True)).eval()
+    tr = m.transformer
+    cell = tr.extent[0] / m.config.tokenizer.latent_shape[0]  # [m]
+    occ, _, cmd = inputs()
+    disp = torch.zeros(2, 5, 2)
+    disp[..., 1] = cell  # lidar +y = forward, one cell per frame, constant speed
+    fc = Forecaster(m, use_cache=use_cache).forecast(occ, disp, cmd, steps=2)
+    last, _ = m.tokenizer.encode(occ[:, -1])
+    h = last.shape[1]
+    assert torch.equal(fc.code_indices[:, 0, : h - 1], last[:, 1:])
+    assert torch.equal(fc.code_indices[:, 1, : h - 2], last[:, 2:])
+    idx, _ = m.tokenizer.encode(occ.flatten(0, 1))
+    idx = idx.view(2, 5, *idx.shape[1:])
+    with torch.no_grad():
+        logits, _ = tr(idx, disp, cmd)  # (B, T, H, W, K)
+        plain, _ = tr.forward_codes(tr.lookup(idx), tr.encode_ego(disp, cmd))
+    diff = logits - plain.permute(0, 1, 3, 4, 2)
+    hot = torch.nn.functional.one_hot(idx[:, :, 1:], 32).float()
+    assert torch.allclose(diff[:, :, : h - 1], 50.0 * hot, atol=1e-4)
+    assert torch.allclose(diff[:, :, h - 1], torch.zeros_like(diff[:, :, h - 1]), atol=1e-4)
+    with pytest.raises(ValueError, match="code_copy_warp"):
+        small_config(code_copy_warp=True)
+
+
+@pytest.mark.parametrize("turn, chord", [(0.1, 4.0), (-0.15, 6.0), (0.2, 1.2)])
+def test_motion_source_cells_follow_the_arc_motion(turn, chord):
+    """The rear axle drives an arc (chord [m], heading change [rad]); from the lidar's
+    displacement the heading change is estimated (occplan.geometry, the arc rule), the
+    next frame's pose composed from 3D transforms (lidar-to-lidar motion conjugated by
+    lidar2ego), each next-frame latent cell centre mapped into the current ego frame, and
+    its cell is the one returned."""
+    from occplan.geometry import invert_se3, lidar2ego_matrix, se2, step_heading_change
+    from worldmodel.transformer import OCC3D_EXTENT, motion_source_cells
+
+    true_step = np.eye(4)  # T_now <- next of the rear axle
+    true_step[:2, :2] = se2(0.0, 0.0, turn)[:2, :2]
+    true_step[:2, 3] = chord * np.array([np.cos(turn / 2), np.sin(turn / 2)])
+    lid = lidar2ego_matrix()
+    disp = -(invert_se3(true_step @ lid) @ lid)[:2, 3]  # into the next frame, its lidar frame
+    est = float(step_heading_change(disp))
+    if chord > 2.5:  # away from the unobservable chord 2a the estimate is close
+        assert abs(est - turn) < 0.1 * abs(turn)
+    rot = np.eye(4)
+    rot[:2, :2] = se2(0.0, 0.0, est)[:2, :2]
+    lidar_step = rot.copy()
+    lidar_step[:2, 3] = rot[:2, :2] @ disp  # next lidar origin in the current lidar frame
+    step = lid @ lidar_step @ invert_se3(lid)  # T_now <- next, ego frames
+    h = w = 50
+    src, inside = motion_source_cells(torch.tensor(disp), (h, w))
+    cx = OCC3D_EXTENT[0] / h
+    grid = np.stack(np.meshgrid(np.arange(h), np.arange(w), indexing="ij"), -1).reshape(-1, 2)
+    centres = -40.0 + cx * (grid + 0.5)
+    pts = np.c_[centres, np.zeros(len(centres)), np.ones(len(centres))] @ step.T
+    ij = np.floor((pts[:, :2] + 40.0) / cx).astype(int)
+    ok = np.all((ij >= 0) & (ij < h), axis=1)
+    assert np.array_equal(inside.numpy(), ok)
+    np.testing.assert_array_equal(src.numpy()[ok], (ij[:, 0] * w + ij[:, 1])[ok])
 
 
 def test_ego_residual_adds_each_frames_input_displacement():

@@ -104,6 +104,11 @@ class TransformerConfig:
     # input frame when predicting the next (a copy prior: an untrained model repeats the
     # frame's tokens). occplan extension; 0 = off (the reference).
     code_copy_logit: float = 0.0
+    # With code_copy_logit > 0 and use_ego, True: the copy prior takes each position's code
+    # from where that place was in the input frame, moved by the ego motion the frame's
+    # constant-acceleration prior extrapolates (heading change by the arc rule), instead of
+    # from the same latent cell. occplan extension.
+    code_copy_warp: bool = False
     norm_eps: float = 1e-5  # LayerNorm epsilon
 
     def __post_init__(self) -> None:
@@ -114,6 +119,9 @@ class TransformerConfig:
         if not (math.isfinite(self.code_copy_logit) and self.code_copy_logit >= 0):
             raise ValueError(f"code_copy_logit must be a finite value >= 0, "
                              f"got {self.code_copy_logit}")
+        if self.code_copy_warp and not (self.code_copy_logit > 0 and self.use_ego):
+            raise ValueError("code_copy_warp needs code_copy_logit > 0 and use_ego (it moves "
+                             "the copy prior by the ego motion)")
         for name in ("num_heads", "temporal_layers", "ego_layers", "ffn_mult", "max_frames",
                      "ego_dim"):
             if getattr(self, name) < 1:

@@ -165,7 +165,7 @@ class Forecaster:
             else:
                 logits, ego_out = tr.forward_codes(codes, ego)
                 logits, ego_out = logits[:, -1:], (ego_out[:, -1:] if use_ego else None)
-            logits = tr.add_copy_prior(logits, q_idx)
+            logits = tr.add_copy_prior(logits, q_idx, q_disp, q_prev)
             idx = logits.argmax(2)  # (B, 1, H, W)
             step_logits.append(logits)
             step_idx.append(idx)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torch import nn
 
+from occplan.constants import VOXEL_SIZE
 from worldmodel.config import OccWorldConfig
 from worldmodel.tokenizer import SceneTokenizer
 from worldmodel.transformer import WorldTransformer
@@ -29,6 +30,8 @@ def build_occworld(config: OccWorldConfig) -> OccWorld:
         codebook_size=config.tokenizer.codebook_size,
         latent_shape=config.tokenizer.latent_shape,
         code_lookup=tokenizer.quantizer.lookup,
+        extent=(config.tokenizer.grid_shape[0] * VOXEL_SIZE,
+                config.tokenizer.grid_shape[1] * VOXEL_SIZE),  # [m] Occ3D voxels
     )
     return OccWorld(config, tokenizer, transformer)
 

@@ -28,8 +28,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from occplan.constants import CMD_STRAIGHT
+from occplan.constants import CMD_STRAIGHT, GRID_SHAPE, LIDAR2EGO_TRANSLATION, VOXEL_SIZE
 from occplan.errors import DataError
+from occplan.geometry import ARC_MAX_TURN, ARC_REGULARIZATION
 from worldmodel.config import DISP_DIM, NUM_COMMANDS, TransformerConfig
 
 DEFAULT_COMMAND = CMD_STRAIGHT  # conditioning command used when none is given
@@ -239,6 +240,44 @@ def acceleration_prior(disp: Tensor, prev_disp: Tensor, eps: float = 1e-6) -> Te
     return disp * (target / speed.clamp_min(eps))
 
 
+OCC3D_EXTENT = (GRID_SHAPE[0] * VOXEL_SIZE, GRID_SHAPE[1] * VOXEL_SIZE)
+"""[m] x / y extent of the Occ3D grid (centred on the ego)."""
+
+
+def motion_source_cells(disp: Tensor, latent_shape: tuple[int, int],
+                        extent: tuple[float, float] = OCC3D_EXTENT) -> tuple[Tensor, Tensor]:
+    """Where each latent cell of the next frame was in the current one.
+
+    disp (..., 2) [m]: the ego's lidar-origin displacement INTO the next frame, in the
+    next frame's lidar frame (x right, y forward; the clean protocol's convention). The
+    latent grid (H, W) tiles ``extent`` [m] (x, y) of each frame's ego frame, centred on
+    its origin (the Occ3D grid). The heading
+    change is read from ``disp`` as :func:`occplan.geometry.step_heading_change` does; a
+    point q of the next ego frame sits at ``l + R(dpsi) (d_ego - l + q)`` in the current
+    one (l: the lidar's ego-frame position). Returns the flat source cell (..., H*W) long
+    and whether it lies inside the grid (..., H*W) bool.
+    """
+    h, w = latent_shape
+    cx, cy = extent[0] / h, extent[1] / w  # [m] latent cell
+    x0, y0 = -0.5 * extent[0], -0.5 * extent[1]  # [m] grid corner
+    a = LIDAR2EGO_TRANSLATION[0]
+    e_x, e_y = disp[..., 1], -disp[..., 0]  # ego frame (x forward, y left)
+    q = e_x - 2.0 * a  # the arc rule's turn estimate (occplan.geometry.step_heading_change)
+    turn = (-2.0 * torch.atan(e_y * q / (q * q + ARC_REGULARIZATION**2))).clamp(
+        -ARC_MAX_TURN, ARC_MAX_TURN)
+    c, s = torch.cos(turn)[..., None], torch.sin(turn)[..., None]  # (..., 1)
+    gx = x0 + cx * (torch.arange(h, device=disp.device, dtype=disp.dtype) + 0.5)
+    gy = y0 + cy * (torch.arange(w, device=disp.device, dtype=disp.dtype) + 0.5)
+    qx = gx[:, None].expand(h, w).reshape(-1) + (e_x - a)[..., None]  # (..., H*W)
+    qy = gy[None, :].expand(h, w).reshape(-1) + e_y[..., None]
+    px = a + c * qx - s * qy
+    py = c * qy + s * qx
+    i = torch.floor((px - x0) / cx).long()
+    j = torch.floor((py - y0) / cy).long()
+    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    return i.clamp(0, h - 1) * w + j.clamp(0, w - 1), inside
+
+
 class WorldTransformer(nn.Module):
     """OccWorld's generative transformer, ego encoder and ego decoder.
 
@@ -248,9 +287,11 @@ class WorldTransformer(nn.Module):
     """
 
     def __init__(self, config: TransformerConfig, codebook_size: int,
-                 latent_shape: tuple[int, int], code_lookup: Callable[[Tensor], Tensor]):
+                 latent_shape: tuple[int, int], code_lookup: Callable[[Tensor], Tensor],
+                 extent: tuple[float, float] = OCC3D_EXTENT):  # fmt: skip
         super().__init__()
         self.config = config
+        self.extent = tuple(extent)  # [m] x / y tiled by the latent grid (copy-prior warp)
         self.codebook_size = codebook_size
         self.latent_shape = tuple(latent_shape)
         self._code_lookup = code_lookup
@@ -289,13 +330,32 @@ class WorldTransformer(nn.Module):
         if config.code_copy_logit > 0:
             self.copy_logit = nn.Parameter(torch.tensor(float(config.code_copy_logit)))
 
-    def add_copy_prior(self, logits: Tensor, indices: Tensor) -> Tensor:
+    def add_copy_prior(self, logits: Tensor, indices: Tensor, disp: Tensor | None = None,
+                       prev_disp: Tensor | None = None) -> Tensor:  # fmt: skip
         """Code logits (B, T, K, H, W) of the frames after those with ``indices`` (B, T, H, W)
-        plus the copy logit on each position's input code (unchanged when it is off)."""
+        plus the copy logit on each position's input code (unchanged when it is off).
+
+        With ``code_copy_warp``, the input code is taken from where the position was in the
+        input frame (:func:`motion_source_cells`, nothing where that is off the grid), the
+        ego motion being the constant-acceleration prior of the input frames' displacements
+        ``disp`` (B, T, 2) [m] and ``prev_disp`` (B, T, 2), the frames' before.
+        """
         if self.config.code_copy_logit <= 0:
             return logits
-        hot = F.one_hot(indices.long(), self.codebook_size).permute(0, 1, 4, 2, 3)
-        return logits + self.copy_logit * hot.to(logits.dtype)
+        idx = indices.long()
+        valid = None
+        if self.config.code_copy_warp:
+            if disp is None or prev_disp is None:
+                raise DataError("add_copy_prior: code_copy_warp needs the input displacements")
+            b, t, h, w = idx.shape
+            ahead = acceleration_prior(disp.to(torch.float32), prev_disp.to(torch.float32))
+            src, valid = motion_source_cells(ahead, (h, w), self.extent)  # (B, T, H*W)
+            idx = idx.reshape(b, t, h * w).gather(2, src).reshape(b, t, h, w)
+            valid = valid.reshape(b, t, 1, h, w)
+        hot = F.one_hot(idx, self.codebook_size).permute(0, 1, 4, 2, 3).to(logits.dtype)
+        if valid is not None:
+            hot = hot * valid.to(logits.dtype)
+        return logits + self.copy_logit * hot
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
@@ -470,10 +530,10 @@ class WorldTransformer(nn.Module):
         self.check_inputs(indices, disp, command)
         codes = self.lookup(indices.long())
         logits, ego_out = self.forward_codes(codes, self.encode_ego(disp, command))
-        logits = self.add_copy_prior(logits, indices)
+        prev = torch.cat([disp[:, :1], disp[:, :-1]], dim=1)  # frame 0: its own
+        logits = self.add_copy_prior(logits, indices, disp, prev)
         modes = None
         if ego_out is not None:
-            prev = torch.cat([disp[:, :1], disp[:, :-1]], dim=1)  # frame 0: its own
             modes = self.decode_ego(ego_out, disp, prev)
         return logits.permute(0, 1, 3, 4, 2), modes
 

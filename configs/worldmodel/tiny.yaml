@@ -23,5 +23,6 @@ transformer:
   ego_residual: true       # modes = prior + correction (paper: false)
   ego_acceleration: true   # prior = constant-acceleration extrapolation (else constant velocity)
   code_copy_logit: 5.0      # copy prior: learned logit on each input code, starts here (paper: 0, off)
+  code_copy_warp: true      # ... taken from where each place was, moved by the ego motion (occplan)
 num_history: 5
 num_future: 6
