@@ -251,11 +251,11 @@ def motion_source_cells(disp: Tensor, latent_shape: tuple[int, int],
     disp (..., 2) [m]: the ego's lidar-origin displacement INTO the next frame, in the
     next frame's lidar frame (x right, y forward; the clean protocol's convention). The
     latent grid (H, W) tiles ``extent`` [m] (x, y) of each frame's ego frame, centred on
-    its origin (the Occ3D grid). The heading
-    change is read from ``disp`` as :func:`occplan.geometry.step_heading_change` does; a
-    point q of the next ego frame sits at ``l + R(dpsi) (d_ego - l + q)`` in the current
-    one (l: the lidar's ego-frame position). Returns the flat source cell (..., H*W) long
-    and whether it lies inside the grid (..., H*W) bool.
+    its origin (the Occ3D grid). The heading change is read from ``disp`` as
+    :func:`occplan.geometry.step_heading_change` does (the same formula, in torch); a point
+    q of the next ego frame sits at ``l + R(dpsi) (d_ego - l + q)`` in the current one (l:
+    the lidar's ego-frame position). Returns the flat source cell (..., H*W) long and
+    whether it lies inside the grid (..., H*W) bool.
     """
     h, w = latent_shape
     cx, cy = extent[0] / h, extent[1] / w  # [m] latent cell
