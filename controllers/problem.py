@@ -59,13 +59,13 @@ from occplan.errors import ConfigError, DataError
 
 # Slack below this [m] counts as zero (solver round-off).
 SLACK_TOLERANCE = 1e-3
-# Lateral shifts [m] tried for the first linearisation point / initial guess of a path in
-# conflict, ramped in over SHIFT_RAMP [s].
 CLIP_HEADROOM = 0.3
 """[m] the cost maps' SDF clip must exceed the hard clearance threshold (disc radius +
 safety margin) by this much, and reach the soft one (radius + clearance buffer): free
 space must satisfy the constraint with room for the back ends' pads (OSQP 0.03 m, CasADi
 0.1 m) and the spline's smoothing, or every disc carries slack everywhere."""
+# Lateral shifts [m] tried for the first linearisation point / initial guess of a path in
+# conflict, ramped in over SHIFT_RAMP [s].
 SHIFTS = (-3.0, -1.5, 1.5, 3.0)
 SHIFT_RAMP = 1.0
 # CasadiOptions.compile values.
