@@ -21,6 +21,7 @@ limits:                 # nuScenes Renault Zoe
   min_speed: 0.0            # [m/s] no reversing
   max_speed: 20.0           # [m/s]
   max_lateral_accel: 4.0    # [m/s^2] soft limit on v^2 tan(steer) / L
+  hard_lateral_accel: 4.5   # [m/s^2] hard limit on |v^2 tan(steer) / L| (.inf: none)
   num_discs: 3              # discs covering the box (>= 3): radius 1.149 m for the Zoe
 weights:                # running terms are integrals over time (per second)
   position: 10.0        # [1/(m^2 s)] position tracking

@@ -3,8 +3,10 @@
 Decision variables: states X (N+1, 5), controls U (N, 2), clearance slacks
 S (N, D) >= 0. Constraints: the bicycle step (:func:`bicycle_step_casadi`,
 the same discretisation as every other part), the start state and the
-speed / steering / control bounds as variable bounds, and per disc
-``sdf(c_kj) + s_kj >= radius + safety_margin``. The cost is the one of
+speed / steering / control bounds as variable bounds, per disc
+``sdf(c_kj) + s_kj >= radius + safety_margin``, and per step the hard lateral
+acceleration ``|v^2 tan(steer) / L| <= lat_bound`` (:func:`controllers.problem.lateral_bounds`,
+bounds set per solve). The cost is the one of
 :mod:`controllers.problem`, with the hinge terms written as ``fmax(0, .)^2``
 (continuous gradient).
 
@@ -181,7 +183,8 @@ class CasadiController:
         short = ca.fmax(0, rad + config.clearance_buffer - sdf)
         J += dt * w.clearance * ca.sum1(ca.sum2(short**2))
         J += dt * w.offroad * ca.sum1(ca.sum2(ca.fmax(0, off) ** 2))
-        g = ca.vertcat(ca.vec(dyn - X[:, 1:]), ca.vec(sdf + S))
+        lat_n = X[IV, 1:] ** 2 * ca.tan(X[ISTEER, 1:]) / lim.wheelbase  # (1, N)
+        g = ca.vertcat(ca.vec(dyn - X[:, 1:]), ca.vec(sdf + S), ca.vec(lat_n))
         wvar = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
         pvar = ca.vertcat(ca.vec(P_ref), P_sdf, P_off, ca.vec(P_org), P_spc)
         opts = config.casadi
@@ -199,10 +202,12 @@ class CasadiController:
             if fast is not None:
                 self._solver, self.compiled = fast, True
         n_dyn = STATE_DIM * n
+        # the last N rows (hard lateral acceleration) are set per solve (lateral_bounds)
         self._lbg = np.concatenate(
-            [np.zeros(n_dyn), np.full(n * d, rad + config.safety_margin + _NLP_MARGIN_PAD)]
-        )
-        self._ubg = np.concatenate([np.zeros(n_dyn), np.full(n * d, np.inf)])
+            [np.zeros(n_dyn), np.full(n * d, rad + config.safety_margin + _NLP_MARGIN_PAD),
+             np.full(n, -np.inf)]
+        )  # fmt: skip
+        self._ubg = np.concatenate([np.zeros(n_dyn), np.full(n * d, np.inf), np.full(n, np.inf)])
         self._nx, self._nu = STATE_DIM * (n + 1), CONTROL_DIM * n
         self._node_lookup = None  # (key, DiscLookup, costmaps kept alive for the key's id)
 
@@ -274,8 +279,10 @@ class CasadiController:
         ubx = np.concatenate([xhi.ravel(), uhi, np.full(n * d, np.inf)])
         w0 = np.clip(w0, lbx, ubx)
 
+        lbg, ubg = self._lbg.copy(), self._ubg.copy()
+        lbg[-n:], ubg[-n:] = -pb.lat_bound, pb.lat_bound
         try:
-            sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+            sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
             stats = self._solver.stats()
         except RuntimeError:
             return finalize(pb, STATUS_SOLVER_ERROR, None, 0, t0, False)

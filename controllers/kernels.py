@@ -385,8 +385,8 @@ def plan_cost(states, controls, ref, fields, dt, weights, wheelbase, max_lat, ra
 @njit(**_JIT)
 def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat, buf_pad,
                    clear_pad, trust_p, trust_y, p_base, p_diag, p_off, p_perm, q_ref, lo0, hi0,
-                   row_x, row_clear, val_a, val_b, val_clear, vals, a_perm,
-                   px_out, ax_out, q, lo, hi, act_c, act_o, act_l):  # fmt: skip
+                   row_x, row_clear, val_a, val_b, val_clear, row_lat, val_lat, lat_bound,
+                   vals, a_perm, px_out, ax_out, q, lo, hi, act_c, act_o, act_l):  # fmt: skip
     """Values of the SQP's QP around the iterate (xbar (N+1, 5), ubar (N, 2)); see
     :meth:`controllers.osqp_backend.OSQPController._linearise` for the model.
 
@@ -394,7 +394,9 @@ def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat,
     the Gauss-Newton blocks at COO positions p_diag (N, 5), p_off (N, 4)), A's
     values in CSC order (``ax_out = vals[a_perm]`` after filling the dynamics
     Jacobians at val_a (13 per step, ``_A_PATTERN`` order), val_b (8 per step,
-    ``_B_PATTERN`` order) and the clearance gradients at val_clear (3 per disc)),
+    ``_B_PATTERN`` order), the clearance gradients at val_clear (3 per disc) and the
+    lateral-acceleration gradients (d/dv, d/dsteer) at val_lat (2 per step), whose rows
+    from row_lat bound the linearised lateral acceleration by lat_bound (N,)),
     q, l = lo, u = hi (from the templates lo0, hi0, q_ref) and the active hinges
     act_c, act_o (N*D,) bool, act_l (N,) bool.
     """
@@ -508,6 +510,11 @@ def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat,
         act_l[k] = abs(lat) > max_lat
         wl = wl_on if act_l[k] else 0.0
         c_lat = sign * l_aff + max_lat
+        # hard limit: |lv v + ls steer - l_aff| <= lat_bound (the linearised lateral accel)
+        pl = val_lat + 2 * k
+        vals[pl], vals[pl + 1] = lv, ls
+        lo[row_lat + k] = l_aff - lat_bound[k]
+        hi[row_lat + k] = l_aff + lat_bound[k]
         pv[p_diag[k, 0]] += h00
         pv[p_diag[k, 1]] += h11
         pv[p_diag[k, 2]] += h22
@@ -572,11 +579,12 @@ def warm_up() -> None:
                  np.empty((n, 2)), np.empty((n + 1, 5)))  # fmt: skip
     plan_cost(states, controls, np.zeros((n, 4)), fields, 0.1, weights, 2.6, 4.0, 1.0, 0.5, 0.1,
               np.empty(len(COST_TERMS)))  # fmt: skip
-    nz, m = 5 * (n + 1) + 2 * n + n * d, 5 * n + 5 * (n + 1) + 2 * n + 2 * n * d
+    nz, m = 5 * (n + 1) + 2 * n + n * d, 5 * n + 5 * (n + 1) + 2 * n + 2 * n * d + n
     idx = np.zeros(1, i64)
     osqp_linearise(states, controls, fields, offsets, 0.1, weights, 2.6, 4.0, 1.0, 1.0, 1.0, 1.0,
                    np.zeros(nz), np.zeros((n, 5), i64), np.zeros((n, 4), i64), idx, np.zeros(nz),
-                   np.zeros(m), np.zeros(m), 5 * n, 5 * n, 0, 0, 0, np.zeros(nz * 4), idx,
+                   np.zeros(m), np.zeros(m), 5 * n, 5 * n, 0, 0, 0, m - n, 0, np.full(n, 4.5),
+                   np.zeros(nz * 4), idx,
                    np.empty(1), np.empty(1), np.empty(nz), np.empty(m), np.empty(m),
                    np.empty(n * d, np.bool_), np.empty(n * d, np.bool_),
                    np.empty(n, np.bool_))  # fmt: skip

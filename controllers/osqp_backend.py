@@ -6,13 +6,17 @@ consistent roll-out of the current controls), the bicycle dynamics (LTV:
 off-road distance and the lateral acceleration, and solves one QP:
 
 variables ``z = [x_0..x_N (5 each), u_0..u_{N-1} (2 each), s (N*D)]`` with s
-the L1 clearance slack (305 for N = 30, D = 3); rows (545):
+the L1 clearance slack (305 for N = 30, D = 3); rows (575):
 
 * dynamics (5N, equalities);
 * one identity row per variable: start state fixed, trust region on x, y, yaw
   intersected with the hard speed / steering bounds (and what is reachable from
   the start), control bounds, s >= 0;
-* clearance ``sdf_lin + s >= radius + safety_margin`` (N*D).
+* clearance ``sdf_lin + s >= radius + safety_margin`` (N*D);
+* hard lateral acceleration ``|lat_lin| <= lat_bound`` (N; ``lateral_bounds``). Steps
+  are accepted on a merit (the cost plus ``_LAT_PENALTY`` x the roll-out's excess over
+  the bound), which catches the constraint's linearisation error and does not keep a
+  start guess that turns too hard for being cheap.
 
 Cost: the tracking, effort and smoothness terms are exact quadratics (constant
 P entries); the squared hinges (clearance below ``radius + clearance_buffer``,
@@ -61,6 +65,7 @@ from controllers.problem import (
     evaluate_cost,
     finalize,
     initial_start_blocked,
+    lateral_excess,
     make_problem,
     reachable_bounds,
     shifted_start,
@@ -94,10 +99,16 @@ _MIN_TRUST_POSITION = 0.05
 _MIN_TRUST_YAW = 0.01
 # Step fractions tried on the QP's control step, until the true cost decreases.
 _LINE_SEARCH = (1.0, 0.5, 0.25)
+# Merit weight [cost per m/s^2, summed over the steps] of the excess over the hard
+# lateral-acceleration bound: steps are accepted on cost + this x excess (an exact L1
+# penalty), so a start that turns too hard is not kept for being cheap.
+_LAT_PENALTY = 200.0
 # [m] largest position change of a step that may count as converged.
 _STEP_TOLERANCE = 0.1
 # A blocked reference: after two QPs the slack [m] stays above _BLOCKED_SLACK and shrinks
-# by less than _BLOCKED_PROGRESS per step -> stop (the conflict is reported as slack).
+# by less than _BLOCKED_PROGRESS per step -> stop (the conflict is reported as slack). A
+# step out of a conflict-free iterate (one that trades slack for lateral acceleration
+# above its hard bound) does not count.
 _BLOCKED_SLACK = 0.3
 _BLOCKED_PROGRESS = 0.05
 # Consecutive rejected steps after which the current iterate is taken as converged.
@@ -193,17 +204,21 @@ class OSQPController:
         blocks_r.append(r0 + np.arange(nz))
         blocks_c.append(np.arange(nz))
         self.row_clear = r0 + nz
-        self.m = m = self.row_clear + nd
+        self.row_lat = self.row_clear + nd
+        self.m = m = self.row_lat + n
         # clearance rows: (x, y, yaw) of state k+1 and the slack, step-major over (k, disc)
         kd = np.repeat(k, d)
         state_cols = (STATE_DIM * (kd[:, None] + 1) + np.array([IX, IY, IYAW])).ravel()
         blocks_r += [np.repeat(self.row_clear + np.arange(nd), 3), self.row_clear + np.arange(nd)]
         blocks_c += [state_cols, self.ix_s + np.arange(nd)]
+        # hard lateral-acceleration rows: (v, steer) of state k+1
+        blocks_r.append(np.repeat(self.row_lat + k, 2))
+        blocks_c.append((STATE_DIM * (k[:, None] + 1) + np.array([IV, ISTEER])).ravel())
         rows, cols = np.concatenate(blocks_r), np.concatenate(blocks_c)
         A_setup, self._A_perm = _csc_pattern(rows, cols, (m, nz), "A")
         # COO value buffer: constant entries set here, the others per linearisation
         sizes = [("A", 13 * n), ("B", 8 * n), ("neg_eye", STATE_DIM * n), ("id", nz),
-                 ("clear", 3 * nd), ("clear_s", nd)]  # fmt: skip
+                 ("clear", 3 * nd), ("clear_s", nd), ("lat", 2 * n)]  # fmt: skip
         self._val_slices, pos = {}, 0
         for name, size in sizes:
             self._val_slices[name] = slice(pos, pos + size)
@@ -286,7 +301,8 @@ class OSQPController:
                        trust[0], trust[1], self._p_base, self._p_diag, self._p_off,
                        self._P_perm, q_ref, self._lo0, self._hi0, self.row_id + STATE_DIM,
                        self.row_clear, sl["A"].start, sl["B"].start, sl["clear"].start,
-                       self._vals, self._A_perm, b["Px"], b["Ax"], b["q"], b["l"], b["u"],
+                       self.row_lat, sl["lat"].start, pb.lat_bound, self._vals,
+                       self._A_perm, b["Px"], b["Ax"], b["q"], b["l"], b["u"],
                        b["act_c"], b["act_o"], b["act_l"])  # fmt: skip
         n, d = self.n, self.d
         self._active = (b["act_c"].reshape(n, d).copy(), b["act_o"].reshape(n, d).copy(),
@@ -351,6 +367,7 @@ class OSQPController:
         # centred on the path, where the SDF gradient has no lateral component).
         x_lin, xbar, ubar, jbar, slack = shifted_start(pb, xbar, ubar, jbar, slack)
         u_lin = ubar
+        jbar += _LAT_PENALTY * float(lateral_excess(pb, xbar).sum())  # the merit
         q_ref = self._q(pb)
         trust = (opts.trust_position, opts.trust_yaw)
         status, it, rejected = STATUS_MAX_ITERATIONS, 0, 0
@@ -375,12 +392,13 @@ class OSQPController:
                 break
             u_qp = res.x[self.ix_u : self.ix_s].reshape(self.n, CONTROL_DIM)
             # backtracking on the control step: the roll-out of the full QP step may
-            # collide where the linearised model said it would not
+            # collide, or turn harder, than the linearised model said it would
             for alpha in _LINE_SEARCH:
                 u_try = ubar + alpha * (u_qp - ubar)
                 u_new, x_new = saturate_controls(pb.x0, u_try, cfg.dt, cfg.limits)
                 terms, slack_new = evaluate_cost(pb, x_new, u_new)
-                j_new = sum(terms.values())
+                j_new = sum(terms.values()) + _LAT_PENALTY * float(
+                    lateral_excess(pb, x_new).sum())  # fmt: skip
                 if j_new < jbar:
                     break
             actual = jbar - j_new
@@ -393,7 +411,7 @@ class OSQPController:
             keep_feasible = small and slack <= SLACK_TOLERANCE < slack_new
             accepted = actual > 0 and not keep_feasible
             if accepted:
-                stalled = (it >= 2 and slack_new > _BLOCKED_SLACK
+                stalled = (it >= 2 and slack > _BLOCKED_SLACK and slack_new > _BLOCKED_SLACK
                            and slack - slack_new < _BLOCKED_PROGRESS)  # fmt: skip
                 xbar, ubar, jbar, slack = x_new, u_new, j_new, slack_new
                 rejected = 0

@@ -11,7 +11,8 @@ states and k = 0..N-1 for controls:
   + w_speed (v_k - v_ref_k)^2``, plus ``w_terminal |p_N - p_ref_N|^2`` (not dt-scaled);
 * ``effort``: ``w_accel a^2 + w_steer_rate r^2``;
 * ``smoothness``: ``w_jerk ((a_k - a_{k-1}) / dt)^2 + w_steer_accel ((r_k - r_{k-1}) / dt)^2``;
-* ``lateral``: ``w_lateral max(0, |v^2 tan(steer) / L| - max_lateral_accel)^2`` (the soft limit);
+* ``lateral``: ``w_lateral max(0, |v^2 tan(steer) / L| - max_lateral_accel)^2`` (the soft
+  limit; the hard one, ``hard_lateral_accel``, is a constraint: :func:`lateral_bounds`);
 * ``clearance``: ``w_clearance max(0, radius + clearance_buffer - sdf(c_kj))^2``
   over discs j (a soft preference for room around the car);
 * ``offroad``: ``w_offroad max(0, offroad(c_kj))^2`` (signed distance [m] of a disc
@@ -51,6 +52,7 @@ from controllers.vehicle import (
     VehicleLimits,
     VehicleState,
     footprint_discs,
+    lateral_accel,
     saturate_controls,
 )
 from occplan.constants import KEYFRAME_DT, NUM_FUTURE
@@ -258,6 +260,7 @@ class Problem:
     ref_waypoints: np.ndarray  # (6, 3)
     costmaps: CostMaps
     disc_times: np.ndarray  # (N * D,) time of each (step, disc) lookup, step-major
+    lat_bound: np.ndarray  # (N,) [m/s^2] hard bound on |lateral accel| of states 1..N
 
     def __post_init__(self):
         self._lookup = DiscLookup(self.costmaps, self.disc_times)
@@ -303,8 +306,10 @@ def make_problem(config: MPCConfig, footprint: Footprint, initial_state: Vehicle
     ref = interpolate_reference(initial_state, reference, config.step_times, waypoint_times())
     d = footprint.offsets.shape[0]
     disc_times = np.repeat(config.step_times, d)
-    return Problem(config, footprint, initial_state.as_array(), ref, reference, costmaps,
-                   disc_times)  # fmt: skip
+    x0 = initial_state.as_array()
+    lat_bound = lateral_bounds(x0, config.num_steps, config.dt, config.limits)
+    return Problem(config, footprint, x0, ref, reference, costmaps, disc_times,
+                   lat_bound)  # fmt: skip
 
 
 def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
@@ -481,6 +486,25 @@ def reachable_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits
     s_lo = np.clip(-limits.max_steer, s_lo_r, s_hi_r)
     s_hi = np.clip(limits.max_steer, s_lo_r, s_hi_r)
     return np.stack([v_lo, s_lo], -1), np.stack([v_hi, s_hi], -1)
+
+
+def lateral_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits) -> np.ndarray:
+    """(N,) bound [m/s^2] on |v^2 tan(steer) / L| of states 1..N: ``hard_lateral_accel``,
+    raised at the steps where every state reachable from x0 exceeds it (a start turning
+    hard at speed: braking and unwinding the steering at their limits need a few steps)
+    to 1 % above the least reachable value, so the constraint is never infeasible."""
+    lo, hi = reachable_bounds(x0, n, dt, limits)
+    v_min = np.maximum(lo[:, 0], 0.0)
+    s_lo, s_hi = lo[:, 1], hi[:, 1]
+    s_min = np.where((s_lo <= 0.0) & (s_hi >= 0.0), 0.0, np.minimum(np.abs(s_lo), np.abs(s_hi)))
+    least = v_min**2 * np.tan(s_min) / limits.wheelbase
+    return np.maximum(limits.hard_lateral_accel, 1.01 * least)
+
+
+def lateral_excess(problem: Problem, states: np.ndarray) -> np.ndarray:
+    """(N,) excess [m/s^2] (>= 0) of states 1..N (of (N+1, 5)) over ``problem.lat_bound``."""
+    lat = np.abs(lateral_accel(states[1:], problem.config.limits.wheelbase))
+    return np.maximum(lat - problem.lat_bound, 0.0)
 
 
 def default_footprint(config: MPCConfig) -> Footprint:

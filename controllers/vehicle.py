@@ -50,7 +50,11 @@ class VehicleLimits:
 
     Hard limits (``max_steer``, ``max_steer_rate``, accel and speed bounds) are
     constraints of both MPC back ends and are never violated by a returned
-    plan; ``max_lateral_accel`` is soft (penalised, see ``MPCWeights``).
+    plan; ``max_lateral_accel`` is soft (penalised, see ``MPCWeights``);
+    ``hard_lateral_accel`` is a constraint of both back ends on the solved plan (OSQP:
+    linearised per SQP iterate, so held to the linearisation error; relaxed at the
+    steps where the start state cannot meet it, :func:`controllers.problem.lateral_bounds`;
+    a fallback plan tracks the reference and may exceed it).
     """
 
     wheelbase: float = EGO_WHEELBASE  # [m] rear axle to front axle
@@ -64,6 +68,7 @@ class VehicleLimits:
     min_speed: float = 0.0  # [m/s] no reversing
     max_speed: float = 20.0  # [m/s]
     max_lateral_accel: float = 4.0  # [m/s^2] soft limit on v^2 tan(steer) / L
+    hard_lateral_accel: float = 4.5  # [m/s^2] hard limit on |v^2 tan(steer) / L| (inf: none)
     num_discs: int = 3  # discs covering the collision box (>= 3, see footprint_discs)
 
     def __post_init__(self):
@@ -84,6 +89,11 @@ class VehicleLimits:
             )
         if self.num_discs < 3:
             raise ConfigError(f"VehicleLimits.num_discs: expected >= 3, got {self.num_discs}")
+        if not self.hard_lateral_accel >= self.max_lateral_accel:  # NaN fails too
+            raise ConfigError(
+                f"VehicleLimits.hard_lateral_accel: expected >= max_lateral_accel "
+                f"({self.max_lateral_accel}), got {self.hard_lateral_accel}"
+            )
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from controllers.problem import (
     STATUS_INFEASIBLE_START,
     STATUS_SOLVED,
     STATUS_TIME_LIMIT,
+    MPCWeights,
 )
 from occplan.config import load_config
 from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
@@ -394,6 +395,44 @@ def test_uses_the_map_of_each_step_time(controllers, backend):
     res_static = controllers[backend].solve(x0, straight_reference(8.0),
                                             make_maps([(18.0, 22.0, -1.0, 1.0)]))  # fmt: skip
     assert np.abs(res_static.waypoints[:, 1]).max() > 1.0
+
+
+def test_lateral_bounds_relax_only_where_the_start_cannot_comply():
+    from controllers.problem import lateral_bounds
+    from controllers.vehicle import VehicleLimits
+
+    lim = VehicleLimits()  # hard 4.5 m/s^2, steer rate 0.6 rad/s, braking 6 m/s^2
+    n, dt = 30, 0.1
+    calm = lateral_bounds(VehicleState(v=10.0, steer=0.05).as_array(), n, dt, lim)
+    assert np.all(calm == lim.hard_lateral_accel)
+    # 15 m/s at 0.3 rad: 26.9 m/s^2 now; unwinding the steering takes 0.5 s
+    got = lateral_bounds(VehicleState(v=15.0, steer=0.3).as_array(), n, dt, lim)
+    t = dt * np.arange(1, n + 1)
+    least = (15.0 - 6.0 * t) ** 2 * np.tan(np.maximum(0.3 - 0.6 * t, 0.0)) / lim.wheelbase
+    np.testing.assert_allclose(got, np.maximum(lim.hard_lateral_accel, 1.01 * least))
+    assert got[0] > 15.0 and np.all(got[5:] == lim.hard_lateral_accel)
+    with pytest.raises(ConfigError, match="hard_lateral_accel"):
+        VehicleLimits(hard_lateral_accel=3.0)  # below the soft limit 4.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_plans_keep_the_hard_lateral_acceleration(backend):
+    # a car 14 - 18 m ahead at 12 m/s: going round it asks for a hard swerve. Without the
+    # soft penalty the plan turns harder than 3 m/s^2; with the hard limit at 3 it does not
+    from controllers.vehicle import lateral_accel
+
+    maps = make_maps([(14.0, 18.0, -1.0, 1.0)])
+    x0 = VehicleState(v=12.0)
+    peaks = {}
+    for hard in (np.inf, 3.0):
+        lim = dataclasses.replace(CFG.limits, max_lateral_accel=3.0, hard_lateral_accel=hard)
+        cfg = dataclasses.replace(CFG, limits=lim, weights=MPCWeights(lateral=0.0))
+        res = build_controller(cfg, backend).solve(x0, straight_reference(12.0), maps)
+        check_plan(res, x0)
+        assert res.success and res.fallback is None
+        peaks[hard] = float(np.abs(lateral_accel(res.states[1:], lim.wheelbase)).max())
+    assert peaks[np.inf] > 3.5
+    assert peaks[3.0] <= 3.0 + 0.05
 
 
 def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point():

@@ -215,12 +215,15 @@ def linearise_reference(ctrl, pb, xbar, ubar, trust, q_ref):
     vals[sl["A"]] = Aj[:, a_r, a_c].ravel()
     vals[sl["B"]] = Bj[:, b_r, b_c].ravel()
     vals[sl["clear"]] = gcoef.ravel()
+    vals[sl["lat"]] = np.column_stack([lv, ls]).ravel()
     lo, hi = ctrl._lo0.copy(), ctrl._hi0.copy()
     lo[: STATE_DIM * n] = hi[: STATE_DIM * n] = c_aff.ravel()
     rows = ctrl.row_id + STATE_DIM * np.arange(1, n + 1)
     for i, t in ((IX, trust[0]), (IY, trust[0]), (IYAW, trust[1])):
         lo[rows + i], hi[rows + i] = xbar[1:, i] - t, xbar[1:, i] + t
     lo[ctrl.row_clear : ctrl.row_clear + nd] = ctrl._clear_pad + g_aff.ravel()
+    lo[ctrl.row_lat : ctrl.row_lat + n] = l_aff - pb.lat_bound  # |lat_lin| <= bound
+    hi[ctrl.row_lat : ctrl.row_lat + n] = l_aff + pb.lat_bound
     return pv[ctrl._P_perm], vals[ctrl._A_perm], q, lo, hi, active
 
 
