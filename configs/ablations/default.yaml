@@ -24,6 +24,9 @@ variants:
   - name: tracking-x4           # stick closer to the learned plan
     controllers: [learned, osqp]
     mpc: {weights: {position: 40.0}}
+  - name: soft-lateral-only     # no hard lateral-acceleration limit (the soft one stays)
+    controllers: [learned, osqp]
+    mpc: {limits: {hard_lateral_accel: .inf}}
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}
