@@ -73,6 +73,17 @@ def test_json_round_trip_keeps_nan_and_counts(tmp_path):
     assert R.EvalResults.from_json(text).rows[1].metrics == {"plan.l2_at_t.1s": 0.7}
 
 
+def test_json_writes_non_finite_metadata_as_names(tmp_path):
+    # e.g. an MPC override `hard_lateral_accel: .inf` in the evaluation settings
+    res = R.EvalResults(metadata={"mpc": {"limits": {"hard_lateral_accel": math.inf}},
+                                  "steps": [1.0, -math.inf, math.nan]})  # fmt: skip
+    res.add_row("learned", "-", {"plan.l2_at_t.1s": 0.5})
+    data = json.loads(res.to_json(tmp_path / "m.json"))  # strict JSON
+    assert data["metadata"] == {"mpc": {"limits": {"hard_lateral_accel": "inf"}},
+                                "steps": [1.0, "-inf", "nan"]}  # fmt: skip
+    assert res.metadata["mpc"]["limits"]["hard_lateral_accel"] == math.inf  # unchanged
+
+
 def test_markdown_columns_name_their_convention():
     md = make_results().to_markdown()
     header = md.splitlines()[0]

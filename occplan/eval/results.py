@@ -239,7 +239,7 @@ class EvalResults:
     def to_dict(self) -> dict[str, Any]:
         return {
             "format_version": RESULTS_FORMAT_VERSION,
-            "metadata": self.metadata,
+            "metadata": _json_safe(self.metadata),
             "labels": {k: f.label for k, f in METRIC_FAMILIES.items()},
             "rows": [
                 {
@@ -341,3 +341,15 @@ def _family_keys(fam: MetricFamily) -> Iterable[str]:
 def _json_number(v: float) -> float | None:
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as its name ("inf", "-inf", "nan"): strict
+    JSON has no such numbers, and metadata (e.g. an MPC override ``.inf``) may hold them."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
