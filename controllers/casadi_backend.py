@@ -57,7 +57,6 @@ from controllers.problem import (
     finalize,
     initial_start_blocked,
     make_problem,
-    reachable_bounds,
     shifted_start,
     track_reference,
 )
@@ -267,7 +266,7 @@ class CasadiController:
         w0 = np.concatenate([x_init.ravel(), u_init.ravel(), s_init.ravel()])
         p = self._parameters(pb, x_init)
 
-        blo, bhi = reachable_bounds(pb.x0, n, cfg.dt, lim)
+        blo, bhi = pb.reach
         xlo = np.full((n + 1, STATE_DIM), -np.inf)
         xhi = np.full((n + 1, STATE_DIM), np.inf)
         xlo[0] = xhi[0] = pb.x0

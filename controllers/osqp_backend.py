@@ -67,7 +67,6 @@ from controllers.problem import (
     initial_start_blocked,
     lateral_excess,
     make_problem,
-    reachable_bounds,
     shifted_start,
     track_reference,
 )
@@ -260,7 +259,7 @@ class OSQPController:
         n, r0 = self.n, self.row_id
         lo, hi = self._lo0, self._hi0
         lo[r0 : r0 + STATE_DIM] = hi[r0 : r0 + STATE_DIM] = pb.x0
-        blo, bhi = reachable_bounds(pb.x0, n, self.config.dt, self.config.limits)  # (N, 2)
+        blo, bhi = pb.reach  # (N, 2)
         rows = r0 + STATE_DIM * np.arange(1, n + 1)
         lo[rows + IV], hi[rows + IV] = blo[:, 0], bhi[:, 0]
         lo[rows + ISTEER], hi[rows + ISTEER] = blo[:, 1], bhi[:, 1]

@@ -260,6 +260,7 @@ class Problem:
     ref_waypoints: np.ndarray  # (6, 3)
     costmaps: CostMaps
     disc_times: np.ndarray  # (N * D,) time of each (step, disc) lookup, step-major
+    reach: tuple[np.ndarray, np.ndarray]  # (N, 2) lo, hi of (v, steer) (reachable_bounds)
     lat_bound: np.ndarray  # (N,) [m/s^2] hard bound on |lateral accel| of states 1..N
 
     def __post_init__(self):
@@ -307,9 +308,9 @@ def make_problem(config: MPCConfig, footprint: Footprint, initial_state: Vehicle
     d = footprint.offsets.shape[0]
     disc_times = np.repeat(config.step_times, d)
     x0 = initial_state.as_array()
-    lat_bound = lateral_bounds(x0, config.num_steps, config.dt, config.limits)
-    return Problem(config, footprint, x0, ref, reference, costmaps, disc_times,
-                   lat_bound)  # fmt: skip
+    reach = reachable_bounds(x0, config.num_steps, config.dt, config.limits)
+    return Problem(config, footprint, x0, ref, reference, costmaps, disc_times, reach,
+                   lateral_bounds(reach, config.limits))  # fmt: skip
 
 
 def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
@@ -488,12 +489,13 @@ def reachable_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits
     return np.stack([v_lo, s_lo], -1), np.stack([v_hi, s_hi], -1)
 
 
-def lateral_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits) -> np.ndarray:
+def lateral_bounds(reach: tuple[np.ndarray, np.ndarray], limits: VehicleLimits) -> np.ndarray:
     """(N,) bound [m/s^2] on |v^2 tan(steer) / L| of states 1..N: ``hard_lateral_accel``,
-    raised at the steps where every state reachable from x0 exceeds it (a start turning
-    hard at speed: braking and unwinding the steering at their limits need a few steps)
-    to 1 % above the least reachable value, so the constraint is never infeasible."""
-    lo, hi = reachable_bounds(x0, n, dt, limits)
+    raised at the steps where every state reachable from the start exceeds it (a start
+    turning hard at speed: braking and unwinding the steering at their limits need a few
+    steps) to 1 % above the least reachable value, so the constraint is never infeasible.
+    ``reach``: the (v, steer) bounds of states 1..N, :func:`reachable_bounds`."""
+    lo, hi = reach
     v_min = np.maximum(lo[:, 0], 0.0)
     s_lo, s_hi = lo[:, 1], hi[:, 1]
     s_min = np.where((s_lo <= 0.0) & (s_hi >= 0.0), 0.0, np.minimum(np.abs(s_lo), np.abs(s_hi)))

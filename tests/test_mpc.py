@@ -398,15 +398,17 @@ def test_uses_the_map_of_each_step_time(controllers, backend):
 
 
 def test_lateral_bounds_relax_only_where_the_start_cannot_comply():
-    from controllers.problem import lateral_bounds
+    from controllers.problem import lateral_bounds, reachable_bounds
     from controllers.vehicle import VehicleLimits
 
     lim = VehicleLimits()  # hard 4.5 m/s^2, steer rate 0.6 rad/s, braking 6 m/s^2
     n, dt = 30, 0.1
-    calm = lateral_bounds(VehicleState(v=10.0, steer=0.05).as_array(), n, dt, lim)
+    calm = lateral_bounds(reachable_bounds(VehicleState(v=10.0, steer=0.05).as_array(), n, dt,
+                                           lim), lim)  # fmt: skip
     assert np.all(calm == lim.hard_lateral_accel)
     # 15 m/s at 0.3 rad: 26.9 m/s^2 now; unwinding the steering takes 0.5 s
-    got = lateral_bounds(VehicleState(v=15.0, steer=0.3).as_array(), n, dt, lim)
+    got = lateral_bounds(reachable_bounds(VehicleState(v=15.0, steer=0.3).as_array(), n, dt,
+                                          lim), lim)  # fmt: skip
     t = dt * np.arange(1, n + 1)
     least = (15.0 - 6.0 * t) ** 2 * np.tan(np.maximum(0.3 - 0.6 * t, 0.0)) / lim.wheelbase
     np.testing.assert_allclose(got, np.maximum(lim.hard_lateral_accel, 1.01 * least))
