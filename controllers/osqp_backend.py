@@ -366,7 +366,7 @@ class OSQPController:
         # centred on the path, where the SDF gradient has no lateral component).
         x_lin, xbar, ubar, jbar, slack = shifted_start(pb, xbar, ubar, jbar, slack)
         u_lin = ubar
-        jbar += _LAT_PENALTY * float(lateral_excess(pb, xbar).sum())  # the merit
+        jbar += _lateral_merit(pb, xbar)
         q_ref = self._q(pb)
         trust = (opts.trust_position, opts.trust_yaw)
         status, it, rejected = STATUS_MAX_ITERATIONS, 0, 0
@@ -396,8 +396,7 @@ class OSQPController:
                 u_try = ubar + alpha * (u_qp - ubar)
                 u_new, x_new = saturate_controls(pb.x0, u_try, cfg.dt, cfg.limits)
                 terms, slack_new = evaluate_cost(pb, x_new, u_new)
-                j_new = sum(terms.values()) + _LAT_PENALTY * float(
-                    lateral_excess(pb, x_new).sum())  # fmt: skip
+                j_new = sum(terms.values()) + _lateral_merit(pb, x_new)
                 if j_new < jbar:
                     break
             actual = jbar - j_new
@@ -435,6 +434,12 @@ class OSQPController:
         if it == 0:
             return finalize(pb, status, None, it, t0, candidate_ok)
         return finalize(pb, status, ubar, it, t0, candidate_ok, states=xbar)
+
+
+def _lateral_merit(pb: Problem, states: np.ndarray) -> float:
+    """The merit's lateral term: ``_LAT_PENALTY`` x the summed excess of states (N+1, 5)
+    over the hard lateral-acceleration bound (added to the cost when steps are compared)."""
+    return _LAT_PENALTY * float(lateral_excess(pb, states).sum())
 
 
 def _active_hinges(sdf, offd, lat, buffer: float, max_lat: float) -> tuple:
