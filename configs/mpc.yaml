@@ -9,6 +9,8 @@ fallback_decel: 6.0     # [m/s^2] braking of the fallback plan (<= -limits.min_a
 brake_above_slack: .inf # [m] a plan with more clearance slack is replaced by braking (off)
 lookahead_time: 0.6     # [s] pure-pursuit look-ahead of the reference tracker (initial guess, fallback)
 min_lookahead: 2.0      # [m] minimum pure-pursuit look-ahead distance
+protocol_box: false     # also keep the published metric's axis-aligned ego box clear (hard
+                        # clearance only; the planner's default_mpc_config turns it on)
 limits:                 # nuScenes Renault Zoe
   wheelbase: 2.588          # [m]
   length: 4.084             # [m] collision box

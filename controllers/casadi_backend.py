@@ -170,18 +170,22 @@ class CasadiController:
         J += w.slack * ca.sum1(ca.sum2(S))
 
         # --- map terms, vectorised over the (D, N) disc centres ------------------------
-        off_dn = ca.DM(np.repeat(fp.offsets[:, None], n, axis=1))  # (D, N) [m]
+        def per_disc(values):  # (D,) -> (D, N) constant
+            return ca.DM(np.repeat(np.asarray(values, dtype=np.float64)[:, None], n, axis=1))
+
+        off_dn = per_disc(fp.offsets)  # [m] along the heading
         yaw = ca.repmat(X[IYAW, 1:], d, 1)
-        px = ca.repmat(X[IX, 1:], d, 1) + off_dn * ca.cos(yaw)
-        py = ca.repmat(X[IY, 1:], d, 1) + off_dn * ca.sin(yaw)
+        px = ca.repmat(X[IX, 1:], d, 1) + off_dn * ca.cos(yaw) + per_disc(fp.shifts[:, 0])
+        py = ca.repmat(X[IY, 1:], d, 1) + off_dn * ca.sin(yaw) + per_disc(fp.shifts[:, 1])
         block = ca.DM(np.repeat((np.arange(n) * cx * cy)[None, :], d, axis=0))  # (D, N)
         sdf, off = _spline_pair(px, py, ca.repmat(P_org[0, :], d, 1),
                                 ca.repmat(P_org[1, :], d, 1), P_spc, block, P_sdf, P_off,
                                 self.cells)  # fmt: skip
         rad = fp.radius
         short = ca.fmax(0, rad + config.clearance_buffer - sdf)
-        J += dt * w.clearance * ca.sum1(ca.sum2(short**2))
-        J += dt * w.offroad * ca.sum1(ca.sum2(ca.fmax(0, off) ** 2))
+        soft = per_disc(fp.soft)  # 0: hard clearance only (Footprint.soft)
+        J += dt * w.clearance * ca.sum1(ca.sum2(soft * short**2))
+        J += dt * w.offroad * ca.sum1(ca.sum2(soft * ca.fmax(0, off) ** 2))
         lat_n = X[IV, 1:] ** 2 * ca.tan(X[ISTEER, 1:]) / lim.wheelbase  # (1, N)
         g = ca.vertcat(ca.vec(dyn - X[:, 1:]), ca.vec(sdf + S), ca.vec(lat_n))
         wvar = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
@@ -215,16 +219,18 @@ class CasadiController:
     def _parameters(self, pb: Problem, guess: np.ndarray) -> np.ndarray:
         """NLP parameter vector: reference, per-step spline coefficients and window origins.
 
-        Window of step k: centred on the midpoint of the box centre of the reference
+        Window of step k: centred on the midpoint of the mean disc centre of the reference
         pose and of the initial guess at that step, snapped to the node spacing.
         """
         cfg, fp = self.config, self.footprint
         cx, cy = self.cells
         spacing = float(cfg.casadi.spline_resolution)
-        mid = float(np.mean(fp.offsets))
-        ref_c = pb.ref[:, :2] + mid * np.stack([np.cos(pb.ref[:, 2]), np.sin(pb.ref[:, 2])], -1)
+        mid, mid_shift = float(np.mean(fp.offsets)), fp.shifts.mean(axis=0)  # mean disc centre
+        ref_c = (pb.ref[:, :2] + mid_shift
+                 + mid * np.stack([np.cos(pb.ref[:, 2]), np.sin(pb.ref[:, 2])], -1))  # fmt: skip
         g = guess[1:]
-        guess_c = g[:, :2] + mid * np.stack([np.cos(g[:, IYAW]), np.sin(g[:, IYAW])], -1)
+        guess_c = (g[:, :2] + mid_shift
+                   + mid * np.stack([np.cos(g[:, IYAW]), np.sin(g[:, IYAW])], -1))  # fmt: skip
         center = 0.5 * (ref_c + guess_c)  # (N, 2)
         half = 0.5 * spacing * (np.asarray(self.cells) - 1)
         origin = np.round((center - half) / spacing) * spacing  # (N, 2)

@@ -138,9 +138,10 @@ def map_fields(xy, base0, base1, union, sdf, grad, off, off_grad, h, w, grid, ou
 
 
 @njit(**_JIT)
-def disc_fields(states, offsets, base0, base1, union, sdf, grad, off, off_grad, h, w, grid, out):
+def disc_fields(states, offsets, shifts, base0, base1, union, sdf, grad, off, off_grad, h, w,
+                grid, out):  # fmt: skip
     """Fields (N*D, 6) into ``out`` at the disc centres of states 1..N (step-major):
-    centre = rear axle + offset along the heading (``Footprint.centers``)."""
+    centre = rear axle + offset along the heading + fixed shift (``Footprint.centers``)."""
     tmp = np.empty((1, 6))
     d = offsets.shape[0]
     for k in range(states.shape[0] - 1):
@@ -148,8 +149,9 @@ def disc_fields(states, offsets, base0, base1, union, sdf, grad, off, off_grad, 
         c, s = math.cos(yaw), math.sin(yaw)
         for j in range(d):
             m = k * d + j
-            _lookup_point(x + c * offsets[j], y + s * offsets[j], base0[m], base1[m], union, sdf,
-                          grad, off, off_grad, h, w, grid, out, m, tmp)  # fmt: skip
+            _lookup_point(x + c * offsets[j] + shifts[j, 0], y + s * offsets[j] + shifts[j, 1],
+                          base0[m], base1[m], union, sdf, grad, off, off_grad, h, w, grid, out,
+                          m, tmp)  # fmt: skip
     return out
 
 
@@ -176,14 +178,15 @@ def map_values(xy, base0, base1, union, sdf, off, h, w, grid, out):
 
 
 @njit(**_JIT)
-def shifted_costs(states, ref, shifts, ramp, offsets, base0, base1, union, sdf, off, h, w, grid,
-                  dt, weights, radius, buffer, margin, out):  # fmt: skip
+def shifted_costs(states, ref, shifts, ramp, offsets, fixed, soft, base0, base1, union, sdf, off,
+                  h, w, grid, dt, weights, radius, buffer, margin, out):  # fmt: skip
     """Position-tracking and map terms of laterally shifted copies of a plan, into out (C,).
 
     Candidate c moves state k of states (N+1, 5) by ``shifts[c] * ramp[k]`` [m] along the
     normal (-sin yaw, cos yaw), yaw unchanged; its cost is the tracking of positions
     against ref (N, 4) plus the clearance, off-road and slack terms at its disc centres
-    (``controllers.problem.shifted_guess``). The map bases are those of the N * D
+    (``controllers.problem.shifted_guess``). Discs: ``offsets`` (D,), ``fixed`` (D, 2)
+    and ``soft`` (D,) of the ``Footprint``. The map bases are those of the N * D
     step-major disc queries.
     """
     n = states.shape[0] - 1
@@ -200,13 +203,14 @@ def shifted_costs(states, ref, shifts, ramp, offsets, base0, base1, union, sdf, 
             pos += last
             for j in range(d):
                 m = (k - 1) * d + j
-                sd, od = _values_point(x + cs * offsets[j], y + sn * offsets[j], base0[m],
-                                       base1[m], union, sdf, off, h, w, grid)  # fmt: skip
+                sd, od = _values_point(x + cs * offsets[j] + fixed[j, 0],
+                                       y + sn * offsets[j] + fixed[j, 1], base0[m], base1[m],
+                                       union, sdf, off, h, w, grid)  # fmt: skip
                 short = radius + buffer - sd
                 if short > 0.0:
-                    clear += short * short
+                    clear += soft[j] * short * short
                 if od > 0.0:
-                    offr += od * od
+                    offr += soft[j] * od * od
                 if radius + margin - sd > 0.0:
                     slack += radius + margin - sd
         out[c] = (dt * weights[W_POSITION] * pos + weights[W_TERMINAL] * last
@@ -324,10 +328,11 @@ def pure_pursuit(x0, ref, dt, lim, lookahead_time, min_lookahead, key_dt, brakin
 
 
 @njit(**_JIT)
-def plan_cost(states, controls, ref, fields, dt, weights, wheelbase, max_lat, radius, buffer,
-              margin, terms):  # fmt: skip
+def plan_cost(states, controls, ref, fields, soft, dt, weights, wheelbase, max_lat, radius,
+              buffer, margin, terms):  # fmt: skip
     """Cost terms of a plan into ``terms`` (7,) in :data:`COST_TERMS` order; returns
-    slack_max [m]. ``fields`` (N*D, 6) at the plan's disc centres; ref (N, 4).
+    slack_max [m]. ``fields`` (N*D, 6) at the plan's disc centres; ref (N, 4); soft (D,)
+    weighs each disc's clearance and off-road terms (``Footprint.soft``).
     Formulas: :mod:`controllers.problem` (module docstring)."""
     n = controls.shape[0]
     wt = weights
@@ -357,14 +362,15 @@ def plan_cost(states, controls, ref, fields, dt, weights, wheelbase, max_lat, ra
     offr = 0.0
     slack = 0.0
     slack_max = 0.0
+    d = soft.shape[0]
     for m in range(fields.shape[0]):
         sd = fields[m, 0]
         short = radius + buffer - sd
         if short > 0.0:
-            clear += short * short
+            clear += soft[m % d] * short * short
         od = fields[m, 3]
         if od > 0.0:
-            offr += od * od
+            offr += soft[m % d] * od * od
         sl = radius + margin - sd
         if sl > 0.0:
             slack += sl
@@ -383,7 +389,7 @@ def plan_cost(states, controls, ref, fields, dt, weights, wheelbase, max_lat, ra
 
 
 @njit(**_JIT)
-def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat, buf_pad,
+def osqp_linearise(xbar, ubar, fields, offsets, soft, dt, weights, wheelbase, max_lat, buf_pad,
                    clear_pad, trust_p, trust_y, p_base, p_diag, p_off, p_perm, q_ref, lo0, hi0,
                    row_x, row_clear, val_a, val_b, val_clear, row_lat, val_lat, lat_bound,
                    vals, a_perm, px_out, ax_out, q, lo, hi, act_c, act_o, act_l):  # fmt: skip
@@ -398,7 +404,8 @@ def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat,
     lateral-acceleration gradients (d/dv, d/dsteer) at val_lat (2 per step), whose rows
     from row_lat bound the linearised lateral acceleration by lat_bound (N,)),
     q, l = lo, u = hi (from the templates lo0, hi0, q_ref) and the active hinges
-    act_c, act_o (N*D,) bool, act_l (N,) bool.
+    act_c, act_o (N*D,) bool, act_l (N,) bool (the clearance-buffer and off-road hinges
+    only of the discs with ``soft`` > 0; every disc has its hard clearance row).
     """
     n = ubar.shape[0]
     d = offsets.shape[0]
@@ -474,30 +481,32 @@ def osqp_linearise(xbar, ubar, fields, offsets, dt, weights, wheelbase, max_lat,
             o2 = o0 * dcx + o1 * dcy
             g_aff = g0 * sx + g1 * sy + g2 * syaw - fields[mm, 0]
             o_aff = o0 * sx + o1 * sy + o2 * syaw - fields[mm, 3]
-            act_c[mm] = fields[mm, 0] < buf_pad
-            act_o[mm] = fields[mm, 3] > 0.0
+            act_c[mm] = soft[j] > 0.0 and fields[mm, 0] < buf_pad
+            act_o[mm] = soft[j] > 0.0 and fields[mm, 3] > 0.0
             pc = val_clear + 3 * mm
             vals[pc], vals[pc + 1], vals[pc + 2] = g0, g1, g2
             lo[row_clear + mm] = clear_pad + g_aff
             if act_c[mm]:
-                cb = wc_on * (buf_pad + g_aff)
-                h00 += wc_on * g0 * g0
-                h01 += wc_on * g0 * g1
-                h02 += wc_on * g0 * g2
-                h11 += wc_on * g1 * g1
-                h12 += wc_on * g1 * g2
-                h22 += wc_on * g2 * g2
+                wc = wc_on * soft[j]
+                cb = wc * (buf_pad + g_aff)
+                h00 += wc * g0 * g0
+                h01 += wc * g0 * g1
+                h02 += wc * g0 * g2
+                h11 += wc * g1 * g1
+                h12 += wc * g1 * g2
+                h22 += wc * g2 * g2
                 q0 -= cb * g0
                 q1 -= cb * g1
                 q2 -= cb * g2
             if act_o[mm]:
-                co = wo_on * o_aff
-                h00 += wo_on * o0 * o0
-                h01 += wo_on * o0 * o1
-                h02 += wo_on * o0 * o2
-                h11 += wo_on * o1 * o1
-                h12 += wo_on * o1 * o2
-                h22 += wo_on * o2 * o2
+                wo = wo_on * soft[j]
+                co = wo * o_aff
+                h00 += wo * o0 * o0
+                h01 += wo * o0 * o1
+                h02 += wo * o0 * o2
+                h11 += wo * o1 * o1
+                h12 += wo * o1 * o2
+                h22 += wo * o2 * o2
                 q0 -= co * o0
                 q1 -= co * o1
                 q2 -= co * o2
@@ -565,26 +574,26 @@ def warm_up() -> None:
     maps = (base, base, False, sdf, grad, off, off_grad, h, w, grid)
     states, controls = np.zeros((n + 1, 5)), np.zeros((n, 2))
     fields = np.zeros((n * d, 6))
-    offsets = np.zeros(d)
+    offsets, fixed, soft = np.zeros(d), np.zeros((d, 2)), np.ones(d)
     lim = np.array([-6.0, 2.5, 0.6, 0.0, 20.0, 0.5, 2.6])
     weights = np.ones(12)
     map_fields(np.zeros((n * d, 2)), *maps, fields)
     map_values(np.zeros((n * d, 2)), base, base, False, sdf, off, h, w, grid, np.empty((n * d, 2)))
-    shifted_costs(states, np.zeros((n, 4)), np.zeros(5), np.zeros(n + 1), offsets, base, base,
-                  False, sdf, off, h, w, grid, 0.1, weights, 1.0, 0.5, 0.1,
+    shifted_costs(states, np.zeros((n, 4)), np.zeros(5), np.zeros(n + 1), offsets, fixed, soft,
+                  base, base, False, sdf, off, h, w, grid, 0.1, weights, 1.0, 0.5, 0.1,
                   np.empty(5))  # fmt: skip
-    disc_fields(states, offsets, *maps, fields)
+    disc_fields(states, offsets, fixed, *maps, fields)
     saturated_rollout(states[0], controls, 0.1, lim, np.empty((n, 2)), np.empty((n + 1, 5)))
     pure_pursuit(states[0], np.zeros((n, 4)), 0.1, lim, 0.6, 2.0, 0.5, False, 6.0,
                  np.empty((n, 2)), np.empty((n + 1, 5)))  # fmt: skip
-    plan_cost(states, controls, np.zeros((n, 4)), fields, 0.1, weights, 2.6, 4.0, 1.0, 0.5, 0.1,
-              np.empty(len(COST_TERMS)))  # fmt: skip
+    plan_cost(states, controls, np.zeros((n, 4)), fields, soft, 0.1, weights, 2.6, 4.0, 1.0, 0.5,
+              0.1, np.empty(len(COST_TERMS)))  # fmt: skip
     nz, m = 5 * (n + 1) + 2 * n + n * d, 5 * n + 5 * (n + 1) + 2 * n + 2 * n * d + n
     idx = np.zeros(1, i64)
-    osqp_linearise(states, controls, fields, offsets, 0.1, weights, 2.6, 4.0, 1.0, 1.0, 1.0, 1.0,
-                   np.zeros(nz), np.zeros((n, 5), i64), np.zeros((n, 4), i64), idx, np.zeros(nz),
-                   np.zeros(m), np.zeros(m), 5 * n, 5 * n, 0, 0, 0, m - n, 0, np.full(n, 4.5),
-                   np.zeros(nz * 4), idx,
+    osqp_linearise(states, controls, fields, offsets, soft, 0.1, weights, 2.6, 4.0, 1.0, 1.0, 1.0,
+                   1.0, np.zeros(nz), np.zeros((n, 5), i64), np.zeros((n, 4), i64), idx,
+                   np.zeros(nz), np.zeros(m), np.zeros(m), 5 * n, 5 * n, 0, 0, 0, m - n, 0,
+                   np.full(n, 4.5), np.zeros(nz * 4), idx,
                    np.empty(1), np.empty(1), np.empty(nz), np.empty(m), np.empty(m),
                    np.empty(n * d, np.bool_), np.empty(n * d, np.bool_),
                    np.empty(n, np.bool_))  # fmt: skip

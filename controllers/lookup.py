@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.kernels import disc_fields, map_fields, map_values
+from controllers.vehicle import Footprint
 from occplan.costmap import CostMaps
 from occplan.errors import DataError
 
@@ -62,19 +63,20 @@ class DiscLookup:
         return map_values(xy, self.base0[:m], self.base1[:m], self.union, self.sdf, self.off,
                           self.h, self.w, self.grid, np.empty((m, 2)))  # fmt: skip
 
-    def disc_fields(self, states: np.ndarray, offsets: np.ndarray,
+    def disc_fields(self, states: np.ndarray, footprint: Footprint,
                     out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
-        """Fields (N*D, 6), step-major, at the disc centres (``offsets`` (D,) [m] ahead of the
-        rear axle) of states 1..N of ``states`` (N+1, 5); the query times must be the
-        steps' times repeated D times."""
+        """Fields (N*D, 6), step-major, at the ``footprint``'s disc centres
+        (:meth:`~controllers.vehicle.Footprint.centers`) of states 1..N of ``states``
+        (N+1, 5); the query times must be the steps' times repeated D times."""
+        offsets = footprint.offsets
         if (states.shape[0] - 1) * offsets.shape[0] != self.size:
             raise DataError(
                 f"DiscLookup: {states.shape[0] - 1} steps x {offsets.shape[0]} discs do not match "
                 f"its {self.size} query times"
             )
         out = np.empty((self.size, 6)) if out is None else out
-        return disc_fields(np.ascontiguousarray(states, dtype=np.float64), offsets, *self._args,
-                           out)  # fmt: skip
+        return disc_fields(np.ascontiguousarray(states, dtype=np.float64), offsets,
+                           footprint.shifts, *self._args, out)  # fmt: skip
 
     def __call__(self, xy: np.ndarray):
         """Points xy (M, 2) [m] -> sdf (M,), sdf grad (M, 2), offroad (M,), offroad grad (M, 2)."""

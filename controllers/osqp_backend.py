@@ -295,9 +295,10 @@ class OSQPController:
         fld = pb.fields(xbar)[4]  # (N*D, 6) at the iterate's disc centres
         sl = self._val_slices
         b = self._buffers
-        osqp_linearise(xbar, ubar, fld, self.footprint.offsets, cfg.dt, pb.weights,
-                       lim.wheelbase, lim.max_lateral_accel, self._buf_pad, self._clear_pad,
-                       trust[0], trust[1], self._p_base, self._p_diag, self._p_off,
+        fp = self.footprint
+        osqp_linearise(xbar, ubar, fld, fp.offsets, fp.soft, cfg.dt, pb.weights, lim.wheelbase,
+                       lim.max_lateral_accel, self._buf_pad, self._clear_pad, trust[0],
+                       trust[1], self._p_base, self._p_diag, self._p_off,
                        self._P_perm, q_ref, self._lo0, self._hi0, self.row_id + STATE_DIM,
                        self.row_clear, sl["A"].start, sl["B"].start, sl["clear"].start,
                        self.row_lat, sl["lat"].start, pb.lat_bound, self._vals,

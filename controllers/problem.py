@@ -157,6 +157,9 @@ class MPCConfig:
     brake_above_slack: float = math.inf  # [m] replace plans with more slack by braking (off)
     lookahead_time: float = 0.6  # [s] pure-pursuit look-ahead of the reference tracker
     min_lookahead: float = 2.0  # [m] pure-pursuit minimum look-ahead distance
+    # also keep the published collision metric's axis-aligned ego box clear (hard
+    # clearance only): controllers.vehicle.footprint_discs(protocol_box=True)
+    protocol_box: bool = False
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     casadi: CasadiOptions = field(default_factory=CasadiOptions)
 
@@ -278,7 +281,7 @@ class Problem:
         is cached (an iterate is evaluated, then linearised)."""
         if self._cache_key is states:
             return self._cache_val
-        fld = self._lookup.disc_fields(states, self.footprint.offsets)
+        fld = self._lookup.disc_fields(states, self.footprint)
         n, d = states.shape[0] - 1, self.footprint.offsets.shape[0]
         f3 = fld.reshape(n, d, 6)
         val = (f3[..., 0], f3[..., 1:3], f3[..., 3], f3[..., 4:6], fld)
@@ -321,9 +324,10 @@ def evaluate_cost(problem: Problem, states: np.ndarray, controls: np.ndarray
     fld = problem.fields(states)[4]
     terms = np.empty(len(COST_TERMS))
     slack_max = plan_cost(states, np.ascontiguousarray(controls, dtype=np.float64), problem.ref,
-                          fld, cfg.dt, problem.weights, cfg.limits.wheelbase,
-                          cfg.limits.max_lateral_accel, problem.footprint.radius,
-                          cfg.clearance_buffer, cfg.safety_margin, terms)  # fmt: skip
+                          fld, problem.footprint.soft, cfg.dt, problem.weights,
+                          cfg.limits.wheelbase, cfg.limits.max_lateral_accel,
+                          problem.footprint.radius, cfg.clearance_buffer, cfg.safety_margin,
+                          terms)  # fmt: skip
     return dict(zip(COST_TERMS, terms.tolist(), strict=True)), float(slack_max)
 
 
@@ -371,9 +375,10 @@ def shifted_guess(problem: Problem, states: np.ndarray, controls: np.ndarray, co
     ramp = np.minimum(cfg.dt * np.arange(n + 1) / SHIFT_RAMP, 1.0)
     shifts = np.asarray((0.0, *SHIFTS))  # (C,) candidate 0 = no shift
     part = shifted_costs(np.ascontiguousarray(states, dtype=np.float64), problem.ref, shifts,
-                         ramp, fp.offsets, lk.base0, lk.base1, lk.union, lk.sdf, lk.off, lk.h,
-                         lk.w, lk.grid, cfg.dt, problem.weights, fp.radius, cfg.clearance_buffer,
-                         cfg.safety_margin, np.empty(shifts.size))  # fmt: skip
+                         ramp, fp.offsets, fp.shifts, fp.soft, lk.base0, lk.base1, lk.union,
+                         lk.sdf, lk.off, lk.h, lk.w, lk.grid, cfg.dt, problem.weights, fp.radius,
+                         cfg.clearance_buffer, cfg.safety_margin,
+                         np.empty(shifts.size))  # fmt: skip
     best = int(np.argmin(part))
     if best == 0:
         return states
@@ -510,4 +515,4 @@ def lateral_excess(problem: Problem, states: np.ndarray) -> np.ndarray:
 
 
 def default_footprint(config: MPCConfig) -> Footprint:
-    return footprint_discs(config.limits)
+    return footprint_discs(config.limits, protocol_box=config.protocol_box)

@@ -30,7 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.kernels import limits_vector, saturated_rollout
-from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH
+from occplan.constants import (
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WHEELBASE,
+    EGO_WIDTH,
+    LIDAR2EGO_TRANSLATION,
+    METRIC_EGO_BOX_OFFSET,
+)
 from occplan.errors import ConfigError, DataError
 
 STATE_DIM = 5
@@ -133,25 +140,49 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class Footprint:
-    """Discs covering the collision box: centres on the longitudinal axis.
+    """Discs covering the collision box.
 
-    offsets (D,) [m] ahead of the rear axle along the heading; radius [m].
+    Disc j's centre is the rear axle + ``offsets[j]`` [m] along the heading +
+    ``shifts[j]`` (2,) [m] fixed in the planning frame (zero for the discs of the
+    car's own box; the published metric's axis-aligned box does not turn with the
+    car, :func:`footprint_discs`). ``soft[j]`` (1 or 0) says whether disc j carries
+    the soft clearance and off-road terms; every disc carries the hard clearance
+    constraint. radius [m], the same for all discs.
     """
 
     offsets: np.ndarray
     radius: float
+    shifts: np.ndarray | None = None
+    soft: np.ndarray | None = None
+
+    def __post_init__(self):
+        offsets = np.ascontiguousarray(self.offsets, dtype=np.float64)
+        d = offsets.shape[0]
+        shifts = np.zeros((d, 2)) if self.shifts is None else self.shifts
+        soft = np.ones(d) if self.soft is None else self.soft
+        object.__setattr__(self, "offsets", offsets)
+        object.__setattr__(self, "shifts", np.ascontiguousarray(shifts, dtype=np.float64))
+        object.__setattr__(self, "soft", np.ascontiguousarray(soft, dtype=np.float64))
+        if offsets.ndim != 1 or self.shifts.shape != (d, 2) or self.soft.shape != (d,):
+            raise ConfigError(f"Footprint: expected offsets (D,), shifts (D, 2), soft (D,), got "
+                              f"{offsets.shape}, {self.shifts.shape}, {self.soft.shape}")
+
+    @property
+    def num_discs(self) -> int:
+        return self.offsets.shape[0]
 
     def centers(self, states: np.ndarray) -> np.ndarray:
         """Disc centres (..., D, 2) [m] of rear-axle states (..., >=3) (x, y, yaw, ...)."""
         states = np.asarray(states, dtype=np.float64)
         c, s = np.cos(states[..., IYAW]), np.sin(states[..., IYAW])
         off = self.offsets
-        cx = states[..., IX, None] + c[..., None] * off  # (..., D)
-        cy = states[..., IY, None] + s[..., None] * off
+        cx = states[..., IX, None] + c[..., None] * off + self.shifts[:, 0]  # (..., D)
+        cy = states[..., IY, None] + s[..., None] * off + self.shifts[:, 1]
         return np.stack([cx, cy], axis=-1)
 
 
-def footprint_discs(limits: VehicleLimits) -> Footprint:
+def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
+                    lidar_offset: float = LIDAR2EGO_TRANSLATION[0]) -> Footprint:  # fmt: skip
     """Cover the ``length x width`` box with ``num_discs`` equal discs.
 
     Derivation: cut the box along its length into D equal cells of size
@@ -161,12 +192,28 @@ def footprint_discs(limits: VehicleLimits) -> Footprint:
     from the rear axle along the heading, are
     ``rear_axle_to_center - length / 2 + (i + 1/2) length / D``. Zoe, D = 3:
     radius 1.149 m, offsets (0.024, 1.385, 2.746) m.
+
+    ``protocol_box`` adds D discs (hard clearance only, ``soft`` 0) covering the ego
+    box of the published collision metric (``occplan.eval.planning``): the same
+    ``length x width``, centred ``METRIC_EGO_BOX_OFFSET`` (0.5 m) ahead of the lidar
+    waypoint along the planning frame's x axis and never turned with the heading
+    (the current lidar frame's forward axis is the planning frame's x). The lidar
+    origin is ``lidar_offset`` [m] ahead of the rear axle along the heading (nuScenes'
+    LIDAR_TOP, 0.944 m; its lateral offset is 0). In a turn that box reaches where the
+    car is not, and the metric counts a collision there although the car is clear.
     """
     d = limits.num_discs
     cell = limits.length / d
     radius = math.hypot(cell / 2.0, limits.width / 2.0)
-    offsets = limits.rear_axle_to_center - limits.length / 2.0 + cell * (np.arange(d) + 0.5)
-    return Footprint(offsets=offsets.astype(np.float64), radius=radius)
+    along = -limits.length / 2.0 + cell * (np.arange(d) + 0.5)  # cell centres from the box centre
+    offsets = limits.rear_axle_to_center + along
+    if not protocol_box:
+        return Footprint(offsets=offsets, radius=radius)
+    shifts = np.zeros((2 * d, 2))
+    shifts[d:, 0] = METRIC_EGO_BOX_OFFSET + along
+    return Footprint(offsets=np.concatenate([offsets, np.full(d, float(lidar_offset))]),
+                     radius=radius, shifts=shifts,
+                     soft=np.concatenate([np.ones(d), np.zeros(d)]))  # fmt: skip
 
 
 # --- dynamics ------------------------------------------------------------------------

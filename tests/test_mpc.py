@@ -34,7 +34,16 @@ from controllers.problem import (
     MPCWeights,
 )
 from occplan.config import load_config
-from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
+from occplan.constants import (
+    CAR,
+    DRIVEABLE_SURFACE,
+    FREE,
+    GRID_MIN,
+    GRID_SHAPE,
+    LIDAR2EGO_TRANSLATION,
+    METRIC_EGO_BOX_OFFSET,
+    VOXEL_SIZE,
+)
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
 from occplan.errors import ConfigError, DataError
 
@@ -435,6 +444,41 @@ def test_plans_keep_the_hard_lateral_acceleration(backend):
         peaks[hard] = float(np.abs(lateral_accel(res.states[1:], lim.wheelbase)).max())
     assert peaks[np.inf] > 3.5
     assert peaks[3.0] <= 3.0 + 0.05
+
+
+def published_box(state) -> Polygon:
+    """The published metric's ego box at a rear-axle state (ego frame), independent of the
+    discs: axis-aligned, centred 0.5 m ahead (+x) of the lidar origin, which sits
+    LIDAR2EGO_TRANSLATION[0] ahead of the rear axle along the heading."""
+    lim, lx = CFG.limits, LIDAR2EGO_TRANSLATION[0]
+    cx = state[0] + lx * np.cos(state[2]) + METRIC_EGO_BOX_OFFSET
+    cy = state[1] + lx * np.sin(state[2])
+    return box(cx - lim.length / 2, cy - lim.width / 2, cx + lim.length / 2, cy + lim.width / 2)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_protocol_box_keeps_the_published_box_clear_in_a_turn(backend):
+    # a left turn of radius 12 m at 6 m/s; a car stands where the published (axis-aligned)
+    # box sweeps at about 2 s but the turned car does not: without protocol_box the car
+    # clears it and the published box overlaps it; with it both stay clear
+    t = 0.5 * np.arange(1, 7)
+    th = 6.0 * t / 12.0
+    ref = np.stack([12.0 * np.sin(th), 12.0 * (1 - np.cos(th)), th], -1)
+    obstacle = (13.4, 14.6, 5.2, 7.2)
+    maps = make_maps([obstacle], road=(-20.0, 20.0))
+    car = box(obstacle[0], obstacle[2], obstacle[1], obstacle[3])
+    x0 = VehicleState(v=6.0)
+    gap = {}
+    for on in (False, True):
+        res = build_controller(dataclasses.replace(CFG, protocol_box=on), backend).solve(
+            x0, ref, maps)
+        check_plan(res, x0)
+        assert res.success and res.slack_max == 0.0
+        assert min(ego_polygon(s).distance(car) for s in res.states) > 0.5
+        gap[on] = min(published_box(s).distance(car) for s in res.states[1:])
+        assert np.abs(res.waypoints[:, :2] - ref[:, :2]).max() < 0.5  # still the turn
+    assert gap[False] == 0.0  # the published box overlaps the standing car
+    assert gap[True] > 0.02  # clear (the margin is to the voxelised car, cells of 0.4 m)
 
 
 def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point():

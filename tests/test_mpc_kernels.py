@@ -10,6 +10,7 @@ solve of a process would compile again inside its time limit).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -125,6 +126,7 @@ def plan_cost_reference(pb, states, controls):
     a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
     lat = np.maximum(0.0, np.abs(lateral_accel(x, lim.wheelbase)) - lim.max_lateral_accel)
     slack = np.maximum(0.0, fp.radius + cfg.safety_margin - sdf)
+    soft = np.tile(fp.soft, x.shape[0])  # (N * D,) step-major, as the lookups
     terms = {
         "tracking": dt * np.sum(w.position * pos_err + w.yaw * (x[:, IYAW] - ref[:, 2]) ** 2
                                 + w.speed * (x[:, IV] - ref[:, 3]) ** 2) + w.terminal * pos_err[-1],
@@ -133,8 +135,8 @@ def plan_cost_reference(pb, states, controls):
                                   + w.steer_accel * (np.diff(r) / dt) ** 2),
         "lateral": dt * w.lateral * np.sum(lat**2),
         "clearance": dt * w.clearance * np.sum(
-            np.maximum(0.0, fp.radius + cfg.clearance_buffer - sdf) ** 2),
-        "offroad": dt * w.offroad * np.sum(np.maximum(offd, 0.0) ** 2),
+            soft * np.maximum(0.0, fp.radius + cfg.clearance_buffer - sdf) ** 2),
+        "offroad": dt * w.offroad * np.sum(soft * np.maximum(offd, 0.0) ** 2),
         "slack": w.slack * np.sum(slack),
     }  # fmt: skip
     return terms, float(slack.max(initial=0.0))
@@ -152,10 +154,11 @@ def shifted_costs_reference(pb, states, shifts, ramp):
         centers = fp.centers(cand[1:]).reshape(-1, 2)
         sdf, _ = pb.costmaps.lookup(pb.disc_times, centers)
         offd, _ = pb.costmaps.offroad_lookup(pb.disc_times, centers)
+        soft = np.tile(fp.soft, states.shape[0] - 1)
         out.append(cfg.dt * w.position * pos_err.sum() + w.terminal * pos_err[-1]
-                   + cfg.dt * w.clearance * np.sum(np.maximum(0, fp.radius + cfg.clearance_buffer
-                                                              - sdf) ** 2)
-                   + cfg.dt * w.offroad * np.sum(np.maximum(offd, 0) ** 2)
+                   + cfg.dt * w.clearance * np.sum(soft * np.maximum(
+                       0, fp.radius + cfg.clearance_buffer - sdf) ** 2)
+                   + cfg.dt * w.offroad * np.sum(soft * np.maximum(offd, 0) ** 2)
                    + w.slack * np.sum(np.maximum(0, fp.radius + cfg.safety_margin - sdf)))
     return np.asarray(out)  # fmt: skip
 
@@ -185,7 +188,9 @@ def linearise_reference(ctrl, pb, xbar, ubar, trust, q_ref):
     lv, ls = 2 * v * tn / lim.wheelbase, v * v * (1 + tn * tn) / lim.wheelbase
     lat = lateral_accel(xbar[1:], lim.wheelbase)
     l_aff = lv * v + ls * st - lat
-    active = (sdf < ctrl._buf_pad, offd > 0.0, np.abs(lat) > lim.max_lateral_accel)
+    soft = fp.soft[None, :] > 0  # the hinges of the discs with soft terms only
+    active = (soft & (sdf < ctrl._buf_pad), soft & (offd > 0.0),
+              np.abs(lat) > lim.max_lateral_accel)  # fmt: skip
     wc = np.where(active[0], 2 * dt * w.clearance, 0.0)
     wo = np.where(active[1], 2 * dt * w.offroad, 0.0)
     h3 = np.einsum("kd,kdi,kdj->kij", wc, gcoef, gcoef) + np.einsum("kd,kdi,kdj->kij", wo, ocoef,
@@ -259,14 +264,16 @@ def test_pure_pursuit_matches_the_python_tracker(braking, curvature):
     np.testing.assert_allclose(xs, xr, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("protocol_box", [False, True])
 @pytest.mark.parametrize("time_rule", ["nearest", "union"])
 @pytest.mark.parametrize("seed", range(3))
-def test_plan_cost_matches_numpy(time_rule, seed):
+def test_plan_cost_matches_numpy(time_rule, seed, protocol_box):
     rng = np.random.default_rng(seed)
     maps = make_maps([(10, 14, -1, 1), (20, 23, 1, 3)], road=(-0.5, 1.0),
                      time_rule=time_rule)  # fmt: skip
-    ctrl = build_controller(CFG, "osqp")
-    pb = make_problem(CFG, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
+    cfg = replace(CFG, protocol_box=protocol_box)
+    ctrl = build_controller(cfg, "osqp")
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
     u, x = random_plan(rng)
     terms, slack = evaluate_cost(pb, x, u)
     terms_ref, slack_ref = plan_cost_reference(pb, x, u)
@@ -277,12 +284,14 @@ def test_plan_cost_matches_numpy(time_rule, seed):
     assert terms["clearance"] > 0 and terms["offroad"] > 0  # the map terms are exercised
 
 
+@pytest.mark.parametrize("protocol_box", [False, True])
 @pytest.mark.parametrize("seed", range(3))
-def test_osqp_linearisation_matches_numpy(seed):
+def test_osqp_linearisation_matches_numpy(seed, protocol_box):
     rng = np.random.default_rng(seed)
     maps = make_maps([(12, 15, -1.5, 0.5), (9, 13, 2.5, 5.0)], road=(-0.5, 1.0))
-    ctrl = build_controller(CFG, "osqp")
-    pb = make_problem(CFG, ctrl.footprint, VehicleState(v=11.0, steer=0.15),
+    cfg = replace(CFG, protocol_box=protocol_box)
+    ctrl = build_controller(cfg, "osqp")
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=11.0, steer=0.15),
                       straight_reference(11.0), maps)  # fmt: skip
     ctrl._bounds_template(pb)
     u, x = random_plan(rng, v0=11.0, steer0=0.12)
@@ -297,18 +306,21 @@ def test_osqp_linearisation_matches_numpy(seed):
     assert [a.any() for a in active] == [True, True, True], "hinges not all exercised"
 
 
+@pytest.mark.parametrize("protocol_box", [False, True])
 @pytest.mark.parametrize("time_rule", ["nearest", "union"])
-def test_shifted_costs_match_numpy(time_rule):
+def test_shifted_costs_match_numpy(time_rule, protocol_box):
     maps = make_maps([(14, 18, -1.0, 1.0)], road=(-4, 4), time_rule=time_rule)
-    ctrl = build_controller(CFG, "osqp")
-    pb = make_problem(CFG, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
+    cfg = replace(CFG, protocol_box=protocol_box)
+    ctrl = build_controller(cfg, "osqp")
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
     _, x = random_plan(np.random.default_rng(1))
     shifts = np.array([0.0, -3.0, -1.5, 1.5, 3.0])
     ramp = np.minimum(CFG.dt * np.arange(x.shape[0]) / 1.0, 1.0)
     lk, fp = pb._lookup, pb.footprint
-    got = K.shifted_costs(x, pb.ref, shifts, ramp, fp.offsets, lk.base0, lk.base1, lk.union,
-                          lk.sdf, lk.off, lk.h, lk.w, lk.grid, CFG.dt, pb.weights, fp.radius,
-                          CFG.clearance_buffer, CFG.safety_margin, np.empty(5))  # fmt: skip
+    got = K.shifted_costs(x, pb.ref, shifts, ramp, fp.offsets, fp.shifts, fp.soft, lk.base0,
+                          lk.base1, lk.union, lk.sdf, lk.off, lk.h, lk.w, lk.grid, CFG.dt,
+                          pb.weights, fp.radius, CFG.clearance_buffer, CFG.safety_margin,
+                          np.empty(5))  # fmt: skip
     want = shifted_costs_reference(pb, x, shifts, ramp)
     np.testing.assert_allclose(got, want, rtol=1e-9)
     assert np.ptp(want) > 1.0  # the shifts change the cost (obstacle and road edges in reach)

@@ -22,8 +22,15 @@ from controllers import (
 )
 from controllers.reference import interpolate_reference, path_headings, waypoint_times
 from controllers.vehicle import bicycle_step, bicycle_step_casadi, bicycle_step_jacobians
-from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, LIDAR2EGO_TRANSLATION
+from occplan.constants import (
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WIDTH,
+    LIDAR2EGO_TRANSLATION,
+    METRIC_EGO_BOX_OFFSET,
+)
 from occplan.errors import ConfigError, DataError
+from occplan.geometry import lidar2ego_matrix, transform_points
 
 LIM = VehicleLimits()
 
@@ -60,6 +67,29 @@ def test_discs_cover_the_box(num_discs):
     assert math.isclose(fp.radius, math.hypot(EGO_LENGTH / (2 * num_discs), EGO_WIDTH / 2))
     assert fp.offsets.shape == (num_discs,)
     assert math.isclose(fp.offsets.mean(), EGO_REAR_AXLE_TO_CENTER)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -0.9, 1.6])
+def test_protocol_discs_cover_the_published_box(yaw):
+    """The extra discs of ``protocol_box`` cover the published metric's ego box: axis-aligned
+    in the current lidar frame, centred 0.5 m ahead (lidar +y) of the lidar waypoint."""
+    fp = footprint_discs(LIM, protocol_box=True)
+    d = LIM.num_discs
+    assert fp.num_discs == 2 * d and fp.soft.tolist() == [1.0] * d + [0.0] * d
+    np.testing.assert_array_equal(fp.offsets[:d], footprint_discs(LIM).offsets)
+    pose = np.array([[3.0, -1.0, yaw]])  # rear axle, ego frame
+    wp = rear_axle_to_lidar_waypoints(pose)[0]  # lidar frame (x right, y forward)
+    u = np.linspace(-EGO_WIDTH / 2, EGO_WIDTH / 2, 41)
+    v = np.linspace(-EGO_LENGTH / 2, EGO_LENGTH / 2, 81) + METRIC_EGO_BOX_OFFSET
+    pu, pv = np.meshgrid(u, v, indexing="ij")
+    pts = np.stack([wp[0] + pu.ravel(), wp[1] + pv.ravel(), np.zeros(pu.size)], -1)
+    ego = transform_points(lidar2ego_matrix(), pts)[:, :2]
+    centres = fp.centers(pose)[0]  # (2D, 2)
+    dist = np.linalg.norm(ego[:, None] - centres[None, d:], axis=-1)
+    assert dist.min(axis=1).max() <= fp.radius + 1e-6
+    # and the car's own discs turn with it: at a yaw they do not cover that box
+    own = np.linalg.norm(ego[:, None] - centres[None, :d], axis=-1).min(axis=1).max()
+    assert own > fp.radius + 0.1 if abs(yaw) > 0.3 else own <= fp.radius + 0.1
 
 
 def test_too_few_discs_rejected():
