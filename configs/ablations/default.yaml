@@ -27,6 +27,9 @@ variants:
   - name: soft-lateral-only     # no hard lateral-acceleration limit (the soft one stays)
     controllers: [learned, osqp]
     mpc: {limits: {hard_lateral_accel: .inf}}
+  - name: no-protocol-box       # keep only the car's own footprint clear, not the published box
+    controllers: [learned, osqp, casadi]
+    mpc: {protocol_box: false}
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}
