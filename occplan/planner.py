@@ -121,7 +121,8 @@ forecasts of the shipped model, 120 windows, box collision avg at t / L2 avg at 
 (OSQP, CasADi): split 1234 GT 0.83 / 0.83 % -> 0 / 0 %, L2 1.07 / 1.10 -> 1.09 / 1.15 m;
 forecast 0.56 / 1.11 % -> 0.83 / 0.83 %, L2 1.41 / 1.51 -> 1.50 / 1.64 m (CasADi fallback
 0 -> 0.83 %); split 777 GT 0 / 0 % both, forecast 1.11 / 1.11 % both, L2 1.24 / 1.24 ->
-1.26 / 1.27 m. The car's own footprint collisions did not rise (README, Evaluation)."""
+1.26 / 1.27 m. The car's own footprint collisions did not rise; the off-road share rose
+by up to 1.4 points in some rows (README, Evaluation)."""
 
 
 def default_mpc_config() -> MPCConfig:
