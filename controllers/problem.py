@@ -16,7 +16,9 @@ states and k = 0..N-1 for controls:
 * ``clearance``: ``w_clearance max(0, radius + clearance_buffer - sdf(c_kj))^2``
   over discs j (a soft preference for room around the car);
 * ``offroad``: ``w_offroad max(0, offroad(c_kj))^2`` (signed distance [m] of a disc
-  centre outside the drivable area, ``CostMaps.offroad_lookup``);
+  centre outside the drivable area, ``CostMaps.offroad_lookup``); these two over the discs
+  with ``Footprint.soft`` 1 only (the protocol box's discs, ``MPCConfig.protocol_box``,
+  carry the hard constraint below and nothing else);
 * ``slack``: ``w_slack * sum_kj s_kj`` (L1, not dt-scaled) where the constraint
   ``sdf(c_kj) + s_kj >= radius + safety_margin``, ``s_kj >= 0`` keeps the problem
   always feasible; ``slack_max = max s_kj`` [m] > 0 is an unresolved conflict.

@@ -166,6 +166,11 @@ class Footprint:
         if offsets.ndim != 1 or self.shifts.shape != (d, 2) or self.soft.shape != (d,):
             raise ConfigError(f"Footprint: expected offsets (D,), shifts (D, 2), soft (D,), got "
                               f"{offsets.shape}, {self.shifts.shape}, {self.soft.shape}")
+        arrays = (offsets, self.shifts, self.soft)
+        if not (all(np.isfinite(x).all() for x in arrays) and np.isin(self.soft, (0.0, 1.0)).all()
+                and math.isfinite(self.radius) and self.radius > 0):  # fmt: skip
+            raise ConfigError("Footprint: offsets and shifts must be finite, soft 0 or 1, radius "
+                              f"> 0; got soft {self.soft.tolist()}, radius {self.radius}")
 
     @property
     def num_discs(self) -> int:

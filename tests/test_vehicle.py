@@ -21,7 +21,12 @@ from controllers import (
     simulate,
 )
 from controllers.reference import interpolate_reference, path_headings, waypoint_times
-from controllers.vehicle import bicycle_step, bicycle_step_casadi, bicycle_step_jacobians
+from controllers.vehicle import (
+    Footprint,
+    bicycle_step,
+    bicycle_step_casadi,
+    bicycle_step_jacobians,
+)
 from occplan.constants import (
     EGO_LENGTH,
     EGO_REAR_AXLE_TO_CENTER,
@@ -90,6 +95,15 @@ def test_protocol_discs_cover_the_published_box(yaw):
     # and the car's own discs turn with it: at a yaw they do not cover that box
     own = np.linalg.norm(ego[:, None] - centres[None, :d], axis=-1).min(axis=1).max()
     assert own > fp.radius + 0.1 if abs(yaw) > 0.3 else own <= fp.radius + 0.1
+
+
+def test_footprint_rejects_bad_discs():
+    with pytest.raises(ConfigError, match="shifts"):
+        Footprint(offsets=np.zeros(3), radius=1.0, shifts=np.zeros((2, 2)))
+    with pytest.raises(ConfigError, match="soft 0 or 1"):
+        Footprint(offsets=np.zeros(3), radius=1.0, soft=np.array([1.0, 0.5, 1.0]))
+    with pytest.raises(ConfigError, match="finite"):
+        Footprint(offsets=np.array([0.0, np.nan, 1.0]), radius=1.0)
 
 
 def test_too_few_discs_rejected():
