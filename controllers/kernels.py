@@ -388,6 +388,16 @@ def plan_cost(states, controls, ref, fields, soft, dt, weights, wheelbase, max_l
 # --- OSQP linearisation -------------------------------------------------------------
 
 
+@njit(inline="always", **_JIT)
+def _hinge_block(w, c, a0, a1, a2, h00, h01, h02, h11, h12, h22, q0, q1, q2):
+    """Gauss-Newton block of an active squared hinge on (x, y, yaw): adds ``w a a^T`` to the
+    upper triangle (h00 .. h22) and ``-w c a`` to (q0, q1, q2); a = the hinge's gradient,
+    c its affine offset. Returns the nine updated sums."""
+    return (h00 + w * a0 * a0, h01 + w * a0 * a1, h02 + w * a0 * a2, h11 + w * a1 * a1,
+            h12 + w * a1 * a2, h22 + w * a2 * a2, q0 - w * c * a0, q1 - w * c * a1,
+            q2 - w * c * a2)  # fmt: skip
+
+
 @njit(**_JIT)
 def osqp_linearise(xbar, ubar, fields, offsets, soft, dt, weights, wheelbase, max_lat, buf_pad,
                    clear_pad, trust_p, trust_y, p_base, p_diag, p_off, p_perm, q_ref, lo0, hi0,
@@ -487,29 +497,11 @@ def osqp_linearise(xbar, ubar, fields, offsets, soft, dt, weights, wheelbase, ma
             vals[pc], vals[pc + 1], vals[pc + 2] = g0, g1, g2
             lo[row_clear + mm] = clear_pad + g_aff
             if act_c[mm]:
-                wc = wc_on * soft[j]
-                cb = wc * (buf_pad + g_aff)
-                h00 += wc * g0 * g0
-                h01 += wc * g0 * g1
-                h02 += wc * g0 * g2
-                h11 += wc * g1 * g1
-                h12 += wc * g1 * g2
-                h22 += wc * g2 * g2
-                q0 -= cb * g0
-                q1 -= cb * g1
-                q2 -= cb * g2
+                h00, h01, h02, h11, h12, h22, q0, q1, q2 = _hinge_block(
+                    wc_on, buf_pad + g_aff, g0, g1, g2, h00, h01, h02, h11, h12, h22, q0, q1, q2)
             if act_o[mm]:
-                wo = wo_on * soft[j]
-                co = wo * o_aff
-                h00 += wo * o0 * o0
-                h01 += wo * o0 * o1
-                h02 += wo * o0 * o2
-                h11 += wo * o1 * o1
-                h12 += wo * o1 * o2
-                h22 += wo * o2 * o2
-                q0 -= co * o0
-                q1 -= co * o1
-                q2 -= co * o2
+                h00, h01, h02, h11, h12, h22, q0, q1, q2 = _hinge_block(
+                    wo_on, o_aff, o0, o1, o2, h00, h01, h02, h11, h12, h22, q0, q1, q2)
         tns = math.tan(sst)
         lv = 2.0 * sv * tns / wheelbase
         ls = sv * sv * (1.0 + tns * tns) / wheelbase
