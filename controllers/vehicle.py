@@ -172,10 +172,6 @@ class Footprint:
             raise ConfigError("Footprint: offsets and shifts must be finite, soft 0 or 1, radius "
                               f"> 0; got soft {self.soft.tolist()}, radius {self.radius}")
 
-    @property
-    def num_discs(self) -> int:
-        return self.offsets.shape[0]
-
     def centers(self, states: np.ndarray) -> np.ndarray:
         """Disc centres (..., D, 2) [m] of rear-axle states (..., >=3) (x, y, yaw, ...)."""
         states = np.asarray(states, dtype=np.float64)

@@ -80,7 +80,7 @@ def test_protocol_discs_cover_the_published_box(yaw):
     in the current lidar frame, centred 0.5 m ahead (lidar +y) of the lidar waypoint."""
     fp = footprint_discs(LIM, protocol_box=True)
     d = LIM.num_discs
-    assert fp.num_discs == 2 * d and fp.soft.tolist() == [1.0] * d + [0.0] * d
+    assert fp.offsets.shape == (2 * d,) and fp.soft.tolist() == [1.0] * d + [0.0] * d
     np.testing.assert_array_equal(fp.offsets[:d], footprint_discs(LIM).offsets)
     pose = np.array([[3.0, -1.0, yaw]])  # rear axle, ego frame
     wp = rear_axle_to_lidar_waypoints(pose)[0]  # lidar frame (x right, y forward)
