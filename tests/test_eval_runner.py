@@ -77,6 +77,7 @@ def test_rows_and_files(reference_run):
     lines = (out / "per_sample.jsonl").read_text().splitlines()
     assert len(lines) == N and {"learned", "osqp/gt"} <= json.loads(lines[0])["rows"].keys()
     assert "L2 at t (m) 1s" in (out / "table.md").read_text()
+    assert results.metadata["machine"]["cpu"]  # latencies name their machine
 
 
 def test_resume_gives_the_same_metrics(settings, reference_run, tmp_path):

@@ -138,6 +138,7 @@ def test_two_stages_through_the_cli(mini_split, tmp_path, capsys):
     assert "recon_miou" in printed.out
     record = json.loads((r1 / "run.json").read_text())
     assert record["steps"] == 2 and 0 <= record["val"]["recon_miou"] <= 1
+    assert record["cpu"] and record["cpu_count"] >= 1  # wall times name their machine
     # 18 classes embedded in 2 dimensions: some rows lie inside the hull, and it says so
     unreachable = record["unreachable_classes"]
     assert unreachable and record["val"]["unreachable_classes"] == len(unreachable)

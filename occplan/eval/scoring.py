@@ -17,6 +17,7 @@ from occplan.eval.planning import PlanningMetricAccumulator
 from occplan.eval.quality import QualityAccumulator
 from occplan.eval.records import RowRecord
 from occplan.eval.results import EvalResults
+from occplan.machine import describe_machine
 
 GT_MAP_CONFIG = CostMapConfig()
 """GT obstacle / drivable masks for the quality metrics: the default class grouping."""
@@ -91,6 +92,7 @@ def summarize(scorers, settings) -> EvalResults:
     results = EvalResults(metadata={
         "settings": dataclasses.asdict(settings), "samples": scorers.samples,
         "command": "given" if settings.use_command else "withheld (mode chosen by cost)",
+        "machine": describe_machine(),
     })  # fmt: skip
     for name, scorer in scorers.rows.items():
         controller, source = split_row_name(name)

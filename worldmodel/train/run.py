@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from occplan.config import to_dict
 from occplan.data.formats import load_infos
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.geometry import protocol_trajectory_rule
+from occplan.machine import describe_machine
 from worldmodel.checkpoint import load_checkpoint, save_checkpoint
 from worldmodel.config import OccWorldConfig, load_occworld_config
 from worldmodel.model import build_occworld, count_parameters
@@ -97,8 +97,7 @@ def _write_run(out: Path, args: RunArgs, model_cfg: OccWorldConfig, train_cfg: T
     record = {
         "args": to_dict(args), "model_config": to_dict(model_cfg),
         "train_config": to_dict(train_cfg), "seed": seed, "world_size": ctx.world_size,
-        "device": str(ctx.device), "torch": torch.__version__,
-        "threads": torch.get_num_threads(), "host": platform.node(), **extra,
+        "device": str(ctx.device), **describe_machine(), **extra,
     }
     atomic_write_text(out / RUN_FILE, json.dumps(record, indent=2, sort_keys=True) + "\n")
 
