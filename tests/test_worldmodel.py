@@ -294,6 +294,44 @@ def test_warped_copy_prior_moves_the_tokens_with_the_ego(use_cache):
         small_config(code_copy_warp=True)
 
 
+def test_still_logit_adds_the_unwarped_code_beside_the_warped_one():
+    """code_still_logit: teacher forcing adds the warped copy logit to the code each place
+    came from and the still logit to the same cell's input code (what moves with the ego);
+    a still logit larger than the copy logit makes an untrained model keep the tokens in
+    place; it needs the warp."""
+    torch.manual_seed(0)
+    m = build_occworld(small_config(code_copy_logit=50.0, code_copy_warp=True,
+                                    code_still_logit=20.0, ego_residual=True,
+                                    ego_acceleration=True)).eval()
+    tr = m.transformer
+    cell = tr.extent[0] / m.config.tokenizer.latent_shape[0]
+    occ, _, cmd = inputs()
+    disp = torch.zeros(2, 5, 2)
+    disp[..., 1] = cell
+    idx, _ = m.tokenizer.encode(occ.flatten(0, 1))
+    idx = idx.view(2, 5, *idx.shape[1:])
+    h = idx.shape[2]
+    with torch.no_grad():
+        logits, _ = tr(idx, disp, cmd)
+        plain, _ = tr.forward_codes(tr.lookup(idx), tr.encode_ego(disp, cmd))
+    diff = logits - plain.permute(0, 1, 3, 4, 2)
+    hot = torch.nn.functional.one_hot
+    expect = 20.0 * hot(idx, 32).float()
+    expect[:, :, : h - 1] += 50.0 * hot(idx[:, :, 1:], 32).float()
+    assert torch.allclose(diff, expect, atol=1e-4)
+    torch.manual_seed(0)
+    still = build_occworld(small_config(code_copy_logit=20.0, code_copy_warp=True,
+                                        code_still_logit=80.0, ego_residual=True,
+                                        ego_acceleration=True)).eval()
+    fc = Forecaster(still).forecast(occ, disp, cmd, steps=2)
+    last, _ = still.tokenizer.encode(occ[:, -1])
+    assert torch.equal(fc.code_indices[:, 1], last)
+    with pytest.raises(ValueError, match="code_still_logit needs code_copy_warp"):
+        small_config(code_copy_logit=5.0, code_still_logit=1.0)
+    with pytest.raises(ValueError, match="code_still_logit must be"):
+        small_config(code_copy_logit=5.0, code_copy_warp=True, code_still_logit=-1.0)
+
+
 @pytest.mark.parametrize("turn, chord", [(0.1, 4.0), (-0.15, 6.0), (0.2, 1.2)])
 def test_motion_source_cells_follow_the_arc_motion(turn, chord):
     """The rear axle drives an arc (chord [m], heading change [rad]); from the lidar's

@@ -109,6 +109,10 @@ class TransformerConfig:
     # constant-acceleration prior extrapolates (heading change by the arc rule), instead of
     # from the same latent cell. occplan extension.
     code_copy_warp: bool = False
+    # With code_copy_warp, > 0: a second learned logit, starting at this value, on each
+    # position's unwarped input code (the same latent cell: what moves with the ego, such as
+    # a followed vehicle, which the warp assumes static in the world). occplan extension.
+    code_still_logit: float = 0.0
     norm_eps: float = 1e-5  # LayerNorm epsilon
 
     def __post_init__(self) -> None:
@@ -122,6 +126,12 @@ class TransformerConfig:
         if self.code_copy_warp and not (self.code_copy_logit > 0 and self.use_ego):
             raise ValueError("code_copy_warp needs code_copy_logit > 0 and use_ego (it moves "
                              "the copy prior by the ego motion)")
+        if not (math.isfinite(self.code_still_logit) and self.code_still_logit >= 0):
+            raise ValueError(f"code_still_logit must be a finite value >= 0, "
+                             f"got {self.code_still_logit}")
+        if self.code_still_logit > 0 and not self.code_copy_warp:
+            raise ValueError("code_still_logit needs code_copy_warp (without the warp the "
+                             "copy prior already takes the unwarped code)")
         for name in ("num_heads", "temporal_layers", "ego_layers", "ffn_mult", "max_frames",
                      "ego_dim"):
             if getattr(self, name) < 1:

@@ -329,6 +329,8 @@ class WorldTransformer(nn.Module):
                 nn.init.zeros_(self.ego_decoder[-1].bias)
         if config.code_copy_logit > 0:
             self.copy_logit = nn.Parameter(torch.tensor(float(config.code_copy_logit)))
+        if config.code_still_logit > 0:
+            self.still_logit = nn.Parameter(torch.tensor(float(config.code_still_logit)))
 
     def add_copy_prior(self, logits: Tensor, indices: Tensor, disp: Tensor | None = None,
                        prev_disp: Tensor | None = None) -> Tensor:  # fmt: skip
@@ -338,11 +340,12 @@ class WorldTransformer(nn.Module):
         With ``code_copy_warp``, the input code is taken from where the position was in the
         input frame (:func:`motion_source_cells`, nothing where that is off the grid), the
         ego motion being the constant-acceleration prior of the input frames' displacements
-        ``disp`` (B, T, 2) [m] and ``prev_disp`` (B, T, 2), the frames' before.
+        ``disp`` (B, T, 2) [m] and ``prev_disp`` (B, T, 2), the frames' before; with
+        ``code_still_logit`` a second learned logit goes to the unwarped input code.
         """
         if self.config.code_copy_logit <= 0:
             return logits
-        idx = indices.long()
+        idx = still = indices.long()
         valid = None
         if self.config.code_copy_warp:
             if disp is None or prev_disp is None:
@@ -355,7 +358,11 @@ class WorldTransformer(nn.Module):
         hot = F.one_hot(idx, self.codebook_size).permute(0, 1, 4, 2, 3).to(logits.dtype)
         if valid is not None:
             hot = hot * valid.to(logits.dtype)
-        return logits + self.copy_logit * hot
+        logits = logits + self.copy_logit * hot
+        if self.config.code_still_logit > 0:
+            still_hot = F.one_hot(still, self.codebook_size).permute(0, 1, 4, 2, 3)
+            logits = logits + self.still_logit * still_hot.to(logits.dtype)
+        return logits
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
