@@ -24,5 +24,6 @@ transformer:
   ego_acceleration: true   # prior = constant-acceleration extrapolation (else constant velocity)
   code_copy_logit: 5.0      # copy prior: learned logit on each input code, starts here (paper: 0, off)
   code_copy_warp: true      # ... taken from where each place was, moved by the ego motion (occplan)
+  code_still_logit: 5.0     # ... and a second one on the same cell's code: what moves with the ego (occplan)
 num_history: 5
 num_future: 6
