@@ -355,14 +355,19 @@ class WorldTransformer(nn.Module):
             src, valid = motion_source_cells(ahead, (h, w), self.extent)  # (B, T, H*W)
             idx = idx.reshape(b, t, h * w).gather(2, src).reshape(b, t, h, w)
             valid = valid.reshape(b, t, 1, h, w)
+        logits = self._add_code_logit(logits, idx, self.copy_logit, valid)
+        if self.config.code_still_logit > 0:
+            logits = self._add_code_logit(logits, still, self.still_logit)
+        return logits
+
+    def _add_code_logit(self, logits: Tensor, idx: Tensor, weight: Tensor,
+                        valid: Tensor | None = None) -> Tensor:  # fmt: skip
+        """``logits`` (B, T, K, H, W) plus ``weight`` on code ``idx`` (B, T, H, W) of each
+        position, where ``valid`` (B, T, 1, H, W) holds (everywhere when None)."""
         hot = F.one_hot(idx, self.codebook_size).permute(0, 1, 4, 2, 3).to(logits.dtype)
         if valid is not None:
             hot = hot * valid.to(logits.dtype)
-        logits = logits + self.copy_logit * hot
-        if self.config.code_still_logit > 0:
-            still_hot = F.one_hot(still, self.codebook_size).permute(0, 1, 4, 2, 3)
-            logits = logits + self.still_logit * still_hot.to(logits.dtype)
-        return logits
+        return logits + weight * hot
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
