@@ -117,7 +117,12 @@ def estimate_initial_state(history_disp_lidar: np.ndarray, limits: VehicleLimits
     the displacement into the current frame. Rules:
 
     * pose: the origin of the ego frame, yaw 0 (the planning frame is the current ego frame);
-    * speed = |last displacement| / dt, clipped to the speed limits;
+    * speed at the current frame, not half a step before it: a displacement's length / dt
+      is the mean speed over its step, i.e. (at constant acceleration) the speed at the
+      step's midpoint, dt / 2 ago. With two or more rows the last two give the
+      acceleration a = (v_last - v_prev) / dt, clipped to [min_accel, max_accel], and
+      speed = v_last + a * dt / 2 (at 6 m/s^2 braking the mean speed is 1.5 m/s too high);
+      with one row speed = v_last. Clipped to the speed limits;
     * steering: with ``yaw_change`` [rad] (the heading change over the last step,
       from the ego poses) the curvature ``yaw_change / arc`` gives
       ``steer = atan(wheelbase * curvature)``, clipped to +-max_steer; without it
@@ -128,7 +133,11 @@ def estimate_initial_state(history_disp_lidar: np.ndarray, limits: VehicleLimits
     T, _ = _lidar_offset_body(lidar2ego)
     d_ego = T[:2, :2] @ hist[-1]  # rotation only: a displacement
     arc = float(np.hypot(*d_ego))
-    v = min(max(arc / dt, limits.min_speed), limits.max_speed)
+    v = arc / dt
+    if hist.shape[0] >= 2:
+        accel = (v - float(np.hypot(*hist[-2])) / dt) / dt  # lengths: frames do not matter
+        v += 0.5 * dt * min(max(accel, limits.min_accel), limits.max_accel)
+    v = min(max(v, limits.min_speed), limits.max_speed)
     steer = 0.0
     if yaw_change is not None:
         if not math.isfinite(yaw_change):

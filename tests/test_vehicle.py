@@ -238,6 +238,20 @@ def test_initial_state_from_history():
         estimate_initial_state(np.zeros((5, 3)))
 
 
+def test_initial_speed_is_extrapolated_to_the_current_frame():
+    # braking at 4 m/s^2 from 10 m/s: the 0.5 s steps' mean speeds are the speeds at their
+    # midpoints, so the last step's 3 m (6 m/s at t - 0.25 s) means 5 m/s now
+    v_mid = np.array([9.0, 7.0, 5.0, 3.0]) + 3.0  # 12, 10, 8, 6 m/s
+    hist = np.stack([np.zeros(4), v_mid * 0.5], axis=-1)
+    assert math.isclose(estimate_initial_state(hist).v, 5.0)
+    assert math.isclose(estimate_initial_state(hist[::-1]).v, 12.0 + 0.25 * LIM.max_accel)
+    # beyond the braking limit the acceleration is clipped: 12 -> 8 m/s is -8 m/s^2, so
+    # 8 - 0.25 * 6 = 6.5 m/s (not 6); 8 -> 1 m/s ends below zero and is clipped to min_speed
+    assert math.isclose(estimate_initial_state(np.array([[0.0, 6.0], [0.0, 4.0]])).v, 6.5)
+    assert estimate_initial_state(np.array([[0.0, 4.0], [0.0, 0.5]])).v == LIM.min_speed
+    assert math.isclose(estimate_initial_state(np.array([[0.0, 3.0]])).v, 6.0)  # one row
+
+
 def test_reference_interpolation_hits_the_waypoints():
     ref = np.stack([np.arange(1, 7) * 4.0, np.arange(1, 7) * 0.2, np.arange(1, 7) * 0.01], -1)
     out = interpolate_reference(VehicleState(v=8.0), ref, waypoint_times(), waypoint_times())
