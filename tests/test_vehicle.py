@@ -239,9 +239,10 @@ def test_initial_state_from_history():
 
 
 def test_initial_speed_is_extrapolated_to_the_current_frame():
-    # braking at 4 m/s^2 from 10 m/s: the 0.5 s steps' mean speeds are the speeds at their
-    # midpoints, so the last step's 3 m (6 m/s at t - 0.25 s) means 5 m/s now
-    v_mid = np.array([9.0, 7.0, 5.0, 3.0]) + 3.0  # 12, 10, 8, 6 m/s
+    # braking at 4 m/s^2: the 0.5 s steps' mean speeds are the speeds at their midpoints,
+    # so the last step's 3 m (6 m/s at t - 0.25 s) means 5 m/s now; accelerating at
+    # 4 m/s^2 (the same steps reversed) is clipped to max_accel
+    v_mid = np.array([12.0, 10.0, 8.0, 6.0])
     hist = np.stack([np.zeros(4), v_mid * 0.5], axis=-1)
     assert math.isclose(estimate_initial_state(hist).v, 5.0)
     assert math.isclose(estimate_initial_state(hist[::-1]).v, 12.0 + 0.25 * LIM.max_accel)
