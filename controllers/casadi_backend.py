@@ -16,9 +16,13 @@ B-splines. Each step k has its own small window of ``spline_cells`` nodes
 (``spline_resolution`` apart) centred between the reference and the initial
 guess at that step; its node values are the cost-map samples at the step's
 time (``occplan.costmap.sdf_grid``, so the cost map's time rule applies
-as-is). Node values are used as the B-spline coefficients: a
-quasi-interpolant that reproduces linear functions, i.e. the SDF exactly where
-it is linear, and smooths its kinks. Coefficients and window origins are NLP
+as-is). The B-spline coefficients are those of the interpolating spline
+(:func:`interpolating_coefficients`): the spline passes through every node
+value, so it reproduces linear fields and keeps a ridge of the SDF (the
+medial line between two obstacles) at its height. Using the node values
+themselves as coefficients (a quasi-interpolant, until 18 Dec) lowered such a
+ridge by 0.15 - 0.3 m at 0.8 m spacing, so in a lane between two vehicles the
+NLP saw the path blocked and braked on a free road. Coefficients and window origins are NLP
 parameters, so the NLP is built once (in ``setup``) and a solve only changes
 numbers. Small per-step windows keep IPOPT's derivative work small: the
 reverse sweep through a B-spline node touches all of its coefficients.
@@ -39,6 +43,7 @@ import time
 
 import casadi as ca
 import numpy as np
+from scipy.ndimage import spline_filter
 
 from controllers.kernels import warm_up
 from controllers.lookup import DiscLookup
@@ -73,9 +78,9 @@ from controllers.vehicle import (
 )
 from occplan.errors import ConfigError
 
-# [m] added to the safety margin inside the NLP only: the spline of a convex obstacle's
-# SDF slightly overestimates it near corners (Jensen), and the reported slack uses the
-# bilinear map.
+# [m] added to the safety margin inside the NLP only: between its nodes the spline of the
+# SDF over- or undershoots the field slightly near its kinks, and the reported slack uses
+# the bilinear map.
 _NLP_MARGIN_PAD = 0.1
 _IPOPT_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 _IPOPT_STATUS = {
@@ -83,6 +88,27 @@ _IPOPT_STATUS = {
     "Maximum_WallTime_Exceeded": STATUS_TIME_LIMIT,
     "Maximum_CpuTime_Exceeded": STATUS_TIME_LIMIT,
 }
+
+
+# Extra nodes sampled beyond each side of a spline window before the interpolation
+# prefilter and dropped after it: the prefilter's boundary error decays by 0.268 per node.
+_PREFILTER_PAD = 4
+
+
+def interpolating_coefficients(values: np.ndarray, pad: int = _PREFILTER_PAD) -> np.ndarray:
+    """Cubic B-spline coefficients (W, cy, cx) whose spline interpolates ``values``.
+
+    values (W, cy + 2 pad, cx + 2 pad): node values of W windows sampled ``pad`` nodes
+    beyond each side (x index last). The prefilter (``scipy.ndimage.spline_filter``,
+    mirror boundary) runs on the padded windows, which are then cropped, so the
+    boundary condition's error reaches the kept nodes damped by 0.268 ** pad.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 3 or min(values.shape[1:]) <= 2 * pad:
+        raise ValueError(f"interpolating_coefficients: expected (W, H, W') windows larger "
+                         f"than 2 x pad = {2 * pad}, got {values.shape}")
+    coef = np.stack([spline_filter(v, order=3, mode="mirror") for v in values])
+    return coef[:, pad:coef.shape[1] - pad, pad:coef.shape[2] - pad] if pad else coef
 
 
 def _spline_pair(px, py, ox, oy, spacing, block, coef_a, coef_b, cells):
@@ -222,7 +248,7 @@ class CasadiController:
         Window of step k: centred on the midpoint of the mean disc centre of the reference
         pose and of the initial guess at that step, snapped to the node spacing.
         """
-        cfg, fp = self.config, self.footprint
+        cfg, fp, n = self.config, self.footprint, self.n
         cx, cy = self.cells
         spacing = float(cfg.casadi.spline_resolution)
         mid, mid_shift = float(np.mean(fp.offsets)), fp.shifts.mean(axis=0)  # mean disc centre
@@ -234,19 +260,23 @@ class CasadiController:
         center = 0.5 * (ref_c + guess_c)  # (N, 2)
         half = 0.5 * spacing * (np.asarray(self.cells) - 1)
         origin = np.round((center - half) / spacing) * spacing  # (N, 2)
-        a = np.arange(cx) * spacing
-        b = np.arange(cy) * spacing
-        # column-major (x index fastest), the order of ca.vec of a (cx, cy) SX matrix
+        pad = _PREFILTER_PAD
+        a = np.arange(-pad, cx + pad) * spacing
+        b = np.arange(-pad, cy + pad) * spacing
+        # x index fastest (column-major), the order of ca.vec of a (cx, cy) SX matrix
         nodes = np.stack(np.meshgrid(a, b, indexing="xy"), -1).reshape(-1, 2)
-        pts = origin[:, None, :] + nodes[None]  # (N, cx * cy, 2), x index fastest
+        pts = origin[:, None, :] + nodes[None]  # (N, padded nodes, 2), x index fastest
         # one fused lookup of both fields (the cost maps' time rule, bilinear; +sdf_clip
         # outside the map for the SDF, border extension for the off-road distance)
         key = (nodes.shape[0], id(pb.costmaps))
         if self._node_lookup is None or self._node_lookup[0] != key:
             times = np.repeat(cfg.step_times, nodes.shape[0])
             self._node_lookup = (key, DiscLookup(pb.costmaps, times), pb.costmaps)
-        vals = self._node_lookup[1].values(pts.reshape(-1, 2))  # (N * cx * cy, 2)
-        return np.concatenate([pb.ref.ravel(), vals[:, 0], vals[:, 1], origin.ravel(), [spacing]])
+        vals = self._node_lookup[1].values(pts.reshape(-1, 2))  # (N * padded nodes, 2)
+        shape = (n, cy + 2 * pad, cx + 2 * pad)
+        coef_sdf = interpolating_coefficients(vals[:, 0].reshape(shape)).ravel()
+        coef_off = interpolating_coefficients(vals[:, 1].reshape(shape)).ravel()
+        return np.concatenate([pb.ref.ravel(), coef_sdf, coef_off, origin.ravel(), [spacing]])
 
     def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
               warm_start: MPCResult | None = None) -> MPCResult:  # fmt: skip

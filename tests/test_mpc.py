@@ -386,6 +386,41 @@ def test_spline_reproduces_linear_fields_and_is_smooth():
     assert out1 == out2
 
 
+def test_interpolating_spline_keeps_the_sdf_ridge_between_two_obstacles():
+    import casadi as ca
+
+    from controllers.casadi_backend import _PREFILTER_PAD, _spline_pair, interpolating_coefficients
+
+    # an SDF ridge: two walls 4 m apart, the medial line at y = 2 m holds 2.0 m
+    cells, spacing, pad = (12, 12), 0.8, _PREFILTER_PAD
+    gy = spacing * np.arange(-pad, cells[1] + pad) - 2.8
+    gx = spacing * np.arange(-pad, cells[0] + pad)
+    nx_, ny_ = np.meshgrid(gx, gy, indexing="xy")  # (y, x): x index last
+    ridge = 2.0 - np.abs(ny_ - 2.0)
+    lin = 0.7 * nx_ - 1.3 * ny_ + 2.0
+    coef = interpolating_coefficients(np.stack([ridge, lin]))
+    assert coef.shape == (2, cells[1], cells[0])
+    px, py = ca.MX.sym("px"), ca.MX.sym("py")
+    c1, c2 = ca.MX.sym("c1", coef[0].size), ca.MX.sym("c2", coef[1].size)
+    a, b = _spline_pair(px, py, 0.0, -2.8, spacing, 0, c1, c2, cells)
+    f = ca.Function("f", [px, py, c1, c2], [a, b])
+    rng = np.random.default_rng(1)
+    for i, j in zip(rng.integers(1, cells[0] - 1, 20), rng.integers(1, cells[1] - 1, 20),
+                    strict=True):  # fmt: skip
+        x, y = spacing * i, spacing * j - 2.8
+        va, vb = (float(v) for v in f(x, y, coef[0].ravel(), coef[1].ravel()))
+        assert abs(va - (2.0 - abs(y - 2.0))) < 1e-3  # node values are reproduced
+        assert abs(vb - (0.7 * x - 1.3 * y + 2.0)) < 1e-3
+    # on the ridge line (a node row: y = 2.0 m) the spline keeps the ridge's 2.0 m; the
+    # node values used as coefficients (the quasi-interpolant) lowered it by 0.27 m
+    top = float(f(4.0, 2.0, coef[0].ravel(), coef[1].ravel())[0])
+    raw = ridge[pad:-pad, pad:-pad].ravel()
+    quasi = float(f(4.0, 2.0, raw, coef[1].ravel())[0])
+    assert abs(top - 2.0) < 1e-3 and quasi < 1.8
+    with pytest.raises(ValueError):
+        interpolating_coefficients(np.zeros((1, 8, 8)))
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_uses_the_map_of_each_step_time(controllers, backend):
     # a car sits on the path at x 18..22 m for the first second, then has moved off the
