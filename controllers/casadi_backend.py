@@ -43,7 +43,7 @@ import time
 
 import casadi as ca
 import numpy as np
-from scipy.ndimage import spline_filter
+from scipy.ndimage import spline_filter1d
 
 from controllers.kernels import warm_up
 from controllers.lookup import DiscLookup
@@ -99,16 +99,18 @@ def interpolating_coefficients(values: np.ndarray, pad: int = _PREFILTER_PAD) ->
     """Cubic B-spline coefficients (W, cy, cx) whose spline interpolates ``values``.
 
     values (W, cy + 2 pad, cx + 2 pad): node values of W windows sampled ``pad`` nodes
-    beyond each side (x index last). The prefilter (``scipy.ndimage.spline_filter``,
-    mirror boundary) runs on the padded windows, which are then cropped, so the
-    boundary condition's error reaches the kept nodes damped by 0.268 ** pad.
+    beyond each side (x index last). The separable prefilter (``scipy.ndimage.
+    spline_filter1d`` along both window axes, mirror boundary) runs on the padded
+    windows, which are then cropped, so the boundary condition's error reaches the kept
+    nodes damped by 0.268 ** pad.
     """
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 3 or min(values.shape[1:]) <= 2 * pad:
         raise ValueError(f"interpolating_coefficients: expected (W, H, W') windows larger "
                          f"than 2 x pad = {2 * pad}, got {values.shape}")
-    coef = np.stack([spline_filter(v, order=3, mode="mirror") for v in values])
-    return coef[:, pad:coef.shape[1] - pad, pad:coef.shape[2] - pad] if pad else coef
+    coef = spline_filter1d(values, order=3, axis=1, mode="mirror")
+    coef = spline_filter1d(coef, order=3, axis=2, mode="mirror")
+    return coef[:, pad:coef.shape[1] - pad, pad:coef.shape[2] - pad]
 
 
 def _spline_pair(px, py, ox, oy, spacing, block, coef_a, coef_b, cells):
@@ -273,10 +275,10 @@ class CasadiController:
             times = np.repeat(cfg.step_times, nodes.shape[0])
             self._node_lookup = (key, DiscLookup(pb.costmaps, times), pb.costmaps)
         vals = self._node_lookup[1].values(pts.reshape(-1, 2))  # (N * padded nodes, 2)
-        shape = (n, cy + 2 * pad, cx + 2 * pad)
-        coef_sdf = interpolating_coefficients(vals[:, 0].reshape(shape)).ravel()
-        coef_off = interpolating_coefficients(vals[:, 1].reshape(shape)).ravel()
-        return np.concatenate([pb.ref.ravel(), coef_sdf, coef_off, origin.ravel(), [spacing]])
+        # both fields' windows in one prefilter call: SDF windows first, then off-road
+        windows = vals.T.reshape(2 * n, cy + 2 * pad, cx + 2 * pad)
+        coef = interpolating_coefficients(windows).ravel()  # = [SDF coefs, off-road coefs]
+        return np.concatenate([pb.ref.ravel(), coef, origin.ravel(), [spacing]])
 
     def solve(self, initial_state: VehicleState, reference: np.ndarray, costmaps,
               warm_start: MPCResult | None = None) -> MPCResult:  # fmt: skip
