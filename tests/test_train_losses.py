@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from worldmodel.train.losses import lovasz_softmax, tokenizer_loss, worldmodel_loss
+from worldmodel.train.losses import (
+    descending_order,
+    lovasz_softmax,
+    tokenizer_loss,
+    worldmodel_loss,
+)
 
 
 def jaccard_loss_of_set(fg: list[int], mispredicted: set[int]) -> float:
@@ -67,6 +72,59 @@ def test_lovasz_matches_set_brute_force(seed):
         per_class.append(lovasz_extension_brute(errors, fg))
     expected = sum(per_class) / len(per_class)
     assert lovasz_softmax(probs, labels).item() == pytest.approx(expected, abs=1e-6)
+
+
+def test_descending_order_sorts_rows_like_torch():
+    gen = torch.Generator().manual_seed(0)
+    values = torch.rand(3, 200, generator=gen)  # distinct almost surely
+    expected = torch.sort(values, dim=1, descending=True).indices
+    assert torch.equal(descending_order(values), expected)
+    ties = torch.tensor([[0.5, 0.9, 0.5, 0.1, 0.9]])
+    order = descending_order(ties)
+    assert order.dtype == torch.long
+    assert sorted(order[0].tolist()) == list(range(5))
+    picked = ties[0, order[0]]
+    assert torch.all(picked[:-1] >= picked[1:])
+
+
+def test_lovasz_with_tied_errors_matches_brute_force():
+    # Quantised probabilities make many equal errors: whatever order the sort gives
+    # them, a block of equal errors contributes the same amount.
+    gen = torch.Generator().manual_seed(5)
+    probs = (torch.rand(1, 2, 12, generator=gen) * 4).round() / 4
+    probs = torch.cat([probs[:, :1], 1 - probs[:, :1]], dim=1)  # (B=1, C=2, P=12)
+    labels = torch.randint(0, 2, (1, 12), generator=gen)
+    per_class = []
+    for c in range(2):
+        fg = [int(v == c) for v in labels[0].tolist()]
+        errors = [abs(f - p) for f, p in zip(fg, probs[0, c].tolist(), strict=True)]
+        per_class.append(lovasz_extension_brute(errors, fg))
+    expected = sum(per_class) / 2
+    assert lovasz_softmax(probs, labels).item() == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "classes_last"])
+def test_tokenizer_loss_voxel_draw_uses_whole_grid_probabilities(layout):
+    # The Lovasz voxels' softmax is taken after the draw; it must equal the whole
+    # grid's softmax at those voxels, for the decoder's classes-last layout too.
+    gen = torch.Generator().manual_seed(1)
+    logits = torch.randn(2, 5, 6, 6, 3, generator=gen)
+    if layout == "classes_last":
+        logits = logits.permute(0, 2, 3, 4, 1).contiguous().permute(0, 4, 1, 2, 3)
+    occ = torch.randint(0, 5, (2, 6, 6, 3), generator=gen)
+    weights = torch.linspace(0.5, 2.0, 5)
+    _, parts = tokenizer_loss(logits, occ, torch.tensor(0.0), 1.0, 1.0, 1.0,
+                              lovasz_max_voxels=40,
+                              generator=torch.Generator().manual_seed(7),
+                              class_weights=weights)
+    draw = torch.Generator().manual_seed(7)
+    pick = torch.stack([torch.randperm(108, generator=draw)[:40] for _ in range(2)])
+    probs = logits.softmax(dim=1).reshape(2, 5, -1)
+    expected = lovasz_softmax(torch.gather(probs, 2, pick[:, None, :].expand(-1, 5, -1)),
+                              torch.gather(occ.reshape(2, -1), 1, pick))
+    assert parts["lovasz"].item() == pytest.approx(expected.item(), abs=1e-6)
+    ce = torch.nn.functional.cross_entropy(logits, occ, weight=weights)
+    assert parts["ce"].item() == pytest.approx(ce.item(), rel=1e-6)
 
 
 def test_lovasz_is_tight_on_hard_predictions():
