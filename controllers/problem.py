@@ -428,6 +428,34 @@ def initial_start_blocked(problem: Problem) -> bool:
     return bool(np.min(problem._lookup.values(centers)[:, 0]) < 0.0)
 
 
+def _fallback_plan(problem: Problem, status: str,
+                   iterate: tuple[np.ndarray, np.ndarray] | None
+                   ) -> tuple[np.ndarray, np.ndarray, str]:  # fmt: skip
+    """The fallback when the solver's result is not usable as it is.
+
+    A blocked start brakes. Otherwise the tracked reference if it is free of
+    conflict; if it is not, the cheapest by the MPC's own cost (whose L1 slack
+    penalty prices the conflict) of the braking plan and, when the solver gave a
+    finite one, its last iterate (saturated, re-simulated) in conflict too: in a
+    corridor narrower than the margin every plan is, and braking to a stop there
+    only trades the conflict for a large tracking cost.
+    Returns (states (N+1, 5), controls (N, 2), fallback name).
+    """
+    if status == STATUS_INFEASIBLE_START:
+        states, controls = track_reference(problem, braking=True)
+        return states, controls, FALLBACK_REFERENCE_BRAKING
+    states, controls = track_reference(problem)
+    if evaluate_cost(problem, states, controls)[1] <= SLACK_TOLERANCE:
+        return states, controls, FALLBACK_REFERENCE_TRACKING
+    states, controls = track_reference(problem, braking=True)
+    if iterate is None:
+        return states, controls, FALLBACK_REFERENCE_BRAKING
+    braking_cost = sum(evaluate_cost(problem, states, controls)[0].values())
+    if sum(evaluate_cost(problem, *iterate)[0].values()) < braking_cost:
+        return iterate[0], iterate[1], FALLBACK_LAST_ITERATE
+    return states, controls, FALLBACK_REFERENCE_BRAKING
+
+
 def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,
              t_start: float, candidate_ok: bool, states: np.ndarray | None = None
              ) -> MPCResult:  # fmt: skip
@@ -435,11 +463,14 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
 
     The controls are saturated and re-simulated (so states always follow the
     model and the limits). If the status is not ``solved``: the solver's last
-    iterate is used when ``candidate_ok`` (it was feasible: finite, zero slack);
-    otherwise the reference is tracked by forward simulation, with braking when
-    the tracked plan would violate the clearance constraint
-    (``reference_tracking`` / ``reference_braking``). Any plan whose slack exceeds
-    ``brake_above_slack`` is replaced by the braking plan (``reference_braking``).
+    iterate is used when ``candidate_ok`` and it has zero slack; otherwise the
+    reference tracked by forward simulation when that has zero slack
+    (``reference_tracking``); otherwise the cheaper by the MPC's cost of the
+    braking plan (``reference_braking``) and the last iterate
+    (``last_feasible_iterate``: feasible means within the vehicle limits; its
+    ``slack_max`` says it is in conflict): :func:`_fallback_plan`. A blocked start
+    brakes. Any plan whose slack exceeds ``brake_above_slack`` is replaced by the
+    braking plan.
     ``states``: the roll-out of ``controls`` when they come out of
     :func:`saturate_controls` already (skips a second saturation).
     """
@@ -451,6 +482,7 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
         controls, states = saturate_controls(problem.x0, controls, cfg.dt, cfg.limits)
     if states is not None and not np.all(np.isfinite(states)):
         states = None
+    saved_states = states
     if status != STATUS_SOLVED:
         if states is not None and candidate_ok:
             terms, slack_max = evaluate_cost(problem, states, controls)
@@ -461,15 +493,8 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
         else:
             states = None
     if states is None:
-        states, controls = track_reference(problem, braking=status == STATUS_INFEASIBLE_START)
-        fallback = FALLBACK_REFERENCE_TRACKING
-        if status != STATUS_INFEASIBLE_START:
-            _, slack_max = evaluate_cost(problem, states, controls)
-            if slack_max > SLACK_TOLERANCE:
-                states, controls = track_reference(problem, braking=True)
-                fallback = FALLBACK_REFERENCE_BRAKING
-        else:
-            fallback = FALLBACK_REFERENCE_BRAKING
+        iterate = (saved_states, controls) if candidate_ok and saved_states is not None else None
+        states, controls, fallback = _fallback_plan(problem, status, iterate)
     terms, slack_max = evaluate_cost(problem, states, controls)
     if slack_max > cfg.brake_above_slack and fallback != FALLBACK_REFERENCE_BRAKING:
         states, controls = track_reference(problem, braking=True)

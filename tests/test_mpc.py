@@ -249,6 +249,26 @@ def test_zero_iterations_forces_the_fallback(free_maps, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_unfinished_solve_in_a_corridor_does_not_stop(backend):
+    # Parked cars on both sides leave a lane narrower than disc radius + margin on each
+    # side: every plan, the reference too, is in conflict. An unfinished solve's last
+    # iterate is then cheaper than braking to a stop (the cost's slack penalty prices
+    # the conflict), so the car keeps driving along the lane.
+    ctrl = build_controller(CFG, backend)
+    half_gap = ctrl.footprint.radius + CFG.safety_margin - 0.05  # [m] centre line to a car
+    maps = make_maps([(-10.0, 40.0, half_gap, half_gap + 2.0),
+                      (-10.0, 40.0, -half_gap - 2.0, -half_gap)])
+    x0 = VehicleState(v=6.0)
+    res = build_controller(with_solver_options(CFG, max_iterations=1), backend).solve(
+        x0, straight_reference(6.0), maps)
+    check_plan(res, x0)
+    assert not res.success and res.slack_max > 0.0
+    assert res.fallback == FALLBACK_LAST_ITERATE
+    # braking at 6 m/s^2 would stop within 3 m; the plan follows the lane
+    assert res.waypoints[-1, 0] > 12.0 and abs(res.waypoints[-1, 1]) < 0.3
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_start_inside_an_obstacle_brakes(controllers, backend):
     maps = make_maps([(-1.0, 3.0, -1.0, 1.0)])  # a car where the ego stands
     x0 = VehicleState(v=5.0)
