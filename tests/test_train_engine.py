@@ -252,3 +252,20 @@ def test_codebook_data_init_and_dead_code_reset():
     before = book.clone()
     objective._upkeep(z)  # no upkeep outside training
     assert torch.equal(before, book)
+
+
+def test_train_recipes_parse_and_the_8k_variant_changes_only_tokenizer_steps():
+    # MODEL_CARD.md: tiny-synth-8k.yaml is the shipped recipe with 8000 tokenizer steps
+    import dataclasses
+    from pathlib import Path
+
+    from worldmodel.train.config import load_train_config
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "train"
+    shipped = load_train_config(root / "tiny-synth.yaml")
+    longer = load_train_config(root / "tiny-synth-8k.yaml")
+    load_train_config(root / "occworld.yaml")
+    assert (shipped.tokenizer.loop.max_steps, longer.tokenizer.loop.max_steps) == (2500, 8000)
+    loop = dataclasses.replace(longer.tokenizer.loop, max_steps=2500)
+    assert dataclasses.replace(longer, tokenizer=dataclasses.replace(longer.tokenizer, loop=loop)) \
+        == shipped
