@@ -431,29 +431,34 @@ def initial_start_blocked(problem: Problem) -> bool:
 def _fallback_plan(problem: Problem, status: str,
                    iterate: tuple[np.ndarray, np.ndarray] | None
                    ) -> tuple[np.ndarray, np.ndarray, str]:  # fmt: skip
-    """The fallback when the solver's result is not usable as it is.
+    """The documented fallback order for a result that is not usable as it is.
 
-    A blocked start brakes. Otherwise the tracked reference if it is free of
-    conflict; if it is not, the cheapest by the MPC's own cost (whose L1 slack
-    penalty prices the conflict) of the braking plan and, when the solver gave a
-    finite one, its last iterate (saturated, re-simulated) in conflict too: in a
-    corridor narrower than the margin every plan is, and braking to a stop there
-    only trades the conflict for a large tracking cost.
+    ``iterate``: the solver's last iterate (states, controls), saturated and
+    re-simulated, or None. It is returned if free of conflict; else a blocked
+    start brakes; else the tracked reference if free of conflict; else the
+    cheapest by the MPC's own cost (whose L1 slack penalty prices the conflict)
+    of the braking plan and the iterate in conflict: in a corridor narrower than
+    the margin every plan is, and braking to a stop there only trades the
+    conflict for a large tracking cost.
     Returns (states (N+1, 5), controls (N, 2), fallback name).
     """
+    iterate_cost = None
+    if iterate is not None:
+        terms, slack_max = evaluate_cost(problem, *iterate)
+        if slack_max <= SLACK_TOLERANCE:
+            return iterate[0], iterate[1], FALLBACK_LAST_ITERATE
+        iterate_cost = sum(terms.values())
     if status == STATUS_INFEASIBLE_START:
         states, controls = track_reference(problem, braking=True)
         return states, controls, FALLBACK_REFERENCE_BRAKING
-    states, controls = track_reference(problem)
-    if evaluate_cost(problem, states, controls)[1] <= SLACK_TOLERANCE:
-        return states, controls, FALLBACK_REFERENCE_TRACKING
-    states, controls = track_reference(problem, braking=True)
-    if iterate is None:
-        return states, controls, FALLBACK_REFERENCE_BRAKING
-    braking_cost = sum(evaluate_cost(problem, states, controls)[0].values())
-    if sum(evaluate_cost(problem, *iterate)[0].values()) < braking_cost:
+    tracking = track_reference(problem)
+    if evaluate_cost(problem, *tracking)[1] <= SLACK_TOLERANCE:
+        return tracking[0], tracking[1], FALLBACK_REFERENCE_TRACKING
+    braking = track_reference(problem, braking=True)
+    braking_cost = sum(evaluate_cost(problem, *braking)[0].values())
+    if iterate_cost is not None and iterate_cost < braking_cost:
         return iterate[0], iterate[1], FALLBACK_LAST_ITERATE
-    return states, controls, FALLBACK_REFERENCE_BRAKING
+    return braking[0], braking[1], FALLBACK_REFERENCE_BRAKING
 
 
 def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,
@@ -462,15 +467,15 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
     """Turn a back end's controls into a checked MPCResult, with the documented fallback.
 
     The controls are saturated and re-simulated (so states always follow the
-    model and the limits). If the status is not ``solved``: the solver's last
-    iterate is used when ``candidate_ok`` and it has zero slack; otherwise the
-    reference tracked by forward simulation when that has zero slack
-    (``reference_tracking``); otherwise the cheaper by the MPC's cost of the
-    braking plan (``reference_braking``) and the last iterate
-    (``last_feasible_iterate``: feasible means within the vehicle limits; its
-    ``slack_max`` says it is in conflict): :func:`_fallback_plan`. A blocked start
-    brakes. Any plan whose slack exceeds ``brake_above_slack`` is replaced by the
-    braking plan.
+    model and the limits). If the status is not ``solved`` (or the controls are
+    not finite), :func:`_fallback_plan` picks the plan: the solver's last iterate
+    when ``candidate_ok`` and it has zero slack (``last_feasible_iterate``:
+    feasible means within the vehicle limits; ``slack_max`` says whether it is in
+    conflict); a blocked start brakes; the reference tracked by forward simulation
+    when that has zero slack (``reference_tracking``); otherwise the cheaper by the
+    MPC's cost of the braking plan (``reference_braking``) and the last iterate.
+    Any plan whose slack exceeds ``brake_above_slack`` is replaced by the braking
+    plan.
     ``states``: the roll-out of ``controls`` when they come out of
     :func:`saturate_controls` already (skips a second saturation).
     """
@@ -482,18 +487,8 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
         controls, states = saturate_controls(problem.x0, controls, cfg.dt, cfg.limits)
     if states is not None and not np.all(np.isfinite(states)):
         states = None
-    saved_states = states
-    if status != STATUS_SOLVED:
-        if states is not None and candidate_ok:
-            terms, slack_max = evaluate_cost(problem, states, controls)
-            if slack_max <= SLACK_TOLERANCE:
-                fallback = FALLBACK_LAST_ITERATE
-            else:
-                states = None
-        else:
-            states = None
-    if states is None:
-        iterate = (saved_states, controls) if candidate_ok and saved_states is not None else None
+    if status != STATUS_SOLVED or states is None:
+        iterate = (states, controls) if states is not None and candidate_ok else None
         states, controls, fallback = _fallback_plan(problem, status, iterate)
     terms, slack_max = evaluate_cost(problem, states, controls)
     if slack_max > cfg.brake_above_slack and fallback != FALLBACK_REFERENCE_BRAKING:
