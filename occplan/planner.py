@@ -57,7 +57,8 @@ from occplan.constants import (
     NUM_FUTURE,
     NUM_HISTORY,
 )
-from occplan.costmap import CostMapConfig, CostMaps, build_costmaps
+from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
+from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from worldmodel import Forecaster, load_checkpoint
@@ -150,6 +151,9 @@ class PlannerConfig:
     costmap: CostMapConfig = field(
         default_factory=lambda: CostMapConfig(sdf_clip=PLANNING_SDF_CLIP))
     """Cost-map construction (class grouping, grid, time rule; SDF clip PLANNING_SDF_CLIP)."""
+    forecast_gate: ForecastGateConfig = field(default_factory=ForecastGateConfig)
+    """Drop forecast obstacles that no object observed in the last two history frames
+    could reach (:mod:`occplan.costmap.gating`; the ``forecast`` source only)."""
     mode_margin: float = 1.0
     """[m] clearance below which a disc is penalised when modes are scored by cost."""
     mode_offroad_weight: float = 1.0
@@ -211,6 +215,21 @@ def poses_from_waypoints(traj_lidar: np.ndarray, lidar2ego: np.ndarray) -> np.nd
     poses[:, :2, :2] = planar[:, :2, :2]
     poses[:, :2, 3] = planar[:, :2, 2]
     return poses
+
+
+def previous_frame_pose(history_disp: np.ndarray, yaw_change: float | None,
+                        lidar2ego: np.ndarray) -> np.ndarray:  # fmt: skip
+    """(4, 4) T_ego_now <- ego_prev of the previous history frame, from the displacement into
+    the current frame (history_disp[-1], current lidar frame [m]) and the heading change
+    over that step ``yaw_change`` [rad] (None: 0, a straight step)."""
+    yaw = 0.0 if yaw_change is None else float(yaw_change)
+    if not np.isfinite(yaw):
+        raise DataError(f"yaw_change must be finite, got {yaw_change}")
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    lidar_prev = np.eye(4)  # T_lidar_now <- lidar_prev
+    lidar_prev[:2, :2] = [[c, -s], [s, c]]
+    lidar_prev[:2, 3] = -np.asarray(history_disp, dtype=np.float64)[-1]
+    return lidar2ego @ lidar_prev @ np.linalg.inv(lidar2ego)
 
 
 def constant_velocity_lidar(history_disp: np.ndarray, steps: int = NUM_FUTURE) -> np.ndarray:
@@ -321,7 +340,8 @@ class Planner:
         history_command: (5, 3) commands of the history frames (default: ``command`` tiled).
         occupancy: cost-map source; ``gt`` needs ``future_occ`` (6, X, Y, Z) and
             ``future_poses`` (6, 4, 4) T_ego_now <- ego_k.
-        yaw_change: [rad] heading change over the last history step (initial steering).
+        yaw_change: [rad] heading change over the last history step (the initial steering,
+            and the previous frame's pose for the forecast gate; None: 0).
         learned_modes_lidar: (3, 6, 2) precomputed learned plans and
         forecast_occ: (6, X, Y, Z) the precomputed forecast: with the plans, the world model
             is not run again (the evaluator forecasts once per sample for all sources).
@@ -347,8 +367,9 @@ class Planner:
         # The mode the cost maps are warped with (forecast): the command's, else the default.
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
         t1 = time.perf_counter()
+        previous = (occ_hist[-2], previous_frame_pose(disp, yaw_change, self.lidar2ego))
         costmaps = self.costmaps_for(occupancy, occ_hist[-1], forecast_occ, modes[default_mode],
-                                     future_occ, future_poses)  # fmt: skip
+                                     future_occ, future_poses, previous=previous)  # fmt: skip
         timings["costmaps"] = time.perf_counter() - t1
 
         t2 = time.perf_counter()
@@ -404,10 +425,15 @@ class Planner:
 
     def costmaps_for(self, occupancy: str, current_occ: np.ndarray,
                      forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray,
-                     future_occ: np.ndarray | None, future_poses: np.ndarray | None
+                     future_occ: np.ndarray | None, future_poses: np.ndarray | None,
+                     previous: tuple[np.ndarray, np.ndarray] | None = None
                      ) -> CostMaps:  # fmt: skip
         """Cost maps of one occupancy source in the planning frame: the observed current
         frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
+
+        previous: (occupancy (X, Y, Z), pose T_ego_now <- ego_prev (4, 4)) of the previous
+        history frame (:func:`previous_frame_pose`): the forecast gate's motion evidence,
+        needed for ``forecast`` while ``config.forecast_gate.enabled``.
 
         The observed frame serves the MPC steps before 0.25 s (nearest time rule): without
         it those steps would be judged on the 0.5 s map, and a forecast that smears an
@@ -435,7 +461,33 @@ class Planner:
                             f"got {got}")  # fmt: skip
         occ = np.concatenate([current_occ[None], future], axis=0)
         poses = np.concatenate([np.eye(4)[None], poses], axis=0)
-        return build_costmaps(occ, poses, self.config.costmap, times)
+        keep = None
+        if occupancy == "forecast" and self.config.forecast_gate.enabled:
+            keep = self.forecast_keep(current_occ, previous, times)
+        return build_costmaps(occ, poses, self.config.costmap, times, obstacle_keep=keep)
+
+    def forecast_keep(self, current_occ: np.ndarray, previous, times: np.ndarray) -> np.ndarray:
+        """(K, H, W) bool: where forecast obstacles may stay at times (K,) [s]
+        (:func:`occplan.costmap.gating.reachable_mask` on the observed current and previous
+        frames' obstacle masks, planning frame)."""
+        if previous is None:
+            raise DataError("costmaps_for('forecast'): the forecast gate needs the previous "
+                            "history frame: pass previous=(occ (X, Y, Z), T_now_prev (4, 4)), "
+                            "or disable PlannerConfig.forecast_gate")  # fmt: skip
+        prev_occ, prev_pose = previous
+        prev_occ, prev_pose = np.asarray(prev_occ), np.asarray(prev_pose, dtype=np.float64)
+        if prev_occ.shape != current_occ.shape or prev_occ.dtype != current_occ.dtype:
+            raise DataError(f"costmaps_for: previous occupancy {prev_occ.dtype} "
+                            f"{prev_occ.shape} differs from the current frame's "
+                            f"{current_occ.dtype} {current_occ.shape}")  # fmt: skip
+        if prev_pose.shape != (4, 4) or not np.all(np.isfinite(prev_pose)):
+            raise DataError(f"costmaps_for: previous pose must be a finite (4, 4) T_now_prev, "
+                            f"got {prev_pose.shape}")  # fmt: skip
+        cfg = self.config.costmap
+        codes = padded_bev_codes(np.stack([prev_occ, current_occ]), cfg)
+        observed, _ = warp_bev(codes, np.stack([prev_pose, np.eye(4)]), cfg)  # (2, H, W)
+        return reachable_mask(times, observed[1], observed[0], self.config.forecast_gate,
+                              cfg.resolution)  # fmt: skip
 
     def mode_costs(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> np.ndarray:
         """(3,) score of each mode plan on the cost maps (module docstring)."""

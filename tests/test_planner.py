@@ -122,8 +122,11 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
     on the observed current frame for the first MPC steps: no infeasible start, no
     braking fallback; the object still costs the plan (the MPC sees it from 0.25 s)."""
     from occplan.constants import CAR, FREE, GRID_SHAPE
+    from occplan.costmap.gating import ForecastGateConfig
 
-    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
+    # without the gate: no observed object could reach the ego, so it would drop the smear
+    ungated = PlannerConfig(forecast_gate=ForecastGateConfig(enabled=False))
+    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())), ungated)
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()
     forecast[:, 95:105, 97:103, 3:6] = CAR  # 4 m x 2.4 m around the lidar origin

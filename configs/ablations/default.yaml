@@ -30,6 +30,10 @@ variants:
   - name: no-protocol-box       # keep only the car's own footprint clear, not the published box
     controllers: [learned, osqp, casadi]
     mpc: {protocol_box: false}
+  - name: no-forecast-gate      # forecast obstacles no observed object could reach stay in
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {forecast_gate: {enabled: false}}
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}

@@ -19,6 +19,8 @@ Pipeline (all vectorised over the K frames):
    Nearest-neighbour resampling can shift a boundary by up to half a cell diagonal
    (0.28 m at 0.4 m) and, under rotation, drop or duplicate single cells of
    one-cell-thin structures; the MPC's clearance margin should cover this.
+   Optionally the obstacle masks are cut to ``obstacle_keep`` (the forecast gate:
+   :mod:`occplan.costmap.gating`).
 3. **Fields** (:mod:`occplan.costmap.distance`): the obstacle SDF and the off-road
    distance of every map (compiled uint8 passes), then their gradients.
 """
@@ -48,6 +50,7 @@ def build_costmaps(
     poses: np.ndarray,
     config: CostMapConfig,
     times: np.ndarray | None = None,
+    obstacle_keep: np.ndarray | None = None,
 ) -> CostMaps:
     """Cost maps in the planning frame from K occupancy frames.
 
@@ -60,6 +63,9 @@ def build_costmaps(
         config: class grouping, height band, output grid, time rule, SDF clip.
         times: (K,) [s] time of each frame after the current one, strictly
             increasing; default 0.5 s * (1 .. K).
+        obstacle_keep: (K, H, W) bool on the output grid: obstacle cells outside it are
+            dropped before the distance fields (the forecast gate,
+            :func:`occplan.costmap.gating.reachable_mask`); default: keep all.
 
     Returns:
         :class:`CostMaps` with obstacle / drivable masks, SDF, off-road distance and
@@ -78,6 +84,12 @@ def build_costmaps(
     masks, fields, grads = _carve([((2, k, h, w), np.bool_), ((2 * k, h, w), np.float32),
                                    ((2 * k, h, w, 2), np.float32)])  # fmt: skip
     obstacle, drivable = warp_bev(padded_bev_codes(occ, config), poses, config, out=masks)
+    if obstacle_keep is not None:
+        keep = np.asarray(obstacle_keep)
+        if keep.dtype != np.bool_ or keep.shape != obstacle.shape:
+            raise DataError(f"build_costmaps: obstacle_keep must be {obstacle.shape} bool, got "
+                            f"{keep.dtype} {keep.shape}")  # fmt: skip
+        obstacle &= keep
     signed_distance(masks.reshape(2 * k, h, w), config.resolution, config.sdf_clip, out=fields)
     grid_gradient(fields, config.resolution, out=grads)
     return CostMaps._built(

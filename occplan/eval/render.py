@@ -43,7 +43,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
                           source: str | None = None) -> list[Path]:  # fmt: skip
     """Render the BEV figure, the GIF and the forecast strip of one evaluated sample."""
     from occplan.eval.runner import SampleEvaluator, open_dataset
-    from occplan.planner import history_commands
+    from occplan.planner import history_commands, history_yaw_change, previous_frame_pose
     from occplan.viz import SampleView, TrajectoryView, render_forecast_strip, render_gif
     from occplan.viz import render_sample as render_bev
 
@@ -63,8 +63,11 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
                                         np.asarray(sample.history_disp, np.float64), hist_cmd)
     source = source or settings.occupancy[0]
     mode = int(np.argmax(cmd)) if cmd is not None else 2
-    maps = base.costmaps_for(source, np.asarray(sample.history_occ)[-1], forecast_occ, modes[mode],
-                             sample.future_occ, sample.future_poses)  # fmt: skip
+    occ_hist = np.asarray(sample.history_occ)
+    previous = (occ_hist[-2], previous_frame_pose(sample.history_disp, history_yaw_change(sample),
+                                                  base.lidar2ego))  # fmt: skip
+    maps = base.costmaps_for(source, occ_hist[-1], forecast_occ, modes[mode],
+                             sample.future_occ, sample.future_poses, previous=previous)  # fmt: skip
     trajs = []
     for name, row in record.rows.items():
         controller, _, src = name.partition("/")

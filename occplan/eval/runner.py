@@ -51,6 +51,7 @@ from occplan.planner import (
     history_commands,
     history_yaw_change,
     make_controller,
+    previous_frame_pose,
     resolve_checkpoint,
 )
 
@@ -137,6 +138,7 @@ class SampleEvaluator:
         timings = {"forecast": time.perf_counter() - t0}
         default_mode = int(np.argmax(cmd)) if cmd is not None else 2
         yaw_change = history_yaw_change(sample)
+        previous = (occ_hist[-2], previous_frame_pose(disp, yaw_change, self.base.lidar2ego))
         rows: dict[str, RowRecord] = {}
         if "learned" in s.controllers and s.use_command:
             rows["learned"] = RowRecord(modes[default_mode], selected_mode=default_mode)
@@ -144,7 +146,8 @@ class SampleEvaluator:
         for src in s.occupancy:
             t1 = time.perf_counter()
             maps = self.base.costmaps_for(src, occ_hist[-1], forecast_occ, modes[default_mode],
-                                          sample.future_occ, sample.future_poses)  # fmt: skip
+                                          sample.future_occ, sample.future_poses,
+                                          previous=previous)  # fmt: skip
             mode = default_mode if s.use_command else self.base.select_mode(modes, maps)
             t_maps += time.perf_counter() - t1
             if "learned" in s.controllers and not s.use_command:
