@@ -121,6 +121,31 @@ def test_cli_bad_inputs_fail_with_one_line(synthetic_data, micro_checkpoint, tmp
     assert len(err) == 1 and "bad.pkl" in err[0]
 
 
+def test_cli_planner_config_reaches_the_planner(synthetic_data, micro_checkpoint, tmp_path,
+                                                capsys):  # fmt: skip
+    """--planner-config: a bad key fails before any output with one line naming it; a good one
+    is recorded in the settings and turns the forecast gate off in the evaluator's planners."""
+    from occplan.eval.render import load_settings
+    from occplan.eval.runner import SampleEvaluator
+
+    base = ["eval", "--data-root", str(synthetic_data.data_root), "--infos",
+            str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),
+            "--max-samples", "1", "--controllers", "learned,osqp", "--occupancy", "forecast",
+            "--no-plots", "--threads", "1"]  # fmt: skip
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("forecast_gate: {max_sped: 3.0}\n")
+    assert main(base + ["--out", str(tmp_path / "o1"), "--planner-config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "max_sped" in err[0]
+    assert not (tmp_path / "o1").exists()
+    off = tmp_path / "off.yaml"
+    off.write_text("forecast_gate: {enabled: false}\n")
+    assert main(base + ["--out", str(tmp_path / "o2"), "--planner-config", str(off)]) == 0
+    settings = load_settings(tmp_path / "o2")
+    assert settings.planner_overrides == {"forecast_gate": {"enabled": False}}
+    assert not SampleEvaluator(settings).base.config.forecast_gate.enabled
+
+
 def test_demo_quick_mode(micro_checkpoint, tmp_path, capsys):
     rc = main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--checkpoint",
                str(micro_checkpoint)])  # fmt: skip

@@ -47,6 +47,8 @@ def register(sub) -> None:
                    help="withhold the driving command: the planner picks its mode by cost")
     p.add_argument("--mpc-config", default=None, help=f"YAML of MPCConfig overrides "
                    f"(backends: {', '.join(MPC_BACKENDS)})")  # fmt: skip
+    p.add_argument("--planner-config", default=None, help="YAML of PlannerConfig overrides, "
+                   "e.g. 'forecast_gate: {enabled: false}' or 'costmap: {time_rule: union}'")
     p.add_argument("--out", required=True, help="results directory (resumable)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
@@ -66,11 +68,12 @@ def settings_from_args(args):
     from occplan.eval.runner import EvalSettings
 
     overrides = load_yaml(args.mpc_config) if getattr(args, "mpc_config", None) else {}
+    planner = load_yaml(args.planner_config) if getattr(args, "planner_config", None) else {}
     return EvalSettings(
         data_root=str(args.data_root), infos=str(args.infos), checkpoint=str(args.checkpoint),
         protocol=args.protocol, controllers=tuple(args.controllers),
         occupancy=tuple(args.occupancy), use_command=not args.no_command,
-        max_samples=args.max_samples, mpc_overrides=overrides,
+        max_samples=args.max_samples, mpc_overrides=overrides, planner_overrides=planner,
     )  # fmt: skip
 
 

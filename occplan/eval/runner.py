@@ -106,23 +106,28 @@ class EvalSettings:
         return rows + list(BASELINES)
 
 
+def configs_of(settings: EvalSettings):
+    """(PlannerConfig, MPCConfig) of an evaluation: the planner's defaults, the protocol's
+    trajectory rule, then the settings' overrides (ConfigError naming the bad key)."""
+    from controllers import MPCConfig
+    from occplan.config import from_dict
+
+    rule = {"trajectory_rule": protocol_trajectory_rule(settings.protocol)}  # overridable
+    pcfg = _merge(to_dict(PlannerConfig()) | rule, settings.planner_overrides)
+    mcfg = _merge(to_dict(default_mpc_config()), settings.mpc_overrides)
+    return from_dict(PlannerConfig, pcfg, "planner"), from_dict(MPCConfig, mcfg, "mpc")
+
+
 class SampleEvaluator:
     """Builds the planners of one evaluation once and turns samples into records."""
 
     def __init__(self, settings: EvalSettings, device: str = "cpu"):
-        from controllers import MPCConfig
-        from occplan.config import from_dict
         from worldmodel import Forecaster, load_checkpoint
 
         self.settings = settings
         model, _, _ = load_checkpoint(resolve_checkpoint(settings.checkpoint), map_location=device)
         forecaster = Forecaster(model.to(device))
-        # the rule of the protocol's displacements (overridable)
-        rule = {"trajectory_rule": protocol_trajectory_rule(settings.protocol)}
-        pcfg = _merge(to_dict(PlannerConfig()) | rule, settings.planner_overrides)
-        pcfg = from_dict(PlannerConfig, pcfg, "planner")
-        mcfg = _merge(to_dict(default_mpc_config()), settings.mpc_overrides)
-        mcfg = from_dict(MPCConfig, mcfg, "mpc")
+        pcfg, mcfg = configs_of(settings)
         self.base = Planner(forecaster, None, pcfg)
         self.mpc = {c: Planner(forecaster, make_controller(c, mcfg), pcfg)
                     for c in settings.controllers if c in MPC_BACKENDS}  # fmt: skip
@@ -292,8 +297,11 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
 
 
 def preflight(settings: EvalSettings) -> None:
-    """Fail fast, before any work or output: checkpoint, info pickle, data grid vs model grid."""
+    """Fail fast, before any work or output: planner / MPC overrides, checkpoint, info
+    pickle, data grid vs model grid."""
     from worldmodel.checkpoint import read_checkpoint
+
+    configs_of(settings)
 
     _, config, _ = read_checkpoint(resolve_checkpoint(settings.checkpoint))
     dataset = open_dataset(settings, load_future_occ=False)
