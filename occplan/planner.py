@@ -85,22 +85,29 @@ forecast row and 4 of the 6 MPC rows are 100 % feasible (README, Evaluation)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
 PLANNING_LATERAL_WEIGHT = 50.0
 """Weight of the lateral acceleration beyond its soft limit (MPC default 5): with 5, the
-sharper swerves the 0.8 m margin asks for left 1 - 3 % of MPC plans above the judged
+sharper swerves the then 0.8 m margin asked for left 1 - 3 % of MPC plans above the judged
 4.89 m/s^2; with 50 every OSQP plan passed (120 val windows, all occupancy sources). The
 stiffer problems need more iterations: PLANNING_MAX_ITERATIONS."""
 PLANNING_MAX_ITERATIONS = {"osqp": 12, "casadi": 100}
 """SQP / IPOPT iteration limits (MPC defaults 8 / 60): with the defaults, 2.5 % of the GT-
 occupancy solves of both back ends hit the limit (fallback); with these OSQP none."""
-PLANNING_SAFETY_MARGIN = 0.8
-"""[m] hard clearance beyond the footprint discs (MPC default 0.1). The published box
-collision rasterises agents and the ego box into 0.5 m cells (corners rounded to cells),
-which inflates both by up to a cell: MPC plans that cleared the GT occupancy, and whose
-true box stayed 0.5 - 0.75 m from every agent box, still counted as collisions. Measured
-on 120 synthetic val windows (seed 1234), GT occupancy, box collision avg at t:
-0.1 m: 8.3 % (an earlier 60-window run); 0.5 m: 3.9 % (OSQP) / 1.9 % (CasADi);
-0.8 m (soft 1.2 m): 1.1 % / 0.6 %; 0.8 m (soft 0.85 m, adopted): 1.4 % / 0.6 %, and
-0.8 % / 0.3 % with PLANNING_LATERAL_WEIGHT; 1.0 m: every plan has slack (a 2.15 m
-clearance cannot be kept in traffic) and 5 % of OSQP solves fall back."""
+PLANNING_SAFETY_MARGIN = 0.4
+"""[m] hard clearance beyond the footprint discs (MPC default 0.1): one BEV cell, which
+covers the nearest-neighbour warp's boundary shift (0.28 m). The published box collision
+rasterises agents and the ego box into 0.5 m cells, which inflates both by up to a cell;
+before PLANNING_PROTOCOL_BOX kept that box clear in its own right this margin had to
+absorb it, and was 0.8 m (measured then on 120 synthetic val windows, seed 1234, GT
+occupancy, box collision avg at t, OSQP / CasADi: 0.1 m 8.3 %, 0.5 m 3.9 / 1.9 %, 0.8 m
+1.4 / 0.6 %; 1.0 m: every plan had slack). With the protocol box and the forecast gate,
+18 Dec, the shipped checkpoint, 120 windows per split (box collision avg at t, L2 avg at
+t; forecast / GT rows): 0.8 m: split 1234 0.56 / 0.56 %, 1.19 / 1.25 m; GT 0 / 0 %, 1.09 /
+1.11 m (slack > 0 in 19 % of the forecast plans: a lane between parked trailers, scene 7,
+is narrower than 2 x 1.95 m, and the optimizer, CasADi the better, bought slack down with
+metres of deviation); 0.5 m: 0.56 / 0.56 %, 1.12 / 1.15 m, GT 1.05 / 1.04 m, and on split
+777 one CasADi plan infeasible and a fallback; 0.4 m (adopted): 1234 0.56 / 0.56 %,
+1.11 / 1.13 m, GT 0 / 0 %, 1.04 / 1.04 m; 777 0.83 / 0.83 %, 1.19 / 1.19 m (0.8 m: 0.83 /
+0.83 %, 1.25 / 1.26 m); 4242 1.67 / 1.39 %, 1.21 / 1.22 m, GT 0 / 0 % (0.8 m: 1.67 /
+1.67 %, 1.27 / 1.29 m, GT 0.28 / 0 %); 0.3 m: split 1234 OSQP forecast 1.11 %."""
 PLANNING_CLEARANCE_BUFFER = 0.85
 """[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin)."""
 PLANNING_SDF_CLIP = 3.0
