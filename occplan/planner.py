@@ -112,8 +112,9 @@ PLANNING_CLEARANCE_BUFFER = 0.85
 """[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin)."""
 PLANNING_SDF_CLIP = 3.0
 """[m] saturation of the planner's cost-map SDF (cost-map default 2.0). The hard clearance
-radius (1.149 m) + PLANNING_SAFETY_MARGIN is 1.95 m, and the CasADi back end adds 0.1 m
-inside its NLP: with the 2.0 m clip free space itself violated that constraint, so every
+radius (1.149 m) + PLANNING_SAFETY_MARGIN was 1.95 m with the 0.8 m margin of 17 Dec (1.55 m
+now; the soft radius + PLANNING_CLEARANCE_BUFFER is 2.0 m), and the CasADi back end adds
+0.1 m inside its NLP: with the 2.0 m clip free space itself violated that constraint, so every
 CasADi solve carried slack everywhere and chased the spline's ripples (split 1234, GT
 occupancy: L2 +22 % over the learned plan against OSQP's +4 %). The solvers now refuse
 cost maps whose clip does not clear their thresholds (``controllers.problem``); 3.0 m
