@@ -375,7 +375,7 @@ class Planner:
         # The mode the cost maps are warped with (forecast): the command's, else the default.
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
         t1 = time.perf_counter()
-        previous = (occ_hist[-2], previous_frame_pose(disp, yaw_change, self.lidar2ego))
+        previous = self.previous_frame(occ_hist, disp, yaw_change)
         costmaps = self.costmaps_for(occupancy, occ_hist[-1], forecast_occ, modes[default_mode],
                                      future_occ, future_poses, previous=previous)  # fmt: skip
         timings["costmaps"] = time.perf_counter() - t1
@@ -440,7 +440,7 @@ class Planner:
         frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
 
         previous: (occupancy (X, Y, Z), pose T_ego_now <- ego_prev (4, 4)) of the previous
-        history frame (:func:`previous_frame_pose`): the forecast gate's motion evidence,
+        history frame (:meth:`previous_frame`): the forecast gate's motion evidence,
         needed for ``forecast`` while ``config.forecast_gate.enabled``.
 
         The observed frame serves the MPC steps before 0.25 s (nearest time rule): without
@@ -473,6 +473,15 @@ class Planner:
         if occupancy == "forecast" and self.config.forecast_gate.enabled:
             keep = self.forecast_keep(current_occ, previous, times)
         return build_costmaps(occ, poses, self.config.costmap, times, obstacle_keep=keep)
+
+    def previous_frame(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                       yaw_change: float | None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The ``previous`` argument of :meth:`costmaps_for`: the previous history frame's
+        occupancy (X, Y, Z) and its pose T_ego_now <- ego_prev (:func:`previous_frame_pose`),
+        from the history occupancy (T, X, Y, Z), displacements (T, 2) and the last step's
+        heading change [rad] (None: 0)."""
+        return np.asarray(history_occ)[-2], previous_frame_pose(history_disp, yaw_change,
+                                                                self.lidar2ego)  # fmt: skip
 
     def forecast_keep(self, current_occ: np.ndarray, previous, times: np.ndarray) -> np.ndarray:
         """(K, H, W) bool: where forecast obstacles may stay at times (K,) [s]

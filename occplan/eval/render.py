@@ -43,7 +43,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
                           source: str | None = None) -> list[Path]:  # fmt: skip
     """Render the BEV figure, the GIF and the forecast strip of one evaluated sample."""
     from occplan.eval.runner import SampleEvaluator, open_dataset
-    from occplan.planner import history_commands, history_yaw_change, previous_frame_pose
+    from occplan.planner import history_commands, history_yaw_change
     from occplan.viz import SampleView, TrajectoryView, render_forecast_strip, render_gif
     from occplan.viz import render_sample as render_bev
 
@@ -64,8 +64,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
     source = source or settings.occupancy[0]
     mode = int(np.argmax(cmd)) if cmd is not None else 2
     occ_hist = np.asarray(sample.history_occ)
-    previous = (occ_hist[-2], previous_frame_pose(sample.history_disp, history_yaw_change(sample),
-                                                  base.lidar2ego))  # fmt: skip
+    previous = base.previous_frame(occ_hist, sample.history_disp, history_yaw_change(sample))
     maps = base.costmaps_for(source, occ_hist[-1], forecast_occ, modes[mode],
                              sample.future_occ, sample.future_poses, previous=previous)  # fmt: skip
     trajs = []

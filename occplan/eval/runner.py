@@ -51,7 +51,6 @@ from occplan.planner import (
     history_commands,
     history_yaw_change,
     make_controller,
-    previous_frame_pose,
     resolve_checkpoint,
 )
 
@@ -143,7 +142,7 @@ class SampleEvaluator:
         timings = {"forecast": time.perf_counter() - t0}
         default_mode = int(np.argmax(cmd)) if cmd is not None else 2
         yaw_change = history_yaw_change(sample)
-        previous = (occ_hist[-2], previous_frame_pose(disp, yaw_change, self.base.lidar2ego))
+        previous = self.base.previous_frame(occ_hist, disp, yaw_change)
         rows: dict[str, RowRecord] = {}
         if "learned" in s.controllers and s.use_command:
             rows["learned"] = RowRecord(modes[default_mode], selected_mode=default_mode)
