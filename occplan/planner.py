@@ -61,6 +61,7 @@ from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
+from occplan.static_world import StaticWorldConfig, carry_static_world
 from worldmodel import Forecaster, load_checkpoint
 
 OccupancySource = Literal["forecast", "gt", "copy"]
@@ -162,6 +163,9 @@ class PlannerConfig:
     forecast_gate: ForecastGateConfig = field(default_factory=ForecastGateConfig)
     """Drop forecast obstacles that no object observed in the last two history frames
     could reach (:mod:`occplan.costmap.gating`; the ``forecast`` source only)."""
+    static_world: StaticWorldConfig = field(default_factory=StaticWorldConfig)
+    """Carry the current frame's static classes into the forecast, moved by the world
+    model's plan (:mod:`occplan.static_world`)."""
     mode_margin: float = 1.0
     """[m] clearance below which a disc is penalised when modes are scored by cost."""
     mode_offroad_weight: float = 1.0
@@ -322,7 +326,17 @@ class Planner:
     # --- planning ---------------------------------------------------------------------
     def forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                  history_command: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 and mode plans (3, 6, 2)."""
+        """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 (the decoded forecast with
+        the static world carried in, unless ``config.static_world`` is off) and mode plans
+        (3, 6, 2), current lidar frame [m]."""
+        occ, modes, mode = self.decoded_forecast(history_occ, history_disp, history_command)
+        return self.carry_static(occ, np.asarray(history_occ)[-1], modes[mode]), modes
+
+    def decoded_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                         history_command: np.ndarray | None
+                         ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
+        """The world model's own forecast: decoded occupancy (6, X, Y, Z) uint8, mode plans
+        (3, 6, 2) [m] and the mode its rollout fed back (the last history command's)."""
         if self.forecaster is None:
             raise DataError("occupancy='forecast' needs a world model: this Planner has none")
         dev = self.forecaster.device
@@ -332,7 +346,18 @@ class Planner:
         out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE)
         occ = out.occ[0].cpu().numpy()
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
-        return occ, chain_displacements(modes, self.config.trajectory_rule)
+        return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])
+
+    def carry_static(self, forecast_occ: np.ndarray, current_occ: np.ndarray,
+                     plan_lidar: np.ndarray) -> np.ndarray:  # fmt: skip
+        """:func:`occplan.static_world.carry_static_world` with the frames' poses along
+        ``plan_lidar`` (6, 2) [m]; the forecast unchanged while ``config.static_world`` is
+        off."""
+        cfg = self.config.static_world
+        if not cfg.enabled:
+            return forecast_occ
+        poses = poses_from_waypoints(plan_lidar, self.lidar2ego)
+        return carry_static_world(forecast_occ, current_occ, poses, cfg.classes)
 
     def plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
              command: np.ndarray | None = None, *, history_command: np.ndarray | None = None,

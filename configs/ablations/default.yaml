@@ -34,6 +34,10 @@ variants:
     controllers: [learned, osqp, casadi]
     occupancy: [forecast]
     planner: {forecast_gate: {enabled: false}}
+  - name: no-static-world       # the world model's decoded occupancy alone (no static world carried)
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {static_world: {enabled: false}}
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}

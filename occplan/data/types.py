@@ -141,7 +141,19 @@ def warp_occupancy(semantics: np.ndarray, T_src_dst: np.ndarray, fill: int = FRE
     src2global)``). Only the ground-plane part (x, y, yaw) is used, layers are kept; voxels
     whose source lies outside the grid get ``fill``.
     """
-    _check(semantics, "semantics", GRID_SHAPE, None, "warp_occupancy", finite=False)
+    out, _ = resample_occupancy(semantics, T_src_dst, fill, "warp_occupancy")
+    return out
+
+
+def resample_occupancy(semantics: np.ndarray, T_src_dst: np.ndarray, fill: int = FREE,
+                       where: str = "resample_occupancy") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`warp_occupancy` and where it had a source: (X, Y) bool, True for the columns
+    whose source column lies on the src grid (the rest hold ``fill``)."""
+    _check(semantics, "semantics", GRID_SHAPE, None, where, finite=False)
+    T_src_dst = np.asarray(T_src_dst, dtype=np.float64)
+    if T_src_dst.shape != (4, 4) or not np.all(np.isfinite(T_src_dst)):
+        raise DataError(f"{where}: T_src_dst must be a finite (4, 4) pose, got shape "
+                        f"{T_src_dst.shape}")  # fmt: skip
     cx, cy = np.meshgrid(voxel_centers(0), voxel_centers(1), indexing="ij")  # (X, Y) dst
     c, s = T_src_dst[0, 0], T_src_dst[1, 0]
     yaw = np.arctan2(s, c)
@@ -153,7 +165,7 @@ def warp_occupancy(semantics: np.ndarray, T_src_dst: np.ndarray, fill: int = FRE
     inside = (i >= 0) & (i < GRID_SHAPE[0]) & (j >= 0) & (j < GRID_SHAPE[1])
     out = np.full(semantics.shape, fill, dtype=semantics.dtype)
     out[inside] = semantics[i[inside], j[inside]]
-    return out
+    return out, inside
 
 
 # --- containers -----------------------------------------------------------------------

@@ -4,7 +4,12 @@ The world model forecasts the six future frames of every window from its five
 history frames; the published protocol (``occplan.eval.occupancy``) scores them
 against the GT frames, each in its own ego frame, at 1 / 2 / 3 s, in both the
 parity and the default convention. Copy & Paste (the current frame repeated) is
-scored on the same windows: the baseline a world model must beat. Per-class IoU
+scored on the same windows: the baseline a world model must beat. Beside them:
+the world model's decoded occupancy alone (before :mod:`occplan.static_world`
+carries the current frame's static classes in; the row "world model" is the
+forecast the planner uses) and the current frame moved along the world model's
+plan with nothing learned about the scene (what the ego motion alone is worth).
+Per-class IoU
 at 1 / 2 / 3 s (default convention) of both rows goes into the metadata
 (``class_iou``) and a second table: the mIoU alone does not say which objects a
 forecast keeps.
@@ -17,11 +22,15 @@ from pathlib import Path
 import numpy as np
 
 from occplan.atomic import atomic_write_text
-from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
+from occplan.constants import CLASS_NAMES, FREE, NUM_SEMANTIC_CLASSES
 from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.eval.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
+from occplan.static_world import carry_static_world
 
-ROWS = ("world model", "copy & paste")
+ROWS = ("world model", "world model, decoded only", "current frame moved by the plan",
+        "copy & paste")
+ROW_SOURCES = ("forecast, static world carried", "forecast", "current frame, ego plan",
+               "current frame")
 
 
 def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str = "clean",
@@ -31,26 +40,38 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     from tqdm import tqdm
 
     from occplan.data.dataset import WindowDataset
-    from occplan.planner import Planner, history_commands, resolve_checkpoint
+    from occplan.planner import (
+        Planner,
+        history_commands,
+        poses_from_waypoints,
+        resolve_checkpoint,
+    )
     from worldmodel import Forecaster, load_checkpoint
 
     dataset = WindowDataset(data_root, infos, protocol=protocol, load_future_occ=True)
     model, _, _ = load_checkpoint(resolve_checkpoint(checkpoint), map_location=device)
     planner = Planner(Forecaster(model.to(device)))
     n = len(dataset) if max_samples is None else min(max_samples, len(dataset))
-    forecast_acc, copy_acc = OccupancyMetricAccumulator(), OccupancyMetricAccumulator()
+    accs = {row: OccupancyMetricAccumulator() for row in ROWS}
+    every_class = tuple(range(NUM_SEMANTIC_CLASSES))
     for i in tqdm(range(n), desc="eval-forecast", unit="sample", disable=not progress):
         s = dataset[i]
         hist_cmd = history_commands(s.command, s.history_command) if use_command else None
-        occ, _ = planner.forecast(np.asarray(s.history_occ), np.asarray(s.history_disp), hist_cmd)
-        forecast_acc.add(occ, s.future_occ)
-        copy_acc.add(copy_paste_forecast(s.history_occ[-1]), s.future_occ)
-    accs = dict(zip(ROWS, (forecast_acc, copy_acc), strict=True))
+        history_occ = np.asarray(s.history_occ)
+        decoded, modes, mode = planner.decoded_forecast(history_occ,
+                                                        np.asarray(s.history_disp), hist_cmd)
+        poses = poses_from_waypoints(modes[mode], planner.lidar2ego)
+        nothing = np.full_like(decoded, FREE)  # the moved frame alone: free where off its grid
+        preds = (planner.carry_static(decoded, history_occ[-1], modes[mode]), decoded,
+                 carry_static_world(nothing, history_occ[-1], poses, every_class),
+                 copy_paste_forecast(history_occ[-1]))  # fmt: skip
+        for row, pred in zip(ROWS, preds, strict=True):
+            accs[row].add(pred, s.future_occ)
     results = EvalResults(metadata={"data_root": str(data_root), "infos": str(infos),
                                     "checkpoint": str(checkpoint), "protocol": protocol,
                                     "samples": n, "class_iou": class_iou(accs)})  # fmt: skip
-    results.add_row(ROWS[0], "forecast", forecast_acc.summary(), forecast_acc.counts())
-    results.add_row(ROWS[1], "current frame", copy_acc.summary(), copy_acc.counts())
+    for row, source in zip(ROWS, ROW_SOURCES, strict=True):
+        results.add_row(row, source, accs[row].summary(), accs[row].counts())
     if out_dir is not None:
         out_dir = Path(out_dir)
         results.to_json(out_dir / "forecast_metrics.json")
