@@ -11,10 +11,12 @@ import pytest
 from occplan.cli import main
 from occplan.constants import CLASS_NAMES
 from occplan.data.dataset import WindowDataset
+from occplan.data.types import warp_occupancy
 from occplan.errors import DataError
 from occplan.eval.records import record_path
 from occplan.eval.results import EvalResults
 from occplan.eval.runner import EvalSettings, evaluate
+from occplan.planner import Planner, history_commands, poses_from_waypoints
 
 from .planner_fixtures import UNTIMED_MPC, write_micro_checkpoint
 from .ports import free_port
@@ -184,8 +186,8 @@ def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp
 
 def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micro_checkpoint,
                                                             tmp_path, capsys):  # fmt: skip
-    """`occplan eval-forecast`: files, rows, and Copy & Paste's per-class IoU and mIoU against
-    a count of the voxels done here."""
+    """`occplan eval-forecast`: files, rows, and Copy & Paste's and the moved frame's
+    per-class IoU (and Copy & Paste's mIoU) against a count of the voxels done here."""
     out = tmp_path / "fc"
     rc = main(["eval-forecast", "--data-root", str(synthetic_data.data_root), "--infos",
                str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),
@@ -201,15 +203,30 @@ def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micr
 
     ds = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path,
                        load_future_occ=True)  # fmt: skip
-    tp, union = np.zeros((6, 17)), np.zeros((6, 17))
+    planner = Planner.from_pretrained(micro_checkpoint, controller="none")
+    tp, union = np.zeros((2, 6, 17)), np.zeros((2, 6, 17))  # copy & paste, moved frame
     for i in range(2):
         s = ds[i]
+        _, modes, mode = planner.decoded_forecast(
+            np.asarray(s.history_occ), np.asarray(s.history_disp),
+            history_commands(s.command, s.history_command))  # fmt: skip
+        poses = poses_from_waypoints(modes[mode], planner.lidar2ego)
         for f in range(6):
-            pred, gt = s.history_occ[-1], s.future_occ[f]
-            for c in range(17):
-                tp[f, c] += np.sum((pred == c) & (gt == c))
-                union[f, c] += np.sum((pred == c) | (gt == c))
+            gt = s.future_occ[f]
+            preds = (s.history_occ[-1], warp_occupancy(np.asarray(s.history_occ[-1]), poses[f]))
+            for row, pred in enumerate(preds):
+                for c in range(17):
+                    tp[row, f, c] += np.sum((pred == c) & (gt == c))
+                    union[row, f, c] += np.sum((pred == c) | (gt == c))
     got = res.metadata["class_iou"]
+    for h, f in (("1s", 1), ("2s", 3), ("3s", 5)):
+        for c in range(17):
+            value = got["current frame moved by the plan"][CLASS_NAMES[c]][h]
+            if union[1, f, c] == 0:
+                assert value is None
+            else:
+                assert value == pytest.approx(100 * tp[1, f, c] / union[1, f, c], abs=1e-4)
+    tp, union = tp[0], union[0]
     for h, f in (("1s", 1), ("2s", 3), ("3s", 5)):
         ious = []
         for c in range(17):

@@ -45,10 +45,11 @@ def register(sub) -> None:
                         "(default: all)")  # fmt: skip
     p.add_argument("--no-command", action="store_true",
                    help="withhold the driving command: the planner picks its mode by cost")
-    p.add_argument("--mpc-config", default=None, help=f"YAML of MPCConfig overrides "
+    p.add_argument("--mpc-config", default=None, help=f"YAML file of MPCConfig overrides "
                    f"(backends: {', '.join(MPC_BACKENDS)})")  # fmt: skip
-    p.add_argument("--planner-config", default=None, help="YAML of PlannerConfig overrides, "
-                   "e.g. 'forecast_gate: {enabled: false}' or 'costmap: {time_rule: union}'")
+    p.add_argument("--planner-config", default=None, help="YAML file of PlannerConfig "
+                   "overrides, e.g. one holding 'forecast_gate: {enabled: false}' or "
+                   "'static_world: {enabled: false}'")
     p.add_argument("--out", required=True, help="results directory (resumable)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
