@@ -61,8 +61,8 @@ def test_identity_pose_takes_static_classes_and_clears_invented_ones():
 @pytest.mark.parametrize("cells", [1, 5])
 def test_static_voxels_move_against_the_ego_motion(cells):
     """Driving ``cells`` voxels forward per frame moves a fixed barrier (and, carried
-    too, the road) that many voxels back in each frame; what enters at the front edge (no source on the current grid)
-    keeps the forecast, even a static class."""
+    too, the road) that many voxels back in each frame; what enters at the front edge
+    (no source on the current grid) keeps the forecast, even a static class."""
     frames = 3
     current, forecast = _free(), _free(frames)
     current[120, 80, 2] = BARRIER
