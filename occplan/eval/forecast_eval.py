@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from occplan.atomic import atomic_write_text
-from occplan.constants import CLASS_NAMES, FREE, NUM_SEMANTIC_CLASSES
+from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
+from occplan.data.types import warp_occupancy
 from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.eval.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
-from occplan.static_world import carry_static_world
 
 ROWS = ("world model", "world model, decoded only", "current frame moved by the plan",
         "copy & paste")
@@ -53,17 +53,15 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     planner = Planner(Forecaster(model.to(device)))
     n = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     accs = {row: OccupancyMetricAccumulator() for row in ROWS}
-    every_class = tuple(range(NUM_SEMANTIC_CLASSES))
     for i in tqdm(range(n), desc="eval-forecast", unit="sample", disable=not progress):
         s = dataset[i]
         hist_cmd = history_commands(s.command, s.history_command) if use_command else None
         history_occ = np.asarray(s.history_occ)
         decoded, modes, mode = planner.decoded_forecast(history_occ,
                                                         np.asarray(s.history_disp), hist_cmd)
-        poses = poses_from_waypoints(modes[mode], planner.lidar2ego)
-        nothing = np.full_like(decoded, FREE)  # the moved frame alone: free where off its grid
-        preds = (planner.carry_static(decoded, history_occ[-1], modes[mode]), decoded,
-                 carry_static_world(nothing, history_occ[-1], poses, every_class),
+        poses = poses_from_waypoints(modes[mode], planner.lidar2ego)  # (6, 4, 4) T_now <- ego_k
+        moved = np.stack([warp_occupancy(history_occ[-1], pose) for pose in poses])
+        preds = (planner.carry_static(decoded, history_occ[-1], modes[mode]), decoded, moved,
                  copy_paste_forecast(history_occ[-1]))  # fmt: skip
         for row, pred in zip(ROWS, preds, strict=True):
             accs[row].add(pred, s.future_occ)
