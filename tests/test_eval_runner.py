@@ -240,3 +240,89 @@ def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micr
             assert wm is None or 0.0 <= wm <= 100.0
         copy_row = res.rows[3].metrics
         assert copy_row[f"occ.miou.{h}"] == pytest.approx(np.mean(ious), abs=1e-9)
+
+
+def _copy_run(src, dst, settings):
+    """A finished run of ``settings`` in ``dst``: src's first max_samples records, its
+    settings.json and a metrics.json naming ``settings`` (the split copied elsewhere)."""
+    import dataclasses
+    import shutil
+
+    (dst / "records").mkdir(parents=True)
+    for i in range(settings.max_samples):
+        shutil.copy(record_path(src, i), record_path(dst, i))
+    meta = json.loads((src / "metrics.json").read_text())
+    meta["metadata"]["settings"] = json.loads(json.dumps(dataclasses.asdict(settings)))
+    (dst / "metrics.json").write_text(json.dumps(meta))
+
+
+def test_eval_merge_pools_the_windows_of_several_runs(settings, reference_run, synthetic_data,
+                                                      tmp_path, capsys):  # fmt: skip
+    """eval-merge re-scores the records of each run on its own split and merges the
+    accumulators: a copy of the split with its first window only, merged with the 3-window
+    reference, gives every rate of the 4 windows together (the window-weighted mean of
+    the two runs), not the mean of the two tables."""
+    import dataclasses
+    import shutil
+
+    ref_out, ref = reference_run
+    copy_root = tmp_path / "split_copy"
+    shutil.copytree(synthetic_data.data_root, copy_root)
+    copy_infos = copy_root / synthetic_data.infos_path.name
+    one = dataclasses.replace(settings, data_root=str(copy_root), infos=str(copy_infos),
+                              max_samples=1)  # fmt: skip
+    one_out = tmp_path / "one"
+    _copy_run(ref_out, one_out, one)
+    # the first window alone, scored by the evaluation's own (resume) path
+    first_dir = tmp_path / "first"
+    (first_dir / "records").mkdir(parents=True)
+    shutil.copy(record_path(ref_out, 0), record_path(first_dir, 0))
+    first = _metrics(evaluate(dataclasses.replace(settings, max_samples=1), first_dir,
+                              progress=False))  # fmt: skip
+    assert main(["eval-merge", "--results", str(ref_out), str(one_out), "--out",
+                 str(tmp_path / "merged"), "--no-plots"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "4 windows from 2 evaluations" in out and "Controller" in out
+    merged = EvalResults.from_json(tmp_path / "merged" / "metrics.json")
+    assert merged.metadata["samples"] == 4
+    assert [s["samples"] for s in merged.metadata["merged_from"]] == [N, 1]
+    assert (tmp_path / "merged" / "table.md").is_file()
+    whole = _metrics(ref)
+    for row, values in _metrics(merged).items():
+        for key in ("plan.l2_at_t.avg", "plan.l2_at_t.3s", "plan.col_box_at_t.avg"):
+            expected = (N * whole[row][key] + first[row][key]) / (N + 1)
+            assert values[key] == pytest.approx(expected, abs=1e-9), (row, key)
+
+
+def test_eval_merge_refuses_what_cannot_be_pooled(settings, reference_run, synthetic_data,
+                                                  tmp_path, capsys):  # fmt: skip
+    import dataclasses
+    import shutil
+
+    ref_out, _ = reference_run
+    copy_root = tmp_path / "split_copy"
+    shutil.copytree(synthetic_data.data_root, copy_root)
+    moved = dataclasses.replace(settings, data_root=str(copy_root),
+                                infos=str(copy_root / synthetic_data.infos_path.name))
+    cases = {
+        "only the split may differ": dataclasses.replace(moved, occupancy=("forecast",)),
+        "given twice": dataclasses.replace(settings, max_samples=1),
+    }
+    for i, (message, other) in enumerate(cases.items()):
+        d = tmp_path / f"run{i}"
+        _copy_run(ref_out, d, dataclasses.replace(other, max_samples=other.max_samples or N))
+        argv = ["eval-merge", "--results", str(ref_out), str(d), "--out", str(tmp_path / "m"),
+                "--no-plots"]  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    # a run whose records are not all there, and a directory that holds no evaluation
+    gap = tmp_path / "gap"
+    _copy_run(ref_out, gap, moved)
+    record_path(gap, 1).unlink()
+    for d, message in ((gap, "record 1 is missing"), (tmp_path, "no metrics.json")):
+        assert main(["eval-merge", "--results", str(ref_out), str(d), "--out",
+                     str(tmp_path / "m"), "--no-plots"]) == 2  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "m").exists()

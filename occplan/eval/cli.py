@@ -1,4 +1,4 @@
-"""``occplan eval`` and ``occplan eval-forecast``."""
+"""``occplan eval``, ``occplan eval-forecast`` and ``occplan eval-merge``."""
 
 from __future__ import annotations
 
@@ -63,6 +63,17 @@ def register(sub) -> None:
                    "forecast_table.md here")
     q.set_defaults(func=cmd_eval_forecast)
 
+    m = sub.add_parser("eval-merge", help="pool finished evaluations of several splits into "
+                                          "one table")  # fmt: skip
+    m.add_argument("--results", nargs="+", required=True, metavar="DIR",
+                   help="'occplan eval' results directories (two or more), the same settings "
+                        "on different splits")  # fmt: skip
+    m.add_argument("--out", required=True, help="write metrics.json, table.md, sources.json "
+                   "(and plots) here")
+    m.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="write plots into OUT/plots (default: on)")
+    m.set_defaults(func=cmd_eval_merge)
+
 
 def settings_from_args(args):
     from occplan.config import load_yaml
@@ -108,6 +119,20 @@ def cmd_eval_forecast(args) -> int:
     results = evaluate_forecast(args.data_root, args.infos, args.checkpoint, args.protocol,
                                 args.max_samples, args.device, out_dir=args.out)  # fmt: skip
     print(forecast_markdown(results))
+    return 0
+
+
+def cmd_eval_merge(args) -> int:
+    from occplan.eval.merge import merge_results
+
+    results = merge_results(args.results, args.out)
+    if args.plots:
+        from occplan.eval.plots import write_eval_plots
+
+        write_eval_plots(results, Path(args.out) / "plots")
+    print(f"{results.metadata['samples']} windows from {len(args.results)} evaluations")
+    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, sources.json")
     return 0
 
 

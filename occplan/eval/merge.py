@@ -1,0 +1,113 @@
+"""Pool finished evaluations of several splits into one table (``occplan eval-merge``).
+
+One split of 120 windows is a small sample: one colliding step at one horizon moves a
+row's collision rate by 0.28 %. ``occplan eval-merge --results A B C --out M`` re-scores
+the stored records of finished ``occplan eval`` runs (their ``records/``, with their own
+data) and merges the accumulators, so M's rows are the metrics over all the windows
+together, computed exactly as one evaluation of them would be (not a mean of the
+tables). The runs must agree on everything but the split: the checkpoint, protocol,
+rows, command use and planner / MPC overrides; the same split twice is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from occplan.atomic import atomic_write_text
+from occplan.errors import DataError
+from occplan.eval.records import read_record
+from occplan.eval.results import EvalResults
+from occplan.eval.runner import EvalSettings, RowScorerSet, open_dataset, selected_indices
+from occplan.eval.scoring import summarize
+
+SPLIT_FIELDS: tuple[str, ...] = ("data_root", "infos", "max_samples")
+"""The settings allowed to differ between the merged runs."""
+
+
+def load_run_settings(results_dir: str | Path) -> EvalSettings:
+    """The settings (max_samples included) of the finished evaluation in ``results_dir``,
+    from its ``metrics.json``."""
+    path = Path(results_dir) / "metrics.json"
+    if not path.is_file():
+        raise DataError(f"{results_dir}: no metrics.json: not a finished 'occplan eval' "
+                        "results directory (finish or resume the evaluation first)")
+    meta = EvalResults.from_json(path).metadata
+    stored = meta.get("settings")
+    if not isinstance(stored, dict):
+        raise DataError(f"{path}: metadata.settings missing: not written by 'occplan eval'")
+    names = {f.name for f in dataclasses.fields(EvalSettings)}
+    unknown = sorted(set(stored) - names)
+    if unknown:
+        raise DataError(f"{path}: metadata.settings has unknown fields {unknown}")
+    values = dict(stored)
+    for key in ("controllers", "occupancy"):
+        if key in values:
+            values[key] = tuple(values[key])
+    try:
+        return EvalSettings(**values)
+    except TypeError as err:
+        raise DataError(f"{path}: metadata.settings: {err}") from None
+
+
+def score_finished_run(settings: EvalSettings, results_dir: str | Path) -> RowScorerSet:
+    """Score every record of a finished run against its split (never evaluates anything:
+    a missing record is an error)."""
+    results_dir = Path(results_dir)
+    dataset = open_dataset(settings)
+    scorers = RowScorerSet(settings.row_names())
+    for i in selected_indices(settings, len(dataset)):
+        record = read_record(results_dir, i)
+        if record is None:
+            raise DataError(f"{results_dir}: record {i} is missing: resume that evaluation "
+                            "(the same 'occplan eval' command) before merging it")
+        sample = dataset[i]
+        if record.token != sample.token:
+            raise DataError(f"{results_dir}: record {i} is sample {record.token}, the split "
+                            f"{settings.data_root} has {sample.token} there: the data changed "
+                            "since the evaluation")  # fmt: skip
+        scorers.add(sample, record)
+    return scorers
+
+
+def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResults:
+    """Pool the finished evaluations in ``results_dirs`` (module docstring); writes
+    ``out/metrics.json`` and ``out/table.md`` (atomically) and returns the results."""
+    if len(results_dirs) < 2:
+        raise DataError("eval-merge: give at least two results directories")
+    settings = [load_run_settings(d) for d in results_dirs]
+    first = dataclasses.asdict(settings[0])
+    for d, s in zip(results_dirs[1:], settings[1:], strict=True):
+        other = dataclasses.asdict(s)
+        for key, value in first.items():
+            if key not in SPLIT_FIELDS and other[key] != value:
+                raise DataError(f"eval-merge: {d} was evaluated with {key}={other[key]!r}, "
+                                f"{results_dirs[0]} with {value!r}: only the split may "
+                                "differ")  # fmt: skip
+    splits = [(Path(s.data_root).resolve(), Path(s.infos).resolve()) for s in settings]
+    if len(set(splits)) != len(splits):
+        raise DataError("eval-merge: the same split (data root and info pickle) is given "
+                        "twice; its windows would count twice")
+    merged = None
+    sources = []
+    for d, s in zip(results_dirs, settings, strict=True):
+        scorers = score_finished_run(s, d)
+        sources.append({"results": str(d), "data_root": s.data_root, "infos": s.infos,
+                        "samples": scorers.samples})  # fmt: skip
+        merged = scorers if merged is None else merged.merge(scorers)
+    results = summarize(merged, settings[0])
+    pooled = dict(results.metadata["settings"])
+    for key in SPLIT_FIELDS:
+        pooled[key] = [getattr(s, key) for s in settings]
+    results.metadata["settings"] = pooled
+    results.metadata["merged_from"] = sources
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results.to_json(out / "metrics.json")
+    atomic_write_text(out / "table.md", results.to_markdown() + "\n")
+    atomic_write_text(out / "sources.json", json.dumps(sources, indent=2) + "\n")
+    return results
+
+
+__all__ = ["load_run_settings", "merge_results", "score_finished_run"]
