@@ -19,7 +19,13 @@ from occplan.atomic import atomic_write_text
 from occplan.errors import DataError
 from occplan.eval.records import read_record
 from occplan.eval.results import EvalResults
-from occplan.eval.runner import EvalSettings, RowScorerSet, open_dataset, selected_indices
+from occplan.eval.runner import (
+    EvalSettings,
+    RowScorerSet,
+    open_dataset,
+    selected_indices,
+    settings_from_dict,
+)
 from occplan.eval.scoring import summarize
 
 SPLIT_FIELDS: tuple[str, ...] = ("data_root", "infos", "max_samples")
@@ -33,22 +39,8 @@ def load_run_settings(results_dir: str | Path) -> EvalSettings:
     if not path.is_file():
         raise DataError(f"{results_dir}: no metrics.json: not a finished 'occplan eval' "
                         "results directory (finish or resume the evaluation first)")
-    meta = EvalResults.from_json(path).metadata
-    stored = meta.get("settings")
-    if not isinstance(stored, dict):
-        raise DataError(f"{path}: metadata.settings missing: not written by 'occplan eval'")
-    names = {f.name for f in dataclasses.fields(EvalSettings)}
-    unknown = sorted(set(stored) - names)
-    if unknown:
-        raise DataError(f"{path}: metadata.settings has unknown fields {unknown}")
-    values = dict(stored)
-    for key in ("controllers", "occupancy"):
-        if key in values:
-            values[key] = tuple(values[key])
-    try:
-        return EvalSettings(**values)
-    except TypeError as err:
-        raise DataError(f"{path}: metadata.settings: {err}") from None
+    return settings_from_dict(EvalResults.from_json(path).metadata.get("settings"),
+                              f"{path} (metadata.settings)")
 
 
 def score_finished_run(settings: EvalSettings, results_dir: str | Path) -> RowScorerSet:

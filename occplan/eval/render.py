@@ -18,15 +18,12 @@ from occplan.eval.records import read_record
 
 
 def load_settings(results_dir: Path):
-    from occplan.eval.runner import EvalSettings
+    from occplan.eval.runner import settings_from_dict
 
     path = Path(results_dir) / "settings.json"
     if not path.is_file():
         raise DataError(f"{path}: not found: is {results_dir} an 'occplan eval' results directory?")
-    data = json.loads(path.read_text())
-    for key in ("controllers", "occupancy"):
-        data[key] = tuple(data[key])
-    return EvalSettings(**data)
+    return settings_from_dict(json.loads(path.read_text()), str(path))
 
 
 def find_sample_index(dataset, token: str) -> int:

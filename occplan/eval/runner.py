@@ -105,6 +105,25 @@ class EvalSettings:
         return rows + list(BASELINES)
 
 
+def settings_from_dict(data: dict, where: str) -> EvalSettings:
+    """:class:`EvalSettings` from its JSON form (``settings.json``, or the ``settings`` of a
+    ``metrics.json``'s metadata); ``where`` names the file in the errors."""
+    if not isinstance(data, dict):
+        raise DataError(f"{where}: the evaluation settings are missing: not written by "
+                        "'occplan eval'")
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(EvalSettings)})
+    if unknown:
+        raise DataError(f"{where}: unknown evaluation settings {unknown}")
+    values = dict(data)
+    for key in ("controllers", "occupancy"):
+        if key in values:
+            values[key] = tuple(values[key])
+    try:
+        return EvalSettings(**values)
+    except TypeError as err:
+        raise DataError(f"{where}: evaluation settings: {err}") from None
+
+
 def configs_of(settings: EvalSettings):
     """(PlannerConfig, MPCConfig) of an evaluation: the planner's defaults, the protocol's
     trajectory rule, then the settings' overrides (ConfigError naming the bad key)."""
