@@ -80,6 +80,13 @@ def test_rows_and_files(reference_run):
     assert len(lines) == N and {"learned", "osqp/gt"} <= json.loads(lines[0])["rows"].keys()
     assert "L2 at t (m) 1s" in (out / "table.md").read_text()
     assert results.metadata["machine"]["cpu"]  # latencies name their machine
+    # every other row paired with the learned plan over the same windows (test_eval_paired)
+    paired = results.metadata["paired_vs_learned"]
+    assert list(paired) == ["osqp/forecast", "osqp/gt", "cv", "gt"]
+    assert paired["gt"]["l2_change_pct"] == pytest.approx(-100.0)
+    assert paired["gt"]["windows"] == N
+    assert f"Change against the learned plan over the same {N} windows" in (
+        out / "table.md").read_text()
 
 
 def test_resume_gives_the_same_metrics(settings, reference_run, tmp_path):
@@ -96,6 +103,12 @@ def test_workers_merge_equals_single_process(settings, reference_run, tmp_path):
     _, ref = reference_run
     merged = evaluate(settings, tmp_path, workers=2, progress=False)
     _same(_metrics(ref), _metrics(merged))
+    for row in ("cv", "gt"):  # rows without a solver (the learned plan: float rounding)
+        a, b = (r.metadata["paired_vs_learned"][row] for r in (merged, ref))
+        assert a.keys() == b.keys()
+        for key in a:
+            assert np.asarray(a[key], float) == pytest.approx(
+                np.asarray(b[key], float), rel=1e-9, abs=1e-9, nan_ok=True), (row, key)
 
 
 def test_other_settings_in_the_same_directory_are_refused(settings, reference_run):
@@ -292,6 +305,9 @@ def test_eval_merge_pools_the_windows_of_several_runs(settings, reference_run, s
         for key in ("plan.l2_at_t.avg", "plan.l2_at_t.3s", "plan.col_box_at_t.avg"):
             expected = (N * whole[row][key] + first[row][key]) / (N + 1)
             assert values[key] == pytest.approx(expected, abs=1e-9), (row, key)
+    # the paired changes are over the pooled windows too: the GT path's L2 is -100 %
+    gt = merged.metadata["paired_vs_learned"]["gt"]
+    assert gt["windows"] == N + 1 and float(gt["l2_change_pct"]) == pytest.approx(-100.0)
 
 
 def test_eval_merge_refuses_what_cannot_be_pooled(settings, reference_run, synthetic_data,

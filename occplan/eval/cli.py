@@ -104,7 +104,7 @@ def cmd_eval(args) -> int:
         from occplan.eval.plots import write_eval_plots
 
         write_eval_plots(results, Path(args.out) / "plots")
-    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    print_summary(results)
     print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, per_sample.jsonl")
     return 0
 
@@ -131,9 +131,20 @@ def cmd_eval_merge(args) -> int:
 
         write_eval_plots(results, Path(args.out) / "plots")
     print(f"{results.metadata['samples']} windows from {len(args.results)} evaluations")
-    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    print_summary(results)
     print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, sources.json")
     return 0
+
+
+
+def print_summary(results) -> None:
+    """The summary columns, then the paired changes against the learned plan."""
+    from occplan.eval.paired import paired_markdown
+
+    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
+    if paired:
+        print(f"\n{paired}\n")
 
 
 SUMMARY_FAMILIES = (

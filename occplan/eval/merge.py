@@ -26,7 +26,7 @@ from occplan.eval.runner import (
     selected_indices,
     settings_from_dict,
 )
-from occplan.eval.scoring import summarize
+from occplan.eval.scoring import summarize, table_markdown
 
 SPLIT_FIELDS: tuple[str, ...] = ("data_root", "infos", "max_samples")
 """The settings allowed to differ between the merged runs."""
@@ -97,7 +97,7 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results.to_json(out / "metrics.json")
-    atomic_write_text(out / "table.md", results.to_markdown() + "\n")
+    atomic_write_text(out / "table.md", table_markdown(results))
     atomic_write_text(out / "sources.json", json.dumps(sources, indent=2) + "\n")
     return results
 

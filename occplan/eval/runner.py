@@ -40,7 +40,7 @@ from occplan.eval.records import (
     write_per_sample,
     write_record,
 )
-from occplan.eval.scoring import RowScorer, merge_scorers, summarize
+from occplan.eval.scoring import RowScorer, merge_scorers, summarize, table_markdown
 from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
     OCCUPANCY_SOURCES,
@@ -353,7 +353,7 @@ def _evaluate_distributed(settings, results_dir, device, progress):
 def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
     results = summarize(scorers, settings)
     results.to_json(results_dir / "metrics.json")
-    atomic_write_text(results_dir / "table.md", results.to_markdown() + "\n")
+    atomic_write_text(results_dir / "table.md", table_markdown(results))
     n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))
     write_per_sample(results_dir, list(range(n)))
     return results

@@ -13,10 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 from occplan.costmap import CostMapConfig, build_costmaps
+from occplan.eval.paired import SampleScore, paired_markdown, paired_vs_reference
 from occplan.eval.planning import PlanningMetricAccumulator
 from occplan.eval.quality import QualityAccumulator
 from occplan.eval.records import RowRecord
-from occplan.eval.results import EvalResults
+from occplan.eval.results import AVG, EvalResults, at_t
 from occplan.machine import describe_machine
 
 GT_MAP_CONFIG = CostMapConfig()
@@ -28,6 +29,7 @@ class RowScorer:
         self.name = name
         self.planning = PlanningMetricAccumulator()
         self.quality = QualityAccumulator()
+        self.scores: list[SampleScore] = []  # per scored window, for occplan.eval.paired
         self.solve_times: list[float] = []
         self.limit_hits = 0
         self.slack_positive = 0
@@ -44,7 +46,11 @@ class RowScorer:
                               GT_MAP_CONFIG, times)  # fmt: skip
 
     def add(self, sample, row: RowRecord, gt_maps) -> None:
-        self.planning.add_sample(row.traj_lidar, sample)
+        published = self.planning.add_sample(row.traj_lidar, sample)
+        if published.scored:
+            self.scores.append(SampleScore(
+                sample.scene, sample.token, at_t(published.l2)[AVG],
+                at_t(100.0 * published.collision.astype(float))[AVG]))
         self.quality.add_sample(row.traj_lidar, sample, gt_maps, heading_ego=row.heading_ego)
         if row.solve_time is not None:
             self.solves += 1
@@ -71,6 +77,7 @@ class RowScorer:
 def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
     a.planning.merge(b.planning)
     a.quality.merge(b.quality)
+    a.scores += b.scores
     a.solve_times += b.solve_times
     a.limit_hits += b.limit_hits
     a.slack_positive += b.slack_positive
@@ -97,4 +104,13 @@ def summarize(scorers, settings) -> EvalResults:
     for name, scorer in scorers.rows.items():
         controller, source = split_row_name(name)
         results.add_row(controller, source, scorer.summary(), scorer.counts())
+    paired = paired_vs_reference({name: s.scores for name, s in scorers.rows.items()})
+    if paired:
+        results.metadata["paired_vs_learned"] = paired
     return results
+
+
+def table_markdown(results: EvalResults) -> str:
+    """table.md: the metric table, then the paired changes against the learned plan."""
+    paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
+    return results.to_markdown() + "\n" + (f"\n{paired}\n" if paired else "")
