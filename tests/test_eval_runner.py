@@ -342,3 +342,55 @@ def test_eval_merge_refuses_what_cannot_be_pooled(settings, reference_run, synth
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
     assert not (tmp_path / "m").exists()
+
+
+def test_eval_compare_pairs_two_runs_window_by_window(settings, reference_run, synthetic_data,
+                                                      tmp_path, capsys):  # fmt: skip
+    """eval-compare of a run with itself changes nothing; a candidate whose learned plan is
+    moved 1 m sideways changes that row only, by the L2 change computed here from the
+    split's GT paths; runs of other splits are refused in one line."""
+    import dataclasses
+    import shutil
+
+    from occplan.eval.planning import l2_per_step
+
+    ref_out, _ = reference_run
+    same = tmp_path / "same"
+    assert main(["eval-compare", "--base", str(ref_out), "--candidate", str(ref_out),
+                 "--out", str(same)]) == 0  # fmt: skip
+    result = json.loads((same / "compare.json").read_text())
+    assert list(result["change_vs_base"]) == ["learned", "osqp/forecast", "osqp/gt", "cv", "gt"]
+    assert result["change_vs_base"]["osqp/forecast"]["l2_change_pct_ci95"] == [0.0, 0.0]
+    assert "Change against the base's same row" in (same / "compare.md").read_text()
+    # the candidate: the same records, the learned plan moved 1 m to the right
+    moved = tmp_path / "moved"
+    _copy_run(ref_out, moved, settings)
+    dataset = WindowDataset(settings.data_root, settings.infos)
+    old_sum = new_sum = 0.0
+    for i in range(N):
+        rec = json.loads(record_path(moved, i).read_text())
+        traj = np.asarray(rec["rows"]["learned"]["traj_lidar"])
+        gt = dataset[i].gt_traj
+        old_sum += l2_per_step(traj, gt)[[1, 3, 5]].mean()
+        traj[:, 0] += 1.0
+        new_sum += l2_per_step(traj, gt)[[1, 3, 5]].mean()
+        rec["rows"]["learned"]["traj_lidar"] = traj.tolist()
+        record_path(moved, i).write_text(json.dumps(rec))
+    capsys.readouterr()
+    assert main(["eval-compare", "--base", str(ref_out), "--candidate", str(moved),
+                 "--out", str(tmp_path / "cmp")]) == 0  # fmt: skip
+    changes = json.loads((tmp_path / "cmp" / "compare.json").read_text())["change_vs_base"]
+    assert changes["learned"]["l2_change_pct"] == pytest.approx(100 * (new_sum / old_sum - 1))
+    assert changes["osqp/gt"]["l2_change_pct"] == 0.0
+    assert "| learned |" in capsys.readouterr().out
+    # another split (a copy elsewhere) is not the same windows' pairing
+    copy_root = tmp_path / "split_copy"
+    shutil.copytree(synthetic_data.data_root, copy_root)
+    other = tmp_path / "other"
+    _copy_run(ref_out, other, dataclasses.replace(
+        settings, data_root=str(copy_root), infos=str(copy_root / synthetic_data.infos_path.name)))
+    assert main(["eval-compare", "--base", str(ref_out), "--candidate", str(other),
+                 "--out", str(tmp_path / "bad")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "different splits" in err[0], err
+    assert not (tmp_path / "bad").exists()

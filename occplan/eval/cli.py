@@ -1,4 +1,4 @@
-"""``occplan eval``, ``occplan eval-forecast`` and ``occplan eval-merge``."""
+"""``occplan eval``, ``eval-forecast``, ``eval-merge`` and ``eval-compare``."""
 
 from __future__ import annotations
 
@@ -74,6 +74,16 @@ def register(sub) -> None:
                    help="write plots into OUT/plots (default: on)")
     m.set_defaults(func=cmd_eval_merge)
 
+    c = sub.add_parser("eval-compare", help="compare two sets of finished evaluations window "
+                                            "by window (e.g. a candidate checkpoint vs the "
+                                            "shipped one)")  # fmt: skip
+    c.add_argument("--base", nargs="+", required=True, metavar="DIR",
+                   help="'occplan eval' results directories of the base (one per split)")
+    c.add_argument("--candidate", nargs="+", required=True, metavar="DIR",
+                   help="results directories of the candidate, on the same splits")
+    c.add_argument("--out", required=True, help="write compare.json and compare.md here")
+    c.set_defaults(func=cmd_eval_compare)
+
 
 def settings_from_args(args):
     from occplan.config import load_yaml
@@ -135,6 +145,15 @@ def cmd_eval_merge(args) -> int:
     print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, sources.json")
     return 0
 
+
+
+def cmd_eval_compare(args) -> int:
+    from occplan.eval.compare import compare_markdown, compare_runs
+
+    result = compare_runs(args.base, args.candidate, args.out)
+    print(compare_markdown(result))
+    print(f"wrote {Path(args.out) / 'compare.json'}, compare.md")
+    return 0
 
 
 def print_summary(results) -> None:

@@ -63,11 +63,15 @@ def score_finished_run(settings: EvalSettings, results_dir: str | Path) -> RowSc
     return scorers
 
 
-def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResults:
-    """Pool the finished evaluations in ``results_dirs`` (module docstring); writes
-    ``out/metrics.json`` and ``out/table.md`` (atomically) and returns the results."""
-    if len(results_dirs) < 2:
-        raise DataError("eval-merge: give at least two results directories")
+def pool_runs(results_dirs: list[str | Path]) -> tuple[list[EvalSettings], RowScorerSet,
+                                                      list[dict]]:  # fmt: skip
+    """Score and merge the finished evaluations in ``results_dirs`` (one or more).
+
+    Refuses runs whose settings differ in anything but the split, and the same split
+    twice. Returns each run's settings, the merged scorers and one source entry per run.
+    """
+    if not results_dirs:
+        raise DataError("give at least one results directory")
     settings = [load_run_settings(d) for d in results_dirs]
     first = dataclasses.asdict(settings[0])
     for d, s in zip(results_dirs[1:], settings[1:], strict=True):
@@ -77,7 +81,7 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
                 raise DataError(f"eval-merge: {d} was evaluated with {key}={other[key]!r}, "
                                 f"{results_dirs[0]} with {value!r}: only the split may "
                                 "differ")  # fmt: skip
-    splits = [(Path(s.data_root).resolve(), Path(s.infos).resolve()) for s in settings]
+    splits = [split_of(s) for s in settings]
     if len(set(splits)) != len(splits):
         raise DataError("eval-merge: the same split (data root and info pickle) is given "
                         "twice; its windows would count twice")
@@ -88,6 +92,20 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
         sources.append({"results": str(d), "data_root": s.data_root, "infos": s.infos,
                         "samples": scorers.samples})  # fmt: skip
         merged = scorers if merged is None else merged.merge(scorers)
+    return settings, merged, sources
+
+
+def split_of(settings: EvalSettings) -> tuple[Path, Path]:
+    """The split an evaluation ran on: (data root, info pickle), resolved."""
+    return Path(settings.data_root).resolve(), Path(settings.infos).resolve()
+
+
+def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResults:
+    """Pool the finished evaluations in ``results_dirs`` (module docstring); writes
+    ``out/metrics.json`` and ``out/table.md`` (atomically) and returns the results."""
+    if len(results_dirs) < 2:
+        raise DataError("eval-merge: give at least two results directories")
+    settings, merged, sources = pool_runs(results_dirs)
     results = summarize(merged, settings[0])
     pooled = dict(results.metadata["settings"])
     for key in SPLIT_FIELDS:
@@ -102,4 +120,5 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
     return results
 
 
-__all__ = ["load_run_settings", "merge_results", "score_finished_run"]
+__all__ = ["load_run_settings", "merge_results", "pool_runs", "score_finished_run",
+           "split_of"]

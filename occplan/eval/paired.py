@@ -131,12 +131,13 @@ def _signed(value: float, digits: int) -> str:
     return f"{round(value, digits) + 0.0:+.{digits}f}" if math.isfinite(value) else "-"
 
 
-def paired_markdown(paired: dict[str, dict]) -> str:
-    """The paired changes as a Markdown table with a one-line caption ('' if none)."""
+def paired_markdown(paired: dict[str, dict], against: str = f"the {REFERENCE_ROW} plan") -> str:
+    """The paired changes (row name -> :func:`paired_change`) as a Markdown table with a
+    one-line caption naming what they are changes ``against`` ('' if none)."""
     if not paired:
         return ""
     first = next(iter(paired.values()))
-    caption = (f"Change against the {REFERENCE_ROW} plan over the same {first['windows']} "
+    caption = (f"Change against {against} over the same {first['windows']} "
                f"windows ({first['scenes']} scenes), 95 % interval from resampling scenes "
                f"({BOOTSTRAP_DRAWS} draws):")
     header = ["Row", "L2 at t avg change (%)", "Col. box at t avg change (%)",
