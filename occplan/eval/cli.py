@@ -146,7 +146,6 @@ def cmd_eval_merge(args) -> int:
     return 0
 
 
-
 def cmd_eval_compare(args) -> int:
     from occplan.eval.compare import compare_markdown, compare_runs
 

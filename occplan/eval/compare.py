@@ -29,8 +29,8 @@ def compare_runs(base_dirs: list[str | Path], candidate_dirs: list[str | Path],
     """Compare the candidate runs with the base runs (module doc); writes
     ``out/compare.json`` (NaN as "nan", as in metrics.json metadata) and
     ``out/compare.md`` (atomically) and returns the dict."""
-    base_settings, base, _ = pool_runs(base_dirs)
-    cand_settings, cand, _ = pool_runs(candidate_dirs)
+    base_settings, base, _ = pool_runs(base_dirs, "eval-compare (--base)")
+    cand_settings, cand, _ = pool_runs(candidate_dirs, "eval-compare (--candidate)")
     base_splits = sorted(split_of(s) for s in base_settings)
     cand_splits = sorted(split_of(s) for s in cand_settings)
     if base_splits != cand_splits:

@@ -63,27 +63,28 @@ def score_finished_run(settings: EvalSettings, results_dir: str | Path) -> RowSc
     return scorers
 
 
-def pool_runs(results_dirs: list[str | Path]) -> tuple[list[EvalSettings], RowScorerSet,
-                                                      list[dict]]:  # fmt: skip
+def pool_runs(results_dirs: list[str | Path], command: str = "eval-merge"
+              ) -> tuple[list[EvalSettings], RowScorerSet, list[dict]]:  # fmt: skip
     """Score and merge the finished evaluations in ``results_dirs`` (one or more).
 
     Refuses runs whose settings differ in anything but the split, and the same split
-    twice. Returns each run's settings, the merged scorers and one source entry per run.
+    twice (errors name ``command``). Returns each run's settings, the merged scorers and
+    one source entry per run.
     """
     if not results_dirs:
-        raise DataError("give at least one results directory")
+        raise DataError(f"{command}: give at least one results directory")
     settings = [load_run_settings(d) for d in results_dirs]
     first = dataclasses.asdict(settings[0])
     for d, s in zip(results_dirs[1:], settings[1:], strict=True):
         other = dataclasses.asdict(s)
         for key, value in first.items():
             if key not in SPLIT_FIELDS and other[key] != value:
-                raise DataError(f"eval-merge: {d} was evaluated with {key}={other[key]!r}, "
+                raise DataError(f"{command}: {d} was evaluated with {key}={other[key]!r}, "
                                 f"{results_dirs[0]} with {value!r}: only the split may "
                                 "differ")  # fmt: skip
     splits = [split_of(s) for s in settings]
     if len(set(splits)) != len(splits):
-        raise DataError("eval-merge: the same split (data root and info pickle) is given "
+        raise DataError(f"{command}: the same split (data root and info pickle) is given "
                         "twice; its windows would count twice")
     merged = None
     sources = []
