@@ -157,12 +157,9 @@ def cmd_eval_compare(args) -> int:
 
 def print_summary(results) -> None:
     """The summary columns, then the paired changes against the learned plan."""
-    from occplan.eval.paired import paired_markdown
+    from occplan.eval.scoring import table_markdown
 
-    print(results.to_markdown(families=SUMMARY_FAMILIES))
-    paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
-    if paired:
-        print(f"\n{paired}\n")
+    print(table_markdown(results, SUMMARY_FAMILIES).rstrip("\n"))
 
 
 SUMMARY_FAMILIES = (

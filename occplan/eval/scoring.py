@@ -110,7 +110,8 @@ def summarize(scorers, settings) -> EvalResults:
     return results
 
 
-def table_markdown(results: EvalResults) -> str:
-    """table.md: the metric table, then the paired changes against the learned plan."""
+def table_markdown(results: EvalResults, families=None) -> str:
+    """table.md: the metric table (``families`` as in ``EvalResults.to_markdown``), then
+    the paired changes against the learned plan."""
     paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
-    return results.to_markdown() + "\n" + (f"\n{paired}\n" if paired else "")
+    return results.to_markdown(families) + "\n" + (f"\n{paired}\n" if paired else "")
