@@ -254,8 +254,9 @@ def test_codebook_data_init_and_dead_code_reset():
     assert torch.equal(before, book)
 
 
-def test_train_recipes_parse_and_the_8k_variant_changes_only_tokenizer_steps():
-    # MODEL_CARD.md: tiny-synth-8k.yaml is the shipped recipe with 8000 tokenizer steps
+def test_train_recipes_parse_and_the_previous_recipe_differs_in_two_budgets_only():
+    # MODEL_CARD.md: the shipped recipe is the previous one (tiny-synth-2500.yaml) with
+    # 8000 instead of 2500 tokenizer steps and stage 2 on all 24 train scenes instead of 8
     import dataclasses
     from pathlib import Path
 
@@ -263,9 +264,14 @@ def test_train_recipes_parse_and_the_8k_variant_changes_only_tokenizer_steps():
 
     root = Path(__file__).resolve().parents[1] / "configs" / "train"
     shipped = load_train_config(root / "tiny-synth.yaml")
-    longer = load_train_config(root / "tiny-synth-8k.yaml")
+    previous = load_train_config(root / "tiny-synth-2500.yaml")
     load_train_config(root / "occworld.yaml")
-    assert (shipped.tokenizer.loop.max_steps, longer.tokenizer.loop.max_steps) == (2500, 8000)
-    loop = dataclasses.replace(longer.tokenizer.loop, max_steps=2500)
-    assert dataclasses.replace(longer, tokenizer=dataclasses.replace(longer.tokenizer, loop=loop)) \
-        == shipped
+    assert (shipped.tokenizer.loop.max_steps, previous.tokenizer.loop.max_steps) == (8000, 2500)
+    assert (shipped.worldmodel.max_train_scenes, previous.worldmodel.max_train_scenes) == (24, 8)
+    loop = dataclasses.replace(previous.tokenizer.loop, max_steps=8000)
+    rebuilt = dataclasses.replace(
+        previous,
+        tokenizer=dataclasses.replace(previous.tokenizer, loop=loop),
+        worldmodel=dataclasses.replace(previous.worldmodel, max_train_scenes=24),
+    )
+    assert rebuilt == shipped

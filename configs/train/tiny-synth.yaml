@@ -6,7 +6,9 @@
 # Paper optimizer (AdamW, weight decay 0.01, cosine with warm-up, grad clip 35) with a
 # higher peak learning rate and short warm-up for the short schedule, and the tokenizer
 # trained on random 96 x 96 X-Y crops (same weights as the full-grid model, ~4x cheaper).
-# The exact commands and measured numbers: MODEL_CARD.md.
+# 8000 tokenizer steps reach the 60 % reconstruction target (2500 gave 48.7 %:
+# tiny-synth-2500.yaml, the recipe shipped before). The exact commands and measured
+# numbers: MODEL_CARD.md.
 seed: 1
 tokenizer:
   ce_weight: 10.0
@@ -19,7 +21,7 @@ tokenizer:
   class_weighting: enet       # unweighted CE reconstructed no object (recon mIoU 22 %)
   class_weight_frames: 200
   loop:
-    max_steps: 2500
+    max_steps: 8000
     batch_size: 1
     log_every: 10
     checkpoint_every: 25
@@ -34,7 +36,7 @@ worldmodel:
   code_weight: 1.0
   disp_weight: 0.1
   disp_all_modes: true
-  max_train_scenes: 8         # first 8 scenes of the split (token cache: 240 frames, 160 windows)
+  max_train_scenes: 24        # every scene of the split (token cache: 720 frames, 480 windows)
   loop:
     max_steps: 240
     batch_size: 1

@@ -1,17 +1,7 @@
-# The shipped recipe (tiny-synth.yaml) with 8000 tokenizer steps instead of 2500: the
-# recipe that reaches the 60 % reconstruction-mIoU target (61.8 %) in 51.5 min on the
-# 2-core AMD EPYC of 18 Dec 2026 (tokenizer 40.2 min, transformer 9.7 min, data 1.5 min).
-# Its world model forecasts better and plans worse than the shipped one, so it is not
-# the shipped recipe: MODEL_CARD.md ("8000 tokenizer steps").
-# Run as 2 processes x 1 thread (torchrun --nproc_per_node 2 ... --threads 1): on a
-# loaded 2-core machine two single-thread processes are several times faster than one
-# process with 2 OpenMP threads. Batch 1 per process.
-# Recipe of the shipped checkpoint occplan/checkpoints/occworld-tiny-synth.safetensors:
-# configs/worldmodel/tiny.yaml trained on a synthetic train split on a 2-core CPU.
-# Paper optimizer (AdamW, weight decay 0.01, cosine with warm-up, grad clip 35) with a
-# higher peak learning rate and short warm-up for the short schedule, and the tokenizer
-# trained on random 96 x 96 X-Y crops (same weights as the full-grid model, ~4x cheaper).
-# The exact commands and measured numbers: MODEL_CARD.md.
+# The recipe of the checkpoint shipped until 24 Dec 2026 (2500 tokenizer steps, stage 2 on
+# the first 8 train scenes): reconstruction mIoU 48.7 %, below the 60 % target, which is why
+# it was replaced by tiny-synth.yaml (8000 tokenizer steps, stage 2 on all 24 scenes).
+# Kept because docs/model_history.md reports its runs. Same machine notes as tiny-synth.yaml.
 seed: 1
 tokenizer:
   ce_weight: 10.0
@@ -24,7 +14,7 @@ tokenizer:
   class_weighting: enet       # unweighted CE reconstructed no object (recon mIoU 22 %)
   class_weight_frames: 200
   loop:
-    max_steps: 8000
+    max_steps: 2500
     batch_size: 1
     log_every: 10
     checkpoint_every: 25
