@@ -82,7 +82,7 @@ passed the check on a synthetic val subset, with them 100 %. The steering margin
 with the residual-ego-head checkpoint, whose faster references ask for sharper swerves:
 on 120 val windows (seed 1234) 1 - 4 plans per GT / copy row read a steering angle above
 0.5 rad from the waypoints (feasible 95.0 - 98.3 %); planning within 0.45 rad every
-forecast row and 4 of the 6 MPC rows are 100 % feasible (README, Evaluation)."""
+forecast row and 4 of the 6 MPC rows are 100 % feasible (docs/eval_history.md)."""
 PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
 PLANNING_LATERAL_WEIGHT = 50.0
 """Weight of the lateral acceleration beyond its soft limit (MPC default 5): with 5, the
@@ -132,7 +132,7 @@ forecasts of the shipped model, 120 windows, box collision avg at t / L2 avg at 
 forecast 0.56 / 1.11 % -> 0.83 / 0.83 %, L2 1.41 / 1.51 -> 1.50 / 1.64 m (CasADi fallback
 0 -> 0.83 %); split 777 GT 0 / 0 % both, forecast 1.11 / 1.11 % both, L2 1.24 / 1.24 ->
 1.26 / 1.27 m. The car's own footprint collisions did not rise; the off-road share rose
-by up to 1.4 points in some rows (README, Evaluation)."""
+by up to 1.4 points in some rows (docs/eval_history.md)."""
 
 
 def default_mpc_config() -> MPCConfig:
