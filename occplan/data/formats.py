@@ -31,6 +31,7 @@ from occplan.constants import (
     GRID_SHAPE,
     NUM_FUTURE,
 )
+from occplan.data.safe_pickle import safe_load
 from occplan.errors import DataError
 
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
@@ -258,11 +259,7 @@ def load_infos_file(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: info pickle not found")
-    try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as err:
-        raise DataError(f"{path}: not a readable pickle ({type(err).__name__}: {err})") from None
+    data = safe_load(path)  # admits plain data only: a pickle can run code (docs/data.md)
     validate_infos(data, str(path))
     return data
 

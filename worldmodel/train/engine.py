@@ -89,9 +89,13 @@ def resolve_amp(mode: AmpMode, device: torch.device) -> torch.dtype | None:
 
 
 def _rng_state() -> dict[str, Any]:
+    """The RNG states as tensors and plain Python values (``torch.load(weights_only=True)``
+    reads them back without unpickling numpy objects)."""
+    name, key, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 - legacy global RNG
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),  # noqa: NPY002 - the legacy global RNG is what to save
+        "numpy": {"name": str(name), "key": torch.from_numpy(key.astype(np.int64)),
+                  "pos": int(pos), "has_gauss": int(has_gauss), "gauss": float(gauss)},
         "python": random.getstate(),
     }
     if torch.cuda.is_available():
@@ -101,7 +105,11 @@ def _rng_state() -> dict[str, Any]:
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
+    npr = state["numpy"]
+    if isinstance(npr, dict):
+        npr = (npr["name"], npr["key"].numpy().astype(np.uint32), npr["pos"], npr["has_gauss"],
+               npr["gauss"])
+    np.random.set_state(npr)  # noqa: NPY002
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -122,6 +130,45 @@ def _to_device(batch: Any, device: torch.device) -> Any:
     if isinstance(batch, (list, tuple)):
         return type(batch)(_to_device(v, device) for v in batch)
     return batch
+
+
+REQUIRED_CHECKPOINT_KEYS: tuple[str, ...] = (
+    "format", "stage", "step", "epoch", "epoch_pos", "seed", "world_size", "loop",
+    "fingerprint", "objective", "optimizer", "scheduler", "scaler", "rng")
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def read_training_checkpoint(path: Path) -> dict[str, Any]:
+    """A resumable checkpoint's state, read with ``torch.load(weights_only=True)``: tensors
+    and plain Python values only, so a crafted file cannot run code (docs/data.md, Trust
+    model). Checkpoints written before the RNG states were stored as plain values hold a
+    numpy RNG state; the numpy types it needs are admitted, nothing else. CheckpointError
+    (one line) for an unreadable, foreign or incomplete file."""
+    safe = [np.ndarray, np.dtype, type(np.dtype(np.uint32)), _numpy_reconstruct()]
+    try:
+        with torch.serialization.safe_globals(safe):
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - a truncated, foreign or code-carrying file
+        raise CheckpointError(f"{path}: cannot read checkpoint (only tensors and plain values "
+                              f"are loaded): {_first_line(err)}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not an occplan training checkpoint")
+    missing = [k for k in REQUIRED_CHECKPOINT_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: incomplete training checkpoint, missing {missing}")
+    return state
+
+
+def _numpy_reconstruct():
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # numpy 1.x
+        from numpy.core.multiarray import _reconstruct
+    return _reconstruct
 
 
 class MetricsLog:
@@ -279,12 +326,7 @@ class Engine:
             path = path / CHECKPOINT_DIR / LAST_CHECKPOINT
         if not path.is_file():
             raise CheckpointError(f"{path}: no checkpoint to resume from")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as err:  # a truncated or foreign file
-            raise CheckpointError(f"{path}: cannot read checkpoint: {err}") from None
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"{path}: not an occplan training checkpoint")
+        state = read_training_checkpoint(path)
         now_loop = to_dict(self.loop)
         expect = {"stage": self.stage, "world_size": self.ctx.world_size, "seed": self.seed,
                   "fingerprint": self.fingerprint}
@@ -301,12 +343,17 @@ class Engine:
         try:
             self.objective.load_state_dict(state["objective"])
         except RuntimeError as err:
-            raise CheckpointError(f"{path}: weights do not match the model: {err}") from None
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.scaler.load_state_dict(state["scaler"])
+            raise CheckpointError(f"{path}: weights do not match the model: "
+                                  f"{_first_line(err)}") from None
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.scaler.load_state_dict(state["scaler"])
+            _set_rng_state(state["rng"][self.ctx.rank])
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as err:
+            raise CheckpointError(f"{path}: damaged training state "
+                                  f"({type(err).__name__}: {_first_line(err)})") from None
         self.step, self.epoch, self.epoch_pos = state["step"], state["epoch"], state["epoch_pos"]
-        _set_rng_state(state["rng"][self.ctx.rank])
         self._saved_step = self.step
         self.log.truncate_after(self.step)
         self.log.write({"stage": self.stage, "step": self.step, "split": "resume",

@@ -38,6 +38,7 @@ from occplan.data.formats import (
     save_infos,
     save_labels,
 )
+from occplan.data.safe_pickle import safe_load
 from occplan.data.synthetic.config import SCENARIO_KINDS, SynthConfig
 from occplan.data.synthetic.render import FrameRenderer, build_static_map
 from occplan.data.synthetic.sim import ExpertCheckError, SimResult, simulate
@@ -267,7 +268,7 @@ def _load_record(out_dir: Path, name: str, params: dict) -> dict | None:
     if not path.is_file() or not (out_dir / "gts" / name).is_dir():
         return None
     try:
-        record = pickle.loads(path.read_bytes())
+        record = safe_load(path)
     except Exception:  # noqa: BLE001 - a damaged record is regenerated
         return None
     if record.get("params") != params:
@@ -357,8 +358,7 @@ def _previous_dataset(path: Path, params: dict) -> dict[str, dict]:
     if not path.is_file():
         return {}
     try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)
+        data = safe_load(path)
         meta = data["metadata"]
         if meta.get("generator") != params:
             return {}
