@@ -95,6 +95,7 @@ def test_resume_gives_the_same_metrics(settings, reference_run, tmp_path):
     (tmp_path / "records").mkdir()
     record_path(tmp_path, 0).write_bytes(record_path(ref_out, 0).read_bytes())
     (tmp_path / "settings.json").write_bytes((ref_out / "settings.json").read_bytes())
+    (tmp_path / "fingerprint.json").write_bytes((ref_out / "fingerprint.json").read_bytes())
     resumed = evaluate(settings, tmp_path, progress=False)
     _same(_metrics(ref), _metrics(resumed))
 
@@ -290,6 +291,7 @@ def test_eval_merge_pools_the_windows_of_several_runs(settings, reference_run, s
     first_dir = tmp_path / "first"
     (first_dir / "records").mkdir(parents=True)
     shutil.copy(record_path(ref_out, 0), record_path(first_dir, 0))
+    shutil.copy(ref_out / "fingerprint.json", first_dir / "fingerprint.json")
     first = _metrics(evaluate(dataclasses.replace(settings, max_samples=1), first_dir,
                               progress=False))  # fmt: skip
     assert main(["eval-merge", "--results", str(ref_out), str(one_out), "--out",

@@ -86,6 +86,11 @@ def check_state_dict(state: dict[str, torch.Tensor], model: torch.nn.Module,
            for k, v in expected.items() if k in state and state[k].shape != v.shape]
     if bad:
         problems.append(f"{len(bad)} shape mismatch(es) {bad[:MAX_LISTED_KEYS]}")
+    nonfinite = [k for k, v in state.items()
+                 if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if nonfinite:
+        problems.append(f"{len(nonfinite)} tensor(s) with NaN / inf values "
+                        f"{nonfinite[:MAX_LISTED_KEYS]}")
     if problems:
         raise CheckpointError(f"{where}: " + "; ".join(problems))
 

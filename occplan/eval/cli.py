@@ -52,6 +52,9 @@ def register(sub) -> None:
                    "'static_world: {enabled: false}'")
     p.add_argument("--out", required=True, help="results directory (resumable)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--force", action="store_true",
+                   help="OUT holds another evaluation (other settings, data or checkpoint): "
+                        "discard it; OUT is a non-empty foreign folder: write into it")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
                    help="write plots into OUT/plots (default: on)")
     p.set_defaults(func=cmd_eval)
@@ -107,7 +110,8 @@ def cmd_eval(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = settings_from_args(args)
-    results = evaluate(settings, args.out, workers=args.workers, device=args.device)
+    results = evaluate(settings, args.out, workers=args.workers, device=args.device,
+                       force=args.force)
     if results is None:  # a non-zero torchrun rank
         return 0
     if args.plots:

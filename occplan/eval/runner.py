@@ -41,6 +41,7 @@ from occplan.eval.records import (
     write_record,
 )
 from occplan.eval.scoring import RowScorer, merge_scorers, summarize, table_markdown
+from occplan.fingerprint import fingerprint, guard_output_dir
 from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
     OCCUPANCY_SOURCES,
@@ -279,8 +280,12 @@ class RowScorerSet:
 
 
 def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: int = 1,
-             device: str = "cpu", progress: bool = True):  # fmt: skip
+             device: str = "cpu", progress: bool = True, force: bool = False):  # fmt: skip
     """Run (or resume) an evaluation; write metrics.json, table.md, per_sample.jsonl.
+
+    ``results_dir`` must be new, empty, or a results folder of the same settings, data and
+    checkpoint (its ``fingerprint.json``, :func:`guard_results_dir`); ``force`` discards a
+    mismatching one, or writes into a foreign non-empty folder.
 
     Under ``torchrun`` (WORLD_SIZE > 1 in the environment) each rank evaluates its
     shard and rank 0 merges and writes; ``workers`` > 1 runs that many local
@@ -288,11 +293,10 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
     """
     results_dir = Path(results_dir)
     preflight(settings)
-    results_dir.mkdir(parents=True, exist_ok=True)
-    _check_settings_file(results_dir, settings)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
-        return _evaluate_distributed(settings, results_dir, device, progress)
+        return _evaluate_distributed(settings, results_dir, device, progress, force)
+    guard_results_dir(settings, results_dir, force)
     if workers > 1:
         import torch.multiprocessing as mp
 
@@ -330,13 +334,22 @@ def preflight(settings: EvalSettings) -> None:
                         f"checkpoint's grid {model_grid} ({settings.checkpoint})")  # fmt: skip
 
 
-def _evaluate_distributed(settings, results_dir, device, progress):
+def _evaluate_distributed(settings, results_dir, device, progress, force=False):
     import torch.distributed as dist
 
     backend = "nccl" if device.startswith("cuda") else "gloo"
     if not dist.is_initialized():
         dist.init_process_group(backend)
     rank, world = dist.get_rank(), dist.get_world_size()
+    refusal = [None]
+    if rank == 0:  # one rank checks (and with force clears) the folder; all see its answer
+        try:
+            guard_results_dir(settings, results_dir, force)
+        except DataError as err:
+            refusal = [str(err)]
+    dist.broadcast_object_list(refusal, src=0)
+    if refusal[0] is not None:
+        raise DataError(refusal[0])
     scorers = run_shard(settings, str(results_dir), rank, world, device, progress and rank == 0)
     gathered = [None] * world if rank == 0 else None
     dist.gather_object(scorers, gathered, dst=0)
@@ -357,6 +370,23 @@ def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
     n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))
     write_per_sample(results_dir, list(range(n)))
     return results
+
+
+RESULTS_FILES = ("records", "per_sample.jsonl", "metrics.json", "table.md", "settings.json",
+                 "plots")
+"""What an evaluation writes into its results folder (``--force`` removes these only)."""
+
+
+def guard_results_dir(settings: EvalSettings, results_dir: Path, force: bool = False) -> None:
+    """Refuse a results folder that holds anything but this evaluation: its fingerprint
+    (settings but ``max_samples``, SHA-256 of the info pickle, the labels digest, SHA-256 of
+    the checkpoint; :mod:`occplan.fingerprint`) must match ``fingerprint.json`` there."""
+    current = dataclasses.asdict(settings)
+    current.pop("max_samples")  # resuming with more samples is fine
+    fp = fingerprint(current, settings.infos, settings.data_root,
+                     [resolve_checkpoint(settings.checkpoint)])
+    guard_output_dir(results_dir, fp, "results folder", RESULTS_FILES, force)
+    _check_settings_file(results_dir, settings)
 
 
 def _check_settings_file(results_dir: Path, settings: EvalSettings) -> None:

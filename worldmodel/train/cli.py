@@ -28,6 +28,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run directory (created)")
     p.add_argument("--resume", action="store_true",
                    help="continue exactly from OUT/checkpoints/last.pt")
+    p.add_argument("--force", action="store_true",
+                   help="without --resume: OUT holds a run (or other files): delete the run's "
+                        "files there and start afresh")
     p.add_argument("--stop-at", type=int, default=None, metavar="STEP",
                    help="end after STEP steps; the learning-rate schedule still spans max_steps")
     p.add_argument("--seed", type=int, default=None, help="override the training config's seed")
@@ -45,7 +48,8 @@ def _args(ns: argparse.Namespace):
     args = RunArgs(
         model_config=ns.config, train_config=ns.train_config, data_root=ns.data_root,
         infos=ns.infos, out=ns.out, val_data_root=ns.val_data_root, val_infos=ns.val_infos,
-        tokenizer=getattr(ns, "tokenizer", None), resume=ns.resume, stop_at=ns.stop_at,
+        tokenizer=getattr(ns, "tokenizer", None), resume=ns.resume, force=ns.force,
+        stop_at=ns.stop_at,
         seed=ns.seed,
         device=ns.device, threads=ns.threads, progress=not ns.no_progress,
     )

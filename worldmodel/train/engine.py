@@ -171,6 +171,16 @@ def _numpy_reconstruct():
     return _reconstruct
 
 
+def _parse_event(line: str) -> dict[str, Any] | None:
+    """One log line as a dict, or None for a blank or torn line (a run killed mid-write
+    leaves a partial last line; the resumed run logs that event again)."""
+    try:
+        event = json.loads(line)
+    except ValueError:
+        return None
+    return event if isinstance(event, dict) else None
+
+
 class MetricsLog:
     """Append-only JSONL log (rank 0), mirrored to TensorBoard when it is installed."""
 
@@ -190,8 +200,8 @@ class MetricsLog:
         """Drop events logged after ``step`` (a resumed run logs them again)."""
         if not self.enabled or not self.path.is_file():
             return
-        kept = [ln for ln in self.path.read_text().splitlines()
-                if ln.strip() and json.loads(ln).get("step", 0) <= step]
+        kept = [ln for ln in self.path.read_text(errors="replace").splitlines()
+                if (event := _parse_event(ln)) is not None and event.get("step", 0) <= step]
         atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
 
     def write(self, event: dict[str, Any]) -> None:

@@ -28,6 +28,7 @@ from occplan.atomic import atomic_write_text
 from occplan.config import to_dict
 from occplan.data.formats import load_infos
 from occplan.errors import CheckpointError, ConfigError, DataError
+from occplan.fingerprint import claim_dir, fingerprint, record_fingerprint
 from occplan.geometry import protocol_trajectory_rule
 from occplan.machine import describe_machine
 from worldmodel.checkpoint import load_checkpoint, save_checkpoint
@@ -35,7 +36,7 @@ from worldmodel.config import OccWorldConfig, load_occworld_config
 from worldmodel.model import build_occworld, count_parameters
 from worldmodel.train.config import TrainConfig, load_train_config
 from worldmodel.train.distributed import DistContext, init_distributed, shutdown_distributed
-from worldmodel.train.engine import Engine, seed_everything
+from worldmodel.train.engine import CHECKPOINT_DIR, METRICS_FILE, Engine, seed_everything
 from worldmodel.train.frames import FrameDataset, check_frames_match, list_frames
 from worldmodel.train.losses import enet_class_weights
 from worldmodel.train.token_cache import data_fingerprint, load_or_build_token_cache
@@ -73,6 +74,7 @@ class RunArgs:
     val_infos: str | None = None  # validation info pickle (None = no validation)
     tokenizer: str | None = None  # stage 2: the stage-1 checkpoint
     resume: bool = False  # continue from out/checkpoints/last.pt
+    force: bool = False  # without resume: delete a previous run's files in out first
     stop_at: int | None = None  # end after this many steps (the schedule still spans max_steps)
     seed: int | None = None  # overrides the train config's seed
     device: str = "auto"  # auto / cpu / cuda
@@ -127,6 +129,9 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
         frames = _split_frames(args.data_root, args.infos, model_cfg)
         keys = [f.key for f in frames]
         data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
+        if ctx.is_main:
+            record_fingerprint(out, _fingerprint(args, "tokenizer", data_sha, model_cfg,
+                                                 seed), "training run", args.resume)
         train_set = FrameDataset(frames)
         val_set = None
         if args.val_infos:
@@ -212,6 +217,9 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         windows = build_windows(infos, args.data_root, n_hist, n_fut, stage.protocol)
         t_cache = time.perf_counter()
         data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
+        if ctx.is_main:
+            record_fingerprint(out, _fingerprint(args, "worldmodel", data_sha, model_cfg,
+                                                 seed), "training run", args.resume)
         cache, rebuilt = load_or_build_token_cache(
             out / TOKEN_CACHE_FILE, model.tokenizer, FrameDataset(frames), keys, data_sha, ctx)
         cache_s = time.perf_counter() - t_cache
@@ -253,8 +261,24 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         shutdown_distributed(ctx)
 
 
+RUN_OWNED = (CHECKPOINT_DIR, METRICS_FILE, RUN_FILE, TOKENIZER_FILE, WORLDMODEL_FILE,
+             TOKEN_CACHE_FILE, "tensorboard")
+"""What a training run writes into its run directory (``--force`` deletes these only)."""
+
+
+def _fingerprint(args: RunArgs, stage: str, data_sha: str, model_cfg: OccWorldConfig,
+                 seed: int) -> dict[str, Any]:
+    """What made this run: stage, model config, seed, data hash, stage-1 checkpoint hash
+    (the loop settings a resume may change, or not, are the engine's to check)."""
+    fp = fingerprint({"stage": stage, "model_config": to_dict(model_cfg), "seed": seed},
+                     checkpoints=[args.tokenizer] if args.tokenizer else [])
+    return fp | {"data_sha256": data_sha}
+
+
 def check_paths(args: RunArgs) -> None:
-    """Clear errors for missing inputs before any process group is started."""
+    """Clear errors for missing inputs and an occupied run directory, before any process
+    group is started: a run without ``--resume`` needs a new or empty ``--out`` (a finished
+    or interrupted run there would lose its tokenizer and checkpoints), or ``--force``."""
     for name in ("model_config", "train_config", "infos", "val_infos", "tokenizer"):
         value = getattr(args, name)
         if value and not os.path.isfile(value):
@@ -263,3 +287,7 @@ def check_paths(args: RunArgs) -> None:
         value = getattr(args, name)
         if value and not os.path.isdir(value):
             raise DataError(f"--{name.replace('_', '-')}: directory not found: {value}")
+    if not args.resume and os.environ.get("RANK", "0") == "0":
+        claim_dir(args.out, "training run", RUN_OWNED, args.force,
+                  "pass --resume to continue the run there, --force to delete its files "
+                  "and start afresh, or another --out")
