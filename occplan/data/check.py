@@ -49,10 +49,7 @@ def check_dataset(
     data = load_infos_file(infos_path)
     infos = data["infos"]
     meta = data.get("metadata") or {}
-    tokens = Counter(s["token"] for samples in infos.values() for s in samples)
-    dup = [t for t, n in tokens.items() if n > 1]
-    if dup:
-        raise DataError(f"{infos_path}: sample token(s) used more than once: {dup[:3]}")
+    # one validation for the check and the dataset: load_infos_file (formats.validate_infos)
     classes = np.zeros(NUM_CLASSES, dtype=np.int64)
     commands = np.zeros(3, dtype=np.int64)
     agents: Counter = Counter()

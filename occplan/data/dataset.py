@@ -154,6 +154,15 @@ class WindowDataset:
     def __getitem__(self, i: int) -> PlanningSample:
         if not -len(self) <= i < len(self):
             raise IndexError(f"window {i} out of range for {len(self)} windows")
+        try:
+            return self._window(i)
+        except DataError as err:  # name the window: the error may come from a labels file
+            scene, start = self.index[i]
+            token = self.infos[scene][start + NUM_HISTORY - 1]["token"]
+            raise DataError(f"{self.infos_path}: window {i} (scene {scene!r}, token {token}): "
+                            f"{err}") from None
+
+    def _window(self, i: int) -> PlanningSample:
         scene, start = self.index[i]
         samples = self.infos[scene]
         poses = self._poses[scene]  # (F, 4, 4) T_global_ego

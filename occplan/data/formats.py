@@ -109,7 +109,9 @@ def save_labels(path: str | os.PathLike, labels: OccLabels) -> None:
     if not isinstance(labels, OccLabels):
         raise TypeError(f"save_labels expects OccLabels, got {type(labels).__name__}")
     path = Path(path)
-    with atomic_path(path) as tmp:
+    # no fsync per frame (it doubled the generation time): frames are rewritten
+    # deterministically, and `occplan data check` reads every one of them
+    with atomic_path(path, fsync=False) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(
                 f,
@@ -229,7 +231,12 @@ def validate_sample(sample: Any, where: str) -> None:
             raise DataError(
                 f"{where}: key '{key}' has {arr.shape[0]} rows, but 'gt_boxes' has {n_agents}"
             )
-        if key in ("gt_boxes", "gt_agent_fut_trajs", "gt_agent_fut_masks", "gt_agent_lcf_feat"):
+        if key != "gt_velocity" and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            # gt_velocity may hold NaN in real infos (read as 0, data-format.md)
+            raise DataError(f"{where}: key '{key}' holds non-finite values")
+    for key in _OPTIONAL_AGENT_KEYS:
+        if key in sample:
+            arr = _array(sample, key, where, (n_agents,), "fiu")
             if not np.all(np.isfinite(arr)):
                 raise DataError(f"{where}: key '{key}' holds non-finite values")
 
@@ -246,12 +253,47 @@ def validate_infos(data: Any, where: str) -> dict[str, list[dict]]:
         )
     if not infos:
         raise DataError(f"{where}: 'infos' holds no scenes")
+    seen: dict[str, str] = {}
     for scene, samples in infos.items():
         if not isinstance(scene, str) or not isinstance(samples, list) or not samples:
             raise DataError(f"{where}: scene {scene!r} must be a str mapped to a non-empty list")
         for i, sample in enumerate(samples):
             validate_sample(sample, f"{where}: infos[{scene!r}][{i}]")
+            token = sample["token"]
+            if token in seen:
+                raise DataError(f"{where}: infos[{scene!r}][{i}] (token {token}): the token is "
+                                f"used more than once (also in scene {seen[token]!r})")
+            seen[token] = scene
+        validate_scene_order(samples, f"{where}: scene {scene!r}")
     return infos
+
+
+def validate_scene_order(samples: list[dict], where: str) -> None:
+    """Raise DataError unless a scene's samples are in time order: ``timestamp`` and
+    ``frame_idx`` strictly increasing where present, and ``prev`` / ``next`` (where present)
+    linking each sample to its neighbours ('' at the scene's ends)."""
+    for key in ("timestamp", "frame_idx"):
+        if not all(key in s for s in samples):
+            continue
+        values = [s[key] for s in samples]
+        for i in range(1, len(values)):
+            try:
+                ok = float(values[i]) > float(values[i - 1])
+            except (TypeError, ValueError):
+                raise DataError(f"{where}: [{i}] (token {samples[i]['token']}): '{key}' "
+                                f"{values[i]!r} is not a number") from None
+            if not ok:
+                raise DataError(f"{where}: [{i}] (token {samples[i]['token']}): '{key}' "
+                                f"{values[i]} does not increase (previous {values[i - 1]}): "
+                                "the samples are not in time order")
+    for i, s in enumerate(samples):
+        for key, j in (("prev", i - 1), ("next", i + 1)):
+            if key not in s:
+                continue
+            want = samples[j]["token"] if 0 <= j < len(samples) else ""
+            if s[key] != want:
+                raise DataError(f"{where}: [{i}] (token {s['token']}): '{key}' is {s[key]!r}, "
+                                f"but the neighbouring sample is {want!r}: links inconsistent")
 
 
 def load_infos_file(path: str | os.PathLike) -> dict[str, Any]:
@@ -310,4 +352,5 @@ __all__ = [
     "save_labels",
     "validate_infos",
     "validate_sample",
+    "validate_scene_order",
 ]
