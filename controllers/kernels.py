@@ -37,7 +37,9 @@ import math
 import numpy as np
 from numba import njit
 
-_JIT = {"cache": True, "nogil": True}
+from occplan.jitcache import cache_available
+
+_JIT = {"cache": cache_available(lambda: None), "nogil": True}  # occplan/jitcache.py
 
 # Indices into ``lim``.
 L_MIN_ACCEL, L_MAX_ACCEL, L_MAX_STEER_RATE, L_MIN_SPEED, L_MAX_SPEED, L_MAX_STEER, L_WHEELBASE = (

@@ -3,12 +3,14 @@
 Each sub-command lives next to the code it drives and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` (called with
 the parsed namespace, returning an exit code). Errors occplan raises on purpose
-(:class:`occplan.errors.OccplanError`) are printed as one line, exit status 2.
+(:class:`occplan.errors.OccplanError`) are printed as one line, exit status 2; any
+other failure (disk full, permission denied, a bug) as one line, exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from occplan.errors import OccplanError
@@ -41,17 +43,47 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+EXIT_INTERNAL = 1  # an environment or internal failure (disk full, no permission, a bug)
+EXIT_BAD_INPUT = 2  # the input (a file, an argument, a config) is wrong: the message says how
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.strerror:
+        where = f": {err.filename}" if err.filename else ""
+        return f"{err.strerror}{where}"
+    text = " ".join(str(err).split())
+    return text or type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one command; every failure ends in one line on stderr and an exit status:
+    ``EXIT_BAD_INPUT`` (2) for occplan's own errors about the input, ``EXIT_INTERNAL`` (1)
+    for an OSError (disk full, permission denied) or an unexpected exception (its
+    traceback with ``OCCPLAN_TRACEBACK=1``), 130 on Ctrl-C."""
+    command = "occplan"
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = f"occplan {args.command}"
         return int(args.func(args) or 0)
     except OccplanError as err:
-        print(f"occplan {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"occplan {args.command}: interrupted", file=sys.stderr)
+        print(f"{command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. `head`, which has exited
+        sys.stderr.close()
+        return 0
+    except OSError as err:
+        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_INTERNAL
+    except Exception as err:  # noqa: BLE001 - the documented one-line contract
+        if os.environ.get("OCCPLAN_TRACEBACK"):
+            raise
+        print(f"{command}: internal error: {type(err).__name__}: {_one_line(err)} (set "
+              "OCCPLAN_TRACEBACK=1 for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

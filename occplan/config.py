@@ -113,6 +113,11 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         pairs = enumerate(zip(args, value, strict=True))
         return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in pairs)
     if origin is typing.Literal:
+        choices = typing.get_args(tp)
+        if isinstance(value, bool) and all(isinstance(c, str) for c in choices):
+            # YAML 1.1 reads a bare off / on / no / yes as a bool: take the word back
+            words = ("on", "yes", "true") if value else ("off", "no", "false")
+            value = next((w for w in words if w in choices), value)
         if value not in typing.get_args(tp):
             raise ConfigError(f"{where}: {value!r} is not one of {typing.get_args(tp)}")
         return value

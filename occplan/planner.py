@@ -208,6 +208,12 @@ class PlanResult:
     """Occupancy source of the cost maps."""
     timings: dict[str, float]
     """[s] per stage: forecast, costmaps, mode_selection, mpc, total."""
+    status: str = "ok"
+    """'ok', or 'unrepresentable_history' when the history is one the vehicle model
+    cannot represent (reversing, beyond its speed range, a heading change beyond its
+    steering): the plan is made all the same; ``warnings`` says what."""
+    warnings: tuple[str, ...] = ()
+    """One line per problem found in the inputs (empty when ``status`` is 'ok')."""
 
     @property
     def plan_lidar(self) -> np.ndarray:
@@ -250,7 +256,32 @@ def constant_velocity_lidar(history_disp: np.ndarray, steps: int = NUM_FUTURE) -
     return last[None] * np.arange(1, steps + 1)[:, None]
 
 
-def _check_history(history_occ, history_disp, command, history_command):
+HISTORY_REVERSE_TOLERANCE = 0.05
+"""[m] backward motion of a history step (along the lidar frame's forward axis y) above
+which the history counts as reversing: the vehicle model drives forward only."""
+HISTORY_YAW_TOLERANCE = 0.1
+"""[rad] heading change allowed beyond what the vehicle's steering range explains over the
+last step (pose noise while standing still)."""
+STATUS_OK = "ok"
+STATUS_UNREPRESENTABLE_HISTORY = "unrepresentable_history"
+"""``PlanResult.status`` when the history is one the planner cannot represent (reversing,
+faster than the vehicle's speed range, a heading change its steering cannot make): the
+plan is still made (speed clamped, the turn clipped) and ``PlanResult.warnings`` says
+what was wrong."""
+
+
+def _as_array(value, name: str, dtype) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{name}: expected a numeric array, got {type(value).__name__} "
+                        f"({err})") from None
+
+
+def _check_history(history_occ, history_disp, command, history_command, yaw_change=None,
+                   limits: VehicleLimits | None = None):
+    """Validate plan()'s inputs; returns (occ uint8, disp float64, commands, warnings) where
+    ``warnings`` names what of the history the vehicle model cannot represent."""
     occ = np.asarray(history_occ)
     if occ.shape != (NUM_HISTORY, *GRID_SHAPE):
         raise DataError(f"history_occ: expected shape {(NUM_HISTORY, *GRID_SHAPE)}, "
@@ -260,10 +291,38 @@ def _check_history(history_occ, history_disp, command, history_command):
     if occ.min() < 0 or occ.max() >= NUM_CLASSES:
         raise DataError(f"history_occ: class ids must be in 0..{NUM_CLASSES - 1}, "
                         f"got {occ.min()}..{occ.max()}")  # fmt: skip
-    disp = np.asarray(history_disp, dtype=np.float64)
+    disp = _as_array(history_disp, "history_disp", np.float64)
     if disp.shape != (NUM_HISTORY, 2) or not np.all(np.isfinite(disp)):
         raise DataError(f"history_disp: expected finite (5, 2) [m], got shape {disp.shape}")
-    return occ.astype(np.uint8), disp, history_commands(command, history_command)
+    if command is not None:
+        command = _as_array(command, "command", np.float32)
+    if history_command is not None:
+        history_command = _as_array(history_command, "history_command", np.float32)
+    if yaw_change is not None:
+        if isinstance(yaw_change, (str, bytes)) or np.ndim(yaw_change) != 0:
+            raise DataError(f"yaw_change: expected a number [rad], got {yaw_change!r}")
+        yaw_change = float(yaw_change)
+        if not np.isfinite(yaw_change):
+            raise DataError(f"yaw_change must be finite, got {yaw_change}")
+    limits = limits or VehicleLimits()
+    warnings: list[str] = []
+    back = -disp[:, 1]  # lidar frame: y forward
+    if back.max() > HISTORY_REVERSE_TOLERANCE:
+        k = int(np.argmax(back))
+        warnings.append(f"history_disp: reversing ({back[k]:.2f} m backwards into history "
+                        f"frame {k}); the vehicle model drives forward only")
+    speed = np.hypot(disp[:, 0], disp[:, 1]) / KEYFRAME_DT
+    if speed.max() > limits.max_speed:
+        warnings.append(f"history_disp: speed {speed.max():.1f} m/s beyond the vehicle's "
+                        f"{limits.max_speed:g} m/s (clamped)")
+    if yaw_change is not None:
+        arc = float(np.hypot(*disp[-1]))
+        most = arc * np.tan(limits.max_steer) / limits.wheelbase + HISTORY_YAW_TOLERANCE
+        if abs(yaw_change) > most:
+            warnings.append(f"yaw_change: {yaw_change:.2f} rad over a {arc:.2f} m step needs "
+                            f"more than the {limits.max_steer:g} rad steering range (at most "
+                            f"{most:.2f} rad)")
+    return occ.astype(np.uint8), disp, history_commands(command, history_command), warnings
 
 
 def history_commands(command: np.ndarray | None,
@@ -381,8 +440,9 @@ class Planner:
         """
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        occ_hist, disp, cmd_hist = _check_history(history_occ, history_disp, command,
-                                                  history_command)  # fmt: skip
+        occ_hist, disp, cmd_hist, flags = _check_history(
+            history_occ, history_disp, command, history_command, yaw_change, self.limits)
+        command = None if command is None else np.asarray(command, dtype=np.float32)
         if occupancy not in OCCUPANCY_SOURCES:
             raise DataError(f"occupancy: {occupancy!r} is not one of {OCCUPANCY_SOURCES}")
 
@@ -424,6 +484,8 @@ class Planner:
             learned_lidar=learned, optimized_lidar=optimized,
             optimized_poses_ego=optimized_poses, mpc=mpc, forecast_occ=forecast_occ,
             costmaps=costmaps, occupancy=occupancy, timings=timings,
+            status=STATUS_UNREPRESENTABLE_HISTORY if flags else STATUS_OK,
+            warnings=tuple(flags),
         )  # fmt: skip
 
     def plan_sample(self, sample, occupancy: OccupancySource = "forecast",

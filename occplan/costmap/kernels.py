@@ -18,7 +18,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = {"cache": True, "nogil": True}
+from occplan.jitcache import cache_available
+
+_JIT = {"cache": cache_available(lambda: None), "nogil": True}  # occplan/jitcache.py
 _HIGH_BITS = np.uint64(0x8080808080808080)  # bit 7 of each of the 8 bytes of a word
 _LOW_BITS = np.uint64(0x0101010101010101)  # 1 in each byte
 _FUSED_OFFSETS = 5  # distance offsets |d| <= 5 handled in one loop (the default clip radius)
