@@ -82,6 +82,9 @@ STATUS_SOLVER_ERROR = "solver_error"
 STATUS_INFEASIBLE_START = "infeasible_start"
 # Fallback names of MPCResult.
 FALLBACK_LAST_ITERATE = "last_feasible_iterate"
+FALLBACK_LAST_ITERATE_IN_CONFLICT = "last_iterate_in_conflict"
+"""The solver's last iterate although it has slack (still in conflict): cheaper by the
+MPC's cost than braking. Never labelled ``last_feasible_iterate``."""
 FALLBACK_REFERENCE_TRACKING = "reference_tracking"
 FALLBACK_REFERENCE_BRAKING = "reference_braking"
 
@@ -457,7 +460,7 @@ def _fallback_plan(problem: Problem, status: str,
     braking = track_reference(problem, braking=True)
     braking_cost = sum(evaluate_cost(problem, *braking)[0].values())
     if iterate_cost is not None and iterate_cost < braking_cost:
-        return iterate[0], iterate[1], FALLBACK_LAST_ITERATE
+        return iterate[0], iterate[1], FALLBACK_LAST_ITERATE_IN_CONFLICT
     return braking[0], braking[1], FALLBACK_REFERENCE_BRAKING
 
 
@@ -473,7 +476,8 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
     feasible means within the vehicle limits; ``slack_max`` says whether it is in
     conflict); a blocked start brakes; the reference tracked by forward simulation
     when that has zero slack (``reference_tracking``); otherwise the cheaper by the
-    MPC's cost of the braking plan (``reference_braking``) and the last iterate.
+    MPC's cost of the braking plan (``reference_braking``) and the last iterate
+    (``last_iterate_in_conflict``).
     Any plan whose slack exceeds ``brake_above_slack`` is replaced by the braking
     plan.
     ``states``: the roll-out of ``controls`` when they come out of

@@ -80,7 +80,7 @@ def test_json_writes_non_finite_metadata_as_names(tmp_path):
     res.add_row("learned", "-", {"plan.l2_at_t.1s": 0.5})
     data = json.loads(res.to_json(tmp_path / "m.json"))  # strict JSON
     assert data["metadata"] == {"mpc": {"limits": {"hard_lateral_accel": "inf"}},
-                                "steps": [1.0, "-inf", "nan"]}  # fmt: skip
+                                "steps": [1.0, "-inf", None]}  # NaN: null
     assert res.metadata["mpc"]["limits"]["hard_lateral_accel"] == math.inf  # unchanged
 
 

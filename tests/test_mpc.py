@@ -26,6 +26,7 @@ from controllers import (
 from controllers.lookup import DiscLookup
 from controllers.problem import (
     FALLBACK_LAST_ITERATE,
+    FALLBACK_LAST_ITERATE_IN_CONFLICT,
     FALLBACK_REFERENCE_BRAKING,
     FALLBACK_REFERENCE_TRACKING,
     STATUS_INFEASIBLE_START,
@@ -55,7 +56,8 @@ ROAD = (-8.0, 8.0)  # [m] lateral extent of the road (planning frame y)
 # hypothesis examples per back end (MPC_EXAMPLES=200 for a longer local search)
 N_EXAMPLES = {"osqp": int(os.environ.get("MPC_EXAMPLES", 12)),
               "casadi": int(os.environ.get("MPC_EXAMPLES", 6))}  # fmt: skip
-ALL_FALLBACKS = (FALLBACK_LAST_ITERATE, FALLBACK_REFERENCE_TRACKING, FALLBACK_REFERENCE_BRAKING)
+ALL_FALLBACKS = (FALLBACK_LAST_ITERATE, FALLBACK_LAST_ITERATE_IN_CONFLICT,
+                 FALLBACK_REFERENCE_TRACKING, FALLBACK_REFERENCE_BRAKING)
 
 
 def _cells(lo: float, hi: float, axis: int) -> slice:
@@ -263,7 +265,7 @@ def test_unfinished_solve_in_a_corridor_does_not_stop(backend):
         x0, straight_reference(6.0), maps)
     check_plan(res, x0)
     assert not res.success and res.slack_max > 0.0
-    assert res.fallback == FALLBACK_LAST_ITERATE
+    assert res.fallback == FALLBACK_LAST_ITERATE_IN_CONFLICT  # never "feasible" with slack
     # braking at 6 m/s^2 would stop within 3 m; the plan follows the lane
     assert res.waypoints[-1, 0] > 12.0 and abs(res.waypoints[-1, 1]) < 0.3
 

@@ -27,7 +27,7 @@ from occplan.eval.results import _json_safe
 def compare_runs(base_dirs: list[str | Path], candidate_dirs: list[str | Path],
                  out: str | Path) -> dict:  # fmt: skip
     """Compare the candidate runs with the base runs (module doc); writes
-    ``out/compare.json`` (NaN as "nan", as in metrics.json metadata) and
+    ``out/compare.json`` (NaN as null, as in metrics.json metadata) and
     ``out/compare.md`` (atomically) and returns the dict."""
     base_settings, base, _ = pool_runs(base_dirs, "eval-compare (--base)")
     cand_settings, cand, _ = pool_runs(candidate_dirs, "eval-compare (--candidate)")

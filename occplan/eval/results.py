@@ -344,10 +344,11 @@ def _json_number(v: float) -> float | None:
 
 
 def _json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float as its name ("inf", "-inf", "nan"): strict
-    JSON has no such numbers, and metadata (e.g. an MPC override ``.inf``) may hold them."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
+    """``value`` with NaN (a missing value) as None (JSON null) and an infinite float as its
+    name ("inf", "-inf"): strict JSON has no such numbers, and metadata (e.g. an MPC
+    override ``.inf``, a rate over no windows) may hold them."""
+    if isinstance(value, (float, np.floating)) and not math.isfinite(value):
+        return None if math.isnan(value) else str(float(value))
     if isinstance(value, dict):
         return {k: _json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
