@@ -203,3 +203,27 @@ def test_bad_input(kwargs, match):
             "origin": ORIGIN, "resolution": RES} | kwargs  # fmt: skip
     with pytest.raises(DataError, match=match):
         Q.quality_metrics(**args)
+
+
+@pytest.mark.parametrize(("radius", "v"), [(20.0, 6.0), (6.0, 1.5), (-8.0, 3.0)])
+def test_tractrix_heading_recovers_the_bicycle_heading(radius, v):
+    """The rear axle trailing the lidar point gives the true heading of a car on a circle
+    (the direction of the lidar point's path is off by its sideslip atan(0.94 / R))."""
+    s = v * 0.5 * np.arange(-4, 7)  # history and plan on one circle
+    th = s / radius
+    rear = np.stack([radius * np.sin(th), radius * (1 - np.cos(th))], -1)
+    lid = rear + MOUNT * np.stack([np.cos(th), np.sin(th)], -1)
+    est = Q.tractrix_heading(lid[4:], np.array([MOUNT, 0.0]), 0.0, lead_in=lid[:4])
+    np.testing.assert_allclose(est, th[4:], atol=np.radians(0.5))
+
+
+def test_a_stop_whose_last_step_is_centimetres_is_feasible():
+    """Regression (split 1234, window 52): the GT brakes to a stop, its last step is 2 cm;
+    the path direction of that step read as a half turn (steering 3.3 x the limit)."""
+    steps = np.array([1.262, 0.932, 0.629, 0.369, 0.162, 0.021])
+    traj = np.stack([np.zeros(6), np.cumsum(steps)], -1)
+    hp = history(0.0)
+    hp[:, 0, 3] = -np.cumsum([0.0, 1.6, 1.923, 2.217, 2.473])[::-1]
+    m = Q.quality_metrics(traj, traj, np.ones(6), history_poses=hp)
+    assert m.feasible, m.feasibility
+    np.testing.assert_allclose(m.kinematics.heading, 0.0, atol=1e-12)

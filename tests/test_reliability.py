@@ -27,7 +27,7 @@ from occplan.eval.runner import EvalSettings, guard_results_dir
 from occplan.fingerprint import FINGERPRINT_FILE
 
 from .planner_fixtures import write_micro_checkpoint
-from .test_train_engine import CPU1, NoisyRegression, Pairs, _train_toy, loop
+from .test_train_engine import CPU1, NoisyRegression, _train_toy, loop
 
 INFOS_NAME = "nuscenes_infos_val_temporal_v3_scene.pkl"
 

@@ -27,10 +27,13 @@ current LIDAR frame, x right, y forward [m], tracking the LIDAR_TOP origin):
 
 Kinematics. Waypoints are converted to the ego frame with ``lidar2ego``; the
 heading is the plan's own (``heading_ego``, e.g. the MPC state) or, by
-default, the direction of the lidar-point path (central differences, the
-current heading being 0 by definition of the frame; held where the plan
-stands still). Rear-axle positions are the lidar points minus the lidar
-mounting offset rotated by the heading. Derivatives are Savitzky-Golay
+default, the heading of a kinematic bicycle whose lidar point follows the
+waypoints (:func:`tractrix_heading`, starting at 0, the heading of the current
+frame by definition): the rear axle trails the lidar point without sliding
+sideways. (The direction of the lidar-point path, used before, also turns with
+the point's own sideslip and flips when a stopping plan's last step is a few
+centimetres: it rejected GT expert trajectories.) Rear-axle positions are the
+lidar points minus the lidar mounting offset rotated by the heading. Derivatives are Savitzky-Golay
 derivatives (``scipy.signal.savgol_filter``, polynomial order 2, as nuPlan
 computes them) of the series current state + plan, prefixed by the history
 rear-axle poses when given, so that the first segment is judged against the
@@ -151,6 +154,54 @@ def path_heading(points: np.ndarray, initial_heading: float = 0.0) -> np.ndarray
     return np.unwrap(out)
 
 
+TRACTRIX_SUBSTEPS = 16  # integration steps per waypoint segment of :func:`tractrix_heading`
+MIN_MOUNT_AHEAD_M = 0.1  # [m] below: the tracked point is too near the axle to steer by
+
+
+def tractrix_heading(points: np.ndarray, mount: np.ndarray, initial_heading: float = 0.0,
+                     lead_in: np.ndarray | None = None,
+                     substeps: int = TRACTRIX_SUBSTEPS) -> np.ndarray:
+    """Heading [rad] (N,) of a rear-axle-referenced car whose point at body offset
+    ``mount`` (mx, my) [m] (the lidar origin, mx > 0 ahead of the axle) passes through
+    ``points`` (N, 2) [m] (ego frame, equal time steps), starting at ``initial_heading``.
+
+    The rear axle cannot slide sideways (the kinematic bicycle), so a motion dp of the
+    tracked point turns the car by ``dθ = dp_body_y / mx`` (dp_body: dp in the car's
+    frame): the rear axle trails the point as a tractrix. The point's path between the
+    samples is the cubic spline through ``lead_in`` (M, 2) (earlier positions, e.g. the
+    history; shape only) and ``points``; the heading is integrated along it with the
+    midpoint rule, ``substeps`` steps per segment. Unlike the direction of the point's
+    path this stays defined while the car crawls, stops or reverses (a 2 cm last step of
+    a stop read as a half turn), and it has no sideslip bias (atan(mx / R) on a circle of
+    radius R).
+    """
+    from scipy.interpolate import CubicSpline
+
+    pts = np.asarray(points, dtype=np.float64)
+    lead = np.zeros((0, 2)) if lead_in is None else np.asarray(lead_in, dtype=np.float64)
+    knots = np.vstack([lead, pts])
+    n0 = len(lead)
+    mx = float(mount[0])
+    out = np.empty(len(pts))
+    th = float(initial_heading)
+    out[0] = th
+    if len(pts) < 2:
+        return out
+    x = np.arange(len(knots), dtype=np.float64)
+    path = CubicSpline(x, knots) if len(knots) >= 3 else None
+    for k in range(1, len(pts)):
+        u = np.linspace(n0 + k - 1, n0 + k, substeps + 1)
+        if path is None:
+            seg = pts[k - 1] + (u - u[0])[:, None] * (pts[k] - pts[k - 1])
+        else:
+            seg = path(u)
+        for dp in np.diff(seg, axis=0):
+            half = th + 0.5 * (-np.sin(th) * dp[0] + np.cos(th) * dp[1]) / mx
+            th += (-np.sin(half) * dp[0] + np.cos(half) * dp[1]) / mx
+        out[k] = th
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class Kinematics:
     """Rear-axle kinematics of a plan, ego frame, at times t (N,) [s] (t = 0: now)."""
@@ -196,23 +247,30 @@ def plan_kinematics(
         if h.shape != (t_steps,) or not np.all(np.isfinite(h)):
             raise DataError(f"heading_ego: expected finite ({t_steps},), got {h.shape}")
         heading = np.unwrap(np.concatenate([[0.0], h]))
-    else:
-        heading = path_heading(pts, 0.0)
     mount = l2e[:2, 3]  # lidar origin in the ego (rear-axle) frame at heading 0
-    c, s = np.cos(heading), np.sin(heading)
-    rear = pts - np.stack([c * mount[0] - s * mount[1], s * mount[0] + c * mount[1]], axis=-1)
-    rear[0] = 0.0  # exactly the ego origin now
-    t = config.dt_s * np.arange(t_steps + 1)
+    past = np.zeros((0, 4, 4))
     if history_poses is not None and config.use_history:
         hp = np.asarray(history_poses, dtype=np.float64)
         if hp.ndim != 3 or hp.shape[1:] != (4, 4) or not np.all(np.isfinite(hp)):
             raise DataError(f"history_poses: expected finite (H, 4, 4), got {hp.shape}")
         past = hp[:-1]  # the last history pose is the current frame itself
-        if len(past):
-            past_yaw = np.arctan2(past[:, 1, 0], past[:, 0, 0])
-            rear = np.vstack([past[:, :2, 3], rear])
-            heading = np.unwrap(np.concatenate([past_yaw, heading]))
-            t = config.dt_s * np.arange(-len(past), t_steps + 1)
+    past_yaw = np.arctan2(past[:, 1, 0], past[:, 0, 0])
+    if heading_ego is None:
+        if mount[0] >= MIN_MOUNT_AHEAD_M:
+            pc, ps = np.cos(past_yaw), np.sin(past_yaw)
+            past_lidar = past[:, :2, 3] + np.stack([pc * mount[0] - ps * mount[1],
+                                                    ps * mount[0] + pc * mount[1]], axis=-1)
+            heading = tractrix_heading(pts, mount, 0.0, lead_in=past_lidar)
+        else:
+            heading = path_heading(pts, 0.0)
+    c, s = np.cos(heading), np.sin(heading)
+    rear = pts - np.stack([c * mount[0] - s * mount[1], s * mount[0] + c * mount[1]], axis=-1)
+    rear[0] = 0.0  # exactly the ego origin now
+    t = config.dt_s * np.arange(t_steps + 1)
+    if len(past):
+        rear = np.vstack([past[:, :2, 3], rear])
+        heading = np.unwrap(np.concatenate([past_yaw, heading]))
+        t = config.dt_s * np.arange(-len(past), t_steps + 1)
     return _derivatives(t, rear, heading, config)
 
 
