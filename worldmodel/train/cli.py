@@ -110,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     except OccplanError as err:
         print(f"occplan train: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # disk full, permission denied: one line, as `occplan` prints it
+        where = f": {err.filename}" if err.filename else ""
+        print(f"occplan train: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
