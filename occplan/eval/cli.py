@@ -53,8 +53,10 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="results directory (resumable)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--force", action="store_true",
-                   help="OUT holds another evaluation (other settings, data or checkpoint): "
-                        "discard it; OUT is a non-empty foreign folder: write into it")
+                   help="OUT holds another evaluation (other settings, data or checkpoint), "
+                        "or other files: delete the evaluation's files there (records/, "
+                        "metrics.json, table.md, per_sample.jsonl, settings.json, plots/) "
+                        "and start afresh; other files are kept")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
                    help="write plots into OUT/plots (default: on)")
     p.set_defaults(func=cmd_eval)
