@@ -39,15 +39,23 @@ from occplan.data.formats import (
     save_labels,
 )
 from occplan.data.safe_pickle import safe_load
-from occplan.data.synthetic.config import SCENARIO_KINDS, SynthConfig
+from occplan.data.synthetic.config import (
+    DEFAULT_KINDS,
+    SCENARIO_KINDS,
+    TRAFFIC_KINDS,
+    SynthConfig,
+    TrafficConfig,
+)
 from occplan.data.synthetic.render import FrameRenderer, build_static_map
 from occplan.data.synthetic.sim import ExpertCheckError, SimResult, simulate
+from occplan.data.synthetic.traffic import HIGHWAY_KINDS, build_highway_scene
 from occplan.data.synthetic.world import SceneLayout, build_scene
-from occplan.errors import DataError
+from occplan.errors import ConfigError, DataError
 from occplan.geometry import invert_se3, lidar2ego_matrix, se3, wrap_angle, yaw_to_quat
 
 GENERATOR_VERSION = "occplan-synthetic-1"
 DEFAULT_CONFIG = SynthConfig()
+DEFAULT_TRAFFIC = TrafficConfig()
 ANNOTATION_RANGE = 50.0  # [m] |x|, |y| bound (lidar frame) of annotated agents
 POINTS_PER_VOXEL = 4  # num_lidar_pts = visible voxels of the box x this
 STATIC_GOAL = 9  # gt_agent_fut_goal of an agent that moves < 1 m over the horizon
@@ -77,21 +85,54 @@ def _token(name: str, frame: int) -> str:
     return hashlib.sha1(f"{name}/{frame}".encode()).hexdigest()[:32]
 
 
+def _check_kinds(kinds: tuple[str, ...]) -> tuple[str, ...]:
+    kinds = tuple(kinds)
+    bad = [k for k in kinds if k not in SCENARIO_KINDS]
+    if not kinds or bad:
+        raise ConfigError(
+            f"scenario kinds must be a non-empty list of {list(SCENARIO_KINDS)}, got {list(kinds)}"
+        )
+    return kinds
+
+
+def _build(
+    kind: str,
+    rng: np.random.Generator,
+    cfg: SynthConfig,
+    traffic: TrafficConfig,
+    duration: float,
+) -> SceneLayout:
+    if kind in HIGHWAY_KINDS:
+        return build_highway_scene(kind, rng, cfg, traffic, duration)
+    return build_scene(kind, rng, cfg, duration)
+
+
 def generate_scene(
-    index: int, seed: int, split: str, num_frames: int, cfg: SynthConfig = DEFAULT_CONFIG
+    index: int,
+    seed: int,
+    split: str,
+    num_frames: int,
+    cfg: SynthConfig = DEFAULT_CONFIG,
+    kinds: tuple[str, ...] = DEFAULT_KINDS,
+    traffic: TrafficConfig = DEFAULT_TRAFFIC,
 ) -> GeneratedScene:
-    """Draw, simulate and render scene ``index`` of a dataset (kind = SCENARIO_KINDS[index % 6])."""
+    """Draw, simulate and render scene ``index`` of a dataset (kind = kinds[index % len(kinds)]).
+
+    ``kinds`` is the dataset's round-robin list of scenario kinds (``SCENARIO_KINDS``
+    names, see ``config.MIXES``); ``traffic`` parametrises the ``TRAFFIC_KINDS``.
+    """
     if split not in SPLIT_IDS:
         raise DataError(f"split must be one of {sorted(SPLIT_IDS)}, got {split!r}")
     if num_frames < MIN_FRAMES:
         raise DataError(f"num_frames must be >= {MIN_FRAMES}, got {num_frames}")
-    kind = SCENARIO_KINDS[index % len(SCENARIO_KINDS)]
+    kinds = _check_kinds(kinds)
+    kind = kinds[index % len(kinds)]
     name = scene_name(split, seed, index)
     duration = (num_frames - 1) * KEYFRAME_DT
     errors = []
     for attempt in range(cfg.max_attempts):
         rng = np.random.default_rng([seed, SPLIT_IDS[split], index, attempt])
-        sc = build_scene(kind, rng, cfg, duration)
+        sc = _build(kind, rng, cfg, traffic, duration)
         try:
             sim = simulate(sc, cfg, num_frames)
         except ExpertCheckError as err:
@@ -288,14 +329,22 @@ def generate_dataset(
     split: str,
     cfg: SynthConfig = DEFAULT_CONFIG,
     progress: Callable[[int], None] | None = None,
+    kinds: tuple[str, ...] = DEFAULT_KINDS,
+    traffic: TrafficConfig = DEFAULT_TRAFFIC,
 ) -> Path:
     """Write a synthetic dataset; return the info pickle path.
 
     Writes ``<out_dir>/gts/<scene>/<token>/labels.npz`` and
-    ``<out_dir>/nuscenes_infos_{split}_temporal_v3_scene.pkl``. Scenes already
-    complete with the same arguments are kept. ``progress(n)`` is called after
-    each scene with the number of scenes done.
+    ``<out_dir>/nuscenes_infos_{split}_temporal_v3_scene.pkl``. Scene i has kind
+    ``kinds[i % len(kinds)]``. Scenes already complete with the same arguments are
+    kept. ``progress(n)`` is called after each scene with the number of scenes done.
+
+    The recorded generator parameters name the kinds (and the ``traffic`` config
+    when a traffic kind is used) only when they differ from ``DEFAULT_KINDS``: a
+    default dataset records what it recorded before the kinds were selectable, so
+    its bytes are unchanged and earlier datasets are reused.
     """
+    kinds = _check_kinds(kinds)
     if num_scenes < 1:
         raise DataError(f"num_scenes must be >= 1, got {num_scenes}")
     if num_frames < MIN_FRAMES:
@@ -310,6 +359,10 @@ def generate_dataset(
         "num_frames": int(num_frames),
         "config": dataclasses.asdict(cfg),
     }
+    if kinds != DEFAULT_KINDS:
+        params["kinds"] = list(kinds)
+    if set(kinds) & set(TRAFFIC_KINDS):
+        params["traffic"] = dataclasses.asdict(traffic)
     path = infos_path(out, split)
     previous = _previous_dataset(path, params)
     infos: dict[str, list[dict]] = {}
@@ -320,7 +373,7 @@ def generate_dataset(
         name = scene_name(split, seed, i)
         record = previous.get(name) or _load_record(out, name, params)
         if record is None:
-            scene = generate_scene(i, seed, split, num_frames, cfg)
+            scene = generate_scene(i, seed, split, num_frames, cfg, kinds, traffic)
             write_scene(out, scene, params)
             record = {
                 "kind": scene.kind,

@@ -22,7 +22,7 @@ import numpy as np
 import shapely
 
 from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, KEYFRAME_DT
-from occplan.data.synthetic.config import SynthConfig
+from occplan.data.synthetic.config import ExpertLimits, SynthConfig
 from occplan.data.synthetic.world import Agent, SceneLayout, box_corners
 
 EGO_FRONT = EGO_REAR_AXLE_TO_CENTER + EGO_LENGTH / 2  # [m] rear axle -> front bumper
@@ -31,9 +31,9 @@ IDM_HEADWAY = 1.3  # [s]
 IDM_MIN_GAP = 2.5  # [m]
 STATIC_STOP_GAP = 9.0  # [m] standstill gap to a static blockage when a lane change may follow
 LAT_ACCEL_CHECK = 4.0  # [m/s^2] asserted bound on the ego's lateral acceleration
-MAX_SPEED_CHECK = 16.0  # [m/s]
-VEHICLE_GROUPS = (0, 1, 2, 3, 10)
-LANE_CHANGE_TIME = 3.5  # [s] nominal duration; the manoeuvre length is this x speed
+LANE_END_DECEL = 2.0  # [m/s^2] braking from which on the expert watches the end of its lane
+AGENT_MAX_DECEL = 7.0  # [m/s^2] braking limit of the simulated vehicles
+VEHICLE_GROUPS = (0, 1, 2, 3, 10, 20)  # 20: a vehicle on its own path (a turn across the ego)
 
 
 class ExpertCheckError(RuntimeError):
@@ -69,15 +69,27 @@ def blend_slope(u: float) -> float:
     return 0.5 * np.pi * np.sin(np.pi * np.clip(u, 0.0, 1.0)) if 0.0 < u < 1.0 else 0.0
 
 
-def idm(v: float, v0: float, gap: float, dv: float, a_max: float, b: float, s0: float) -> float:
-    """IDM acceleration [m/s^2] at speed v, desired v0, bumper gap [m], closing speed dv [m/s]."""
+def idm(
+    v: float,
+    v0: float,
+    gap: float,
+    dv: float,
+    a_max: float,
+    b: float,
+    s0: float,
+    headway: float = IDM_HEADWAY,
+) -> float:
+    """IDM acceleration [m/s^2] at speed v, desired v0, bumper gap [m], closing speed dv [m/s].
+
+    ``headway`` [s] is the desired time gap.
+    """
     if v0 < 0.1:
         free = -b if v > 0.05 else 0.0
     else:
         free = a_max * (1.0 - (max(v, 0.0) / v0) ** 4)
     if not np.isfinite(gap):
         return free
-    s_star = s0 + max(0.0, v * IDM_HEADWAY + v * dv / (2.0 * np.sqrt(a_max * b)))
+    s_star = s0 + max(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b)))
     return free - a_max * (s_star / max(gap, 0.1)) ** 2
 
 
@@ -154,6 +166,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
     lengths = np.array([a.l for a in visible])
     widths = np.array([a.w for a in visible])
     crossers_idx = [i for i, a in enumerate(agents) if a.behaviour == "crossing"]
+    lim: ExpertLimits = sc.limits
     ego_group = 0 if sc.turn == "none" else 10
     ego_s, ego_v = sc.ego_s0, sc.ego_v0
     ego_d = sc.ego_d0
@@ -249,6 +262,10 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
             elif a.behaviour == "crossing" and "go" not in a.params:
                 if a.params["s_cross"] - ego_front_s < a.params["trigger"]:
                     a.params["go"] = t + a.params["wait"]
+            elif a.behaviour == "wave":
+                _wave_update(a, t)
+            elif a.behaviour == "wait_for_ego" and ego_front_s >= a.params["trigger_s"]:
+                a.behaviour, a.v_des = "cruise", a.params["v_go"]
 
         # --- accelerations of path vehicles (same-group IDM)
         acc: dict[int, float] = {}
@@ -287,7 +304,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                 if i < 0:
                     continue
                 a = agents[i]
-                if a.behaviour in ("static", "virtual", "stop_then_go"):
+                if a.behaviour in ("static", "virtual", "stop_then_go", "wait_for_ego"):
                     continue
                 gap, v_lead = np.inf, 0.0
                 for s_j, lo_j, hi_j, al_j, v_j, _j in members[idx + 1 :]:
@@ -305,26 +322,32 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                             gap_p = sj - s_i - al_i - 0.5
                             if gap_p < gap:
                                 gap, v_lead = gap_p, 0.0
-                acc[i] = float(
-                    np.clip(
-                        idm(a.v, a.v_des, gap, a.v - v_lead, a.a_max, a.b_comf, IDM_MIN_GAP),
-                        -7.0,
-                        a.a_max,
-                    )
+                headway = a.params.get("headway", IDM_HEADWAY)
+                a_idm = idm(
+                    a.v, a.v_des, gap, a.v - v_lead, a.a_max, a.b_comf, IDM_MIN_GAP, headway
                 )
+                if a.behaviour == "wave" and a.params["state"] == "brake":
+                    a_idm = min(a_idm, -a.params["decel"])
+                acc[i] = float(np.clip(a_idm, -AGENT_MAX_DECEL, a.a_max))
 
         # --- expert ego
-        obstacles = _ego_obstacles(sc, agents, all_pose, ego_s, ego_x=ex, ego_y=ey)
+        obstacles = _ego_obstacles(sc, agents, all_pose, ego_s, ego_x=ex, ego_y=ey, ego_v=ego_v)
         a_ego, lead_static, lead_gap = _ego_accel(
-            obstacles, ego_s, ego_v, ego_d_at, v_lim, path, sc.ego_v_des, cfg, s0_static
+            obstacles, ego_s, ego_v, ego_d_at, v_lim, path, sc.ego_v_des, cfg, s0_static, lim
         )
-        if sc.ego_lanes and lc is None and not lc_done and lead_static and lead_gap < 60.0:
+        in_ending_lane = sc.lane_end is not None and abs(ego_d - sc.lane_end[1]) < 0.2
+        if (
+            sc.ego_lanes
+            and lc is None
+            and not lc_done
+            and ((lead_static and lead_gap < 60.0) or in_ending_lane)
+        ):
             d_cur = float(ego_d_at(ego_s))
             for d_t in sc.ego_lanes:
                 if abs(abs(d_t - d_cur) - cfg.lane_width) > 0.2:
                     continue
-                if _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap):
-                    dss = float(np.clip(LANE_CHANGE_TIME * ego_v, 14.0, 45.0))
+                if _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap, lim):
+                    dss = float(np.clip(lim.lane_change_time * ego_v, *lim.lane_change_length))
                     lc = (ego_s, dss, d_cur, d_t)
                     lane_changes += 1
                     break
@@ -352,8 +375,8 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                     a.s += a.v * dt
                 else:
                     a.v = 0.0
-        if ego_v > MAX_SPEED_CHECK:
-            raise ExpertCheckError(f"t={t:.1f}s: ego speed {ego_v:.1f} m/s above {MAX_SPEED_CHECK}")
+        if ego_v > lim.max_speed:
+            raise ExpertCheckError(f"t={t:.1f}s: ego speed {ego_v:.1f} m/s above {lim.max_speed}")
     if max_decel > cfg.max_decel + 1e-6:
         raise ExpertCheckError(f"ego deceleration {max_decel:.2f} m/s^2 above {cfg.max_decel}")
     if max_lat > LAT_ACCEL_CHECK:
@@ -365,6 +388,21 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
     )
 
 
+def _wave_update(a: Agent, t: float) -> None:
+    """Advance a stop-and-go leader: cruise -> brake (at ``decel``) -> hold ``v_low`` -> cruise.
+
+    Braking starts at ``t_next`` [s] and again every ``period`` [s] after it ends.
+    """
+    p = a.params
+    if p["state"] == "cruise" and t >= p["t_next"]:
+        p["state"] = "brake"
+    elif p["state"] == "brake" and a.v <= p["v_low"] + 0.05:
+        p["state"], p["t_hold"] = "hold", t + p["hold"]
+    elif p["state"] == "hold" and t >= p["t_hold"]:
+        p["state"], p["t_next"] = "cruise", t + p["period"]
+    a.v_des = p["v_cruise"] if p["state"] == "cruise" else p["v_low"]
+
+
 def _ego_obstacles(
     sc: SceneLayout,
     agents: list[Agent],
@@ -372,6 +410,7 @@ def _ego_obstacles(
     ego_s: float,
     ego_x: float,
     ego_y: float,
+    ego_v: float = 0.0,
 ) -> list[tuple]:
     """Obstacles projected onto the ego path: (s, d, along, across, v_along, static, pedestrian).
 
@@ -379,7 +418,7 @@ def _ego_obstacles(
     predictions (pedestrians up to 3 s, vehicles up to 1 s ahead).
     """
     pts, meta = [], []
-    near = np.hypot(all_pose[:, 0] - ego_x, all_pose[:, 1] - ego_y) <= 90.0
+    near = np.hypot(all_pose[:, 0] - ego_x, all_pose[:, 1] - ego_y) <= sc.limits.look_ahead
     for i in np.flatnonzero(near):
         a = agents[i]
         if not a.visible or a.behaviour == "walk":
@@ -387,28 +426,39 @@ def _ego_obstacles(
         x, y, yaw, vx, vy = all_pose[i]
         is_ped = a.name == "pedestrian"
         horizons = (0.0, 1.0, 2.0, 3.0) if is_ped else ((0.0, 0.5, 1.0) if a.v > 0.2 else (0.0,))
+        if a.v > 0.2 and "horizons" in a.params:
+            horizons = a.params["horizons"]
         static = a.behaviour in ("static", "stop_then_go") and a.v < 0.5
         for h in horizons:
             pts.append((x + vx * h, y + vy * h))
             meta.append((a, yaw, np.hypot(vx, vy), static, is_ped))
-    if not pts:
-        return []
-    s, d, pyaw = sc.ego_path.project(np.array(pts), s_min=ego_s - 20.0, s_max=ego_s + 110.0)
     out = []
-    for k, (a, yaw, speed, static, is_ped) in enumerate(meta):
-        rel = yaw - pyaw[k]
-        hw, hl = a.w / 2, a.l / 2
-        along = abs(hl * np.cos(rel)) + abs(hw * np.sin(rel))
-        across = abs(hl * np.sin(rel)) + abs(hw * np.cos(rel))
-        v_along = speed * np.cos(rel - (np.pi / 2 if a.params.get("along") else 0.0))
-        out.append((float(s[k]), float(d[k]), along, across, float(v_along), static, is_ped))
+    if pts:
+        s, d, pyaw = sc.ego_path.project(
+            np.array(pts),
+            s_min=ego_s - sc.limits.look_behind,
+            s_max=ego_s + sc.limits.look_ahead + 20.0,
+        )
+        for k, (a, yaw, speed, static, is_ped) in enumerate(meta):
+            rel = yaw - pyaw[k]
+            hw, hl = a.w / 2, a.l / 2
+            along = abs(hl * np.cos(rel)) + abs(hw * np.sin(rel))
+            across = abs(hl * np.sin(rel)) + abs(hw * np.cos(rel))
+            v_along = speed * np.cos(rel - (np.pi / 2 if a.params.get("along") else 0.0))
+            out.append((float(s[k]), float(d[k]), along, across, float(v_along), static, is_ped))
+    if sc.lane_end is not None:
+        # the end of an acceleration lane: a static wall across it, watched only from the
+        # distance of a comfortable stop on (so that the ego first speeds up to merge)
+        s_end, d_end = sc.lane_end
+        if s_end - ego_s < ego_v**2 / (2.0 * LANE_END_DECEL) + 15.0:
+            out.append((s_end, d_end, 0.1, sc.ego_road.lane_width / 2, 0.0, True, False))
     return out
 
 
-def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_static):
+def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_static, lim):
     """Expert acceleration [m/s^2], whether the binding leader is static, and its gap [m]."""
     v0 = min(v_des, float(np.interp(ego_s, path.s, v_lim)))
-    a = idm(ego_v, v0, np.inf, 0.0, cfg.max_accel, 2.5, IDM_MIN_GAP)
+    a = idm(ego_v, v0, np.inf, 0.0, cfg.max_accel, 2.5, IDM_MIN_GAP, lim.headway)
     front = ego_s + EGO_FRONT
     lead_static, lead_gap = False, np.inf
     for s_o, d_o, along, across, v_o, static, is_ped in obstacles:
@@ -419,7 +469,7 @@ def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_stat
         gap = s_o - along - front
         s0 = s0_static if static else IDM_MIN_GAP
         v_lead = 0.0 if is_ped else max(0.0, v_o)
-        a_o = idm(ego_v, v0, gap, ego_v - v_lead, cfg.max_accel, 2.5, s0)
+        a_o = idm(ego_v, v0, gap, ego_v - v_lead, cfg.max_accel, 2.5, s0, lim.headway)
         if gap < 0.3:
             a_o = -cfg.max_decel
         if a_o < a:
@@ -429,15 +479,17 @@ def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_stat
     return float(np.clip(a, -cfg.max_decel, cfg.max_accel)), lead_static, lead_gap
 
 
-def _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap) -> bool:
+def _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap, lim: ExpertLimits) -> bool:
     """Whether the lane at offset d_t is free for a lane change of the ego.
 
     Static obstacles block it up to 30 m beyond the current blockage; moving ones
-    ahead block it when closer than 8 m plus 3 s of closing speed; moving ones behind
-    when closer than 8 m plus 4 s of their closing speed.
+    ahead block it when closer than 8 m (plus ``lim.lane_free_headway`` x ego speed)
+    plus 3 s of closing speed; moving ones behind when closer than that margin plus
+    4 s of their closing speed.
     """
     front = ego_s + EGO_FRONT
     rear = front - EGO_LENGTH
+    margin = 8.0 + lim.lane_free_headway * ego_v
     for s_o, d_o, along, across, v_o, static, _ped in obstacles:
         if abs(d_o - d_t) >= across + EGO_WIDTH / 2 + CORRIDOR_MARGIN + 0.3:
             continue
@@ -445,10 +497,10 @@ def _lane_free(obstacles, ego_s, ego_v, d_t, lead_gap) -> bool:
             if rear - 10.0 < s_o < front + max(lead_gap, 12.0) + 30.0:
                 return False
         elif s_o - along >= front:
-            if s_o - along - front < 8.0 + 3.0 * max(0.0, ego_v - v_o):
+            if s_o - along - front < margin + 3.0 * max(0.0, ego_v - v_o):
                 return False
         elif s_o + along <= rear:
-            if rear - (s_o + along) < 8.0 + 4.0 * max(0.0, v_o - ego_v):
+            if rear - (s_o + along) < margin + 4.0 * max(0.0, v_o - ego_v):
                 return False
         else:
             return False

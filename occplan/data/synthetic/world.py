@@ -36,8 +36,10 @@ from occplan.constants import (
     TRUCK,
     VEGETATION,
 )
-from occplan.data.synthetic.config import SCENARIO_KINDS, SynthConfig
+from occplan.data.synthetic.config import URBAN_KINDS, ExpertLimits, SynthConfig
 from occplan.data.synthetic.paths import Path, arc, fillet_path, join, straight
+
+TURN_ACROSS_HORIZONS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # [s] expert predictions of a turner
 
 PARK_WIDTH = 2.4  # [m] parking strip beside the outer lane
 ROAD_BACK = 200.0  # [m] road length behind the ego start
@@ -56,6 +58,7 @@ AGENT_TYPES: dict[str, tuple[int, float, float, float]] = {
     "traffic_cone": (TRAFFIC_CONE, 0.4, 0.4, 0.8),
     "barrier": (BARRIER, 2.0, 0.5, 1.0),
 }
+URBAN_BUILT_KINDS = (*URBAN_KINDS, "turn_across")  # the kinds build_scene draws
 VEHICLE_NAMES = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle")
 
 
@@ -158,6 +161,8 @@ class SceneLayout:
     statics: list[StaticBlock]
     agents: list[Agent]
     duration: float  # [s]
+    limits: ExpertLimits = field(default_factory=ExpertLimits)  # how the expert drives
+    lane_end: tuple[float, float] | None = None  # (s, d) [m] on ego_path where the ego lane ends
 
 
 def _agent(name: str, behaviour: str, **kw) -> Agent:
@@ -178,9 +183,15 @@ def _vehicle_name(rng: np.random.Generator) -> str:
 def build_scene(
     kind: str, rng: np.random.Generator, cfg: SynthConfig, duration: float
 ) -> SceneLayout:
-    """Draw the layout, scenery and agents of one scene of scenario ``kind``."""
-    if kind not in SCENARIO_KINDS:
-        raise ValueError(f"unknown scenario kind {kind!r}; expected one of {SCENARIO_KINDS}")
+    """Draw the layout, scenery and agents of one urban scene of scenario ``kind``.
+
+    ``kind`` is one of ``URBAN_KINDS`` or ``turn_across`` (an urban intersection the ego
+    crosses straight while an oncoming car turns left across its path).
+    """
+    if kind not in URBAN_BUILT_KINDS:
+        raise ValueError(
+            f"unknown urban scenario kind {kind!r}; expected one of {URBAN_BUILT_KINDS}"
+        )
     W = cfg.lane_width
     ahead = ROAD_BACK + 15.0 * duration + 250.0  # [m] road length ahead of the start
     # --- lanes and layout
@@ -190,7 +201,7 @@ def build_scene(
         n_lanes = int(rng.integers(cfg.min_lanes, cfg.max_lanes + 1))
     n_fwd = 2 if n_lanes >= 3 else 1
     n_back = n_lanes - n_fwd
-    if kind == "turn":
+    if kind in ("turn", "turn_across"):
         layout = "intersection"
     elif kind in ("cut_in", "lane_closure", "stopped_vehicle"):
         layout = str(rng.choice(["straight", "curve"], p=[0.6, 0.4]))
@@ -587,7 +598,7 @@ def _spawn_agents(
                 params={
                     "amp": float(rng.uniform(1.5, 3.0)),
                     "period": float(rng.uniform(8.0, 14.0)),
-                    "brake_t": float(rng.uniform(4.0, sc.duration)),
+                    "brake_t": float(rng.uniform(4.0, max(4.0, sc.duration))),
                     "base": v,
                 },
             )
@@ -623,6 +634,35 @@ def _spawn_agents(
                     },
                 )
             )
+
+    x_wait = None  # world x where the turn_across car waits
+    if sc.kind == "turn_across":
+        # an oncoming car waits in the inner backward lane, then turns left (south) across the
+        # ego's lanes into road B's inner southbound lane once the ego comes within `trigger`
+        y_b = ra.median + 0.5 * W
+        x_exit = x_int - (rb.median + 0.5 * W)
+        radius = float(rng.uniform(10.0, 14.0))
+        p_in = np.array([x_int + 150.0, y_b])
+        turn_path = Path(
+            fillet_path(p_in, np.pi, np.array([x_exit, y_b]), -np.pi / 2, radius, 150.0)
+        )
+        x_wait = x_exit + radius + 3.0
+        add(
+            _agent(
+                "car",
+                "wait_for_ego",
+                path=turn_path,
+                group=20,
+                s=float(p_in[0] - x_wait),
+                d=0.0,
+                a_max=2.2,
+                params={
+                    "trigger_s": s_int_a - float(rng.uniform(35.0, 50.0)),
+                    "v_go": float(rng.uniform(6.0, 9.0)),
+                    "horizons": TURN_ACROSS_HORIZONS,
+                },
+            )
+        )
 
     # --- leader on the turn path
     if sc.turn != "none" and rng.random() < 0.6:
@@ -683,6 +723,8 @@ def _spawn_agents(
             continue
         if sc.kind == "cut_in" and other_lane is not None and abs(d - other_lane) < 0.1:
             lo = s0 + 40.0
+        if x_wait is not None:  # turn_across: the road ahead is clear up to the intersection
+            lo = s_int_a + rb.left_edge + rb.sidewalk + 15.0
         lanes.append((0, fwd, d, lo, s0 + span, 1))
     for i in range(ra.n_back):
         hi = L - (s0 - 60.0)
@@ -690,6 +732,8 @@ def _spawn_agents(
         if sc.turn == "left":
             lo = L - (s0 + span + 60.0)
             hi = L - (s_int_a - rb.right_edge + ra.sidewalk + 8.0)
+        if x_wait is not None and i == 0:  # only beyond the waiting car in its lane
+            lo = L - (ROAD_BACK + x_wait) + 12.0
         lanes.append((1, back, ra.back_offset(i), lo, hi, -1))
     if intersection:
         cb, cbr = rb.centre, rb.centre.reversed()
@@ -704,7 +748,8 @@ def _spawn_agents(
         for i in range(rb.n_back):
             sb = cb.length - s_int_b
             lanes.append((3, cbr, rb.back_offset(i), sb - 90.0, sb - ra.left_edge - 6.0, 0))
-            lanes.append((3, cbr, rb.back_offset(i), sb - ra.right_edge + 8.0, sb + 150.0, 0))
+            lo_b = sb - ra.right_edge + (45.0 if x_wait is not None and i == 0 else 8.0)
+            lanes.append((3, cbr, rb.back_offset(i), lo_b, sb + 150.0, 0))
     n_bg = int(rng.integers(*cfg.background_vehicles))
     if lanes:
         for _ in range(4 * n_bg):
