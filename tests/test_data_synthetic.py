@@ -6,6 +6,8 @@ info pickle), independently of the shapely checks the simulator runs.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 import shapely
@@ -26,7 +28,7 @@ from occplan.constants import (
     PEDESTRIAN,
 )
 from occplan.data.formats import labels_path, load_infos, load_infos_file, load_labels
-from occplan.data.synthetic import SCENARIO_KINDS, generate_dataset, generate_scene
+from occplan.data.synthetic import DEFAULT_KINDS, generate_dataset, generate_scene
 from occplan.data.synthetic.render import FrameRenderer, StaticMap
 from occplan.data.types import AgentSet
 from occplan.geometry import lidar2ego_matrix, pose_matrix, voxel_centers
@@ -110,7 +112,8 @@ def test_scenarios_behave_as_named(extra_scenes):
 def test_scene_kinds_round_robin_and_metadata(synthetic_data):
     meta = load_infos_file(synthetic_data.infos_path)["metadata"]
     kinds = list(meta["scenarios"].values())
-    assert kinds == [SCENARIO_KINDS[i % len(SCENARIO_KINDS)] for i in range(len(kinds))]
+    assert kinds == [DEFAULT_KINDS[i % len(DEFAULT_KINDS)] for i in range(len(kinds))]
+    assert "kinds" not in meta["generator"] and "traffic" not in meta["generator"]
 
 
 def test_agents_written_with_the_real_conventions(synthetic_data):
@@ -227,3 +230,58 @@ def test_ego_motion_explains_most_of_the_change(synthetic_data):
         cur, gt = s.history_occ[-1], s.future_occ[-1]
         warped = warp_occupancy(cur, s.future_poses[-1])
         assert _occupied_iou(warped, gt) > _occupied_iou(cur, gt) + 0.1
+
+
+def _digest(obj, h=None) -> str:
+    """sha256 of nested dicts / lists / arrays / scalars (sorted keys; dtype, shape, bytes)."""
+    h = hashlib.sha256() if h is None else h
+    if isinstance(obj, dict):
+        h.update(b"{")
+        for k in sorted(obj, key=str):
+            h.update(repr(k).encode())
+            _digest(obj[k], h)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for v in obj:
+            _digest(v, h)
+        h.update(b"]")
+    elif isinstance(obj, np.ndarray):
+        h.update(f"{obj.dtype.str}{obj.shape}".encode())
+        h.update(np.ascontiguousarray(obj).tobytes())
+    else:
+        h.update(repr(obj).encode())
+    return h.hexdigest()
+
+
+# Digests of the DEFAULT (urban) synthetic output, computed with the generator as it was
+# before the traffic kinds were added (the shipped model was trained on this world, and the
+# demo / headline tables are measured on it): the conftest split (3 scenes x 14 frames,
+# seed 0, val: info pickle incl. metadata + every labels array), the lane-closure and turn
+# scenes of ``extra_scenes`` and scene 4 (follow) of seed 0 at 10 frames. A change here
+# means existing datasets and the shipped checkpoint's world changed: regenerate and retrain
+# on purpose, then update these constants.
+DEFAULT_SPLIT_DIGEST = "7b53ca784874629052152b28680e4ffae572fa87aad4f49b19efaa9ef4a57641"
+DEFAULT_SCENE_DIGESTS = {
+    "lane_closure": "a2b6db13641aeb0b811eb23656e2902d03bbff40c72d4e08d7d9ce2e7c8814c0",
+    "turn": "830b56626270196d52edcf001daf8290201d9836d3fab73633eaf7ca7e887dae",
+    "follow": "11b172533ccff45bde6795e12148e554d023bb99a1885cf077fac38b039db7da",
+}
+
+
+def _scene_digest(g) -> str:
+    labels = [[lab.semantics, lab.mask_lidar, lab.mask_camera] for lab in g.labels]
+    return _digest([g.name, g.kind, g.layout, g.attempts, g.infos, labels])
+
+
+def test_default_output_is_unchanged(synthetic_data, extra_scenes):
+    data = load_infos_file(synthetic_data.infos_path)
+    h = hashlib.sha256()
+    _digest(data, h)
+    for name, samples in data["infos"].items():
+        for s in samples:
+            lab = load_labels(labels_path(synthetic_data.data_root, name, s["token"]))
+            _digest([lab.semantics, lab.mask_lidar, lab.mask_camera], h)
+    assert h.hexdigest() == DEFAULT_SPLIT_DIGEST
+    scenes = {**extra_scenes, "follow": generate_scene(4, 0, "val", 10)}
+    assert {k: _scene_digest(g) for k, g in scenes.items()} == DEFAULT_SCENE_DIGESTS

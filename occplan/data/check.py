@@ -10,10 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
-from occplan.constants import CLASS_NAMES, COMMAND_NAMES, NUM_CLASSES
+from occplan.constants import CLASS_NAMES, COMMAND_NAMES, KEYFRAME_DT, NUM_CLASSES
 from occplan.data.dataset import CLEAN_WINDOW, OCCWORLD_WINDOW
 from occplan.data.formats import labels_path, load_infos_file, load_labels
 from occplan.errors import DataError
+
+# [m/s] lower edges of the ego speed histogram bins; the last bin is open-ended
+SPEED_BIN_EDGES = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
+ALL_SCENES = "all"  # speed-histogram key of scenes without a scenario kind (real data)
 
 
 @dataclass
@@ -34,6 +38,9 @@ class DatasetSummary:
     mask_lidar_share: float = 0.0  # mean share of voxels visible to the lidar
     mask_camera_share: float = 0.0
     bytes_on_disk: int = 0  # sum of file sizes under gts/ and the info pickle
+    # scenario kind (ALL_SCENES without one) -> int64 (len(SPEED_BIN_EDGES),) samples per
+    # ego speed bin; speed = first future displacement / 0.5 s, samples with a valid one
+    speeds: dict = field(default_factory=dict)
 
 
 def check_dataset(
@@ -52,12 +59,21 @@ def check_dataset(
     # one validation for the check and the dataset: load_infos_file (formats.validate_infos)
     classes = np.zeros(NUM_CLASSES, dtype=np.int64)
     commands = np.zeros(3, dtype=np.int64)
+    kinds = meta.get("scenarios") or {}
+    speeds: dict[str, np.ndarray] = {}
     agents: Counter = Counter()
     n_checked, lidar_share, camera_share, size = 0, 0.0, 0.0, infos_path.stat().st_size
     k = 0
     for scene, samples in infos.items():
+        hist = speeds.setdefault(
+            str(kinds.get(scene, ALL_SCENES)), np.zeros(len(SPEED_BIN_EDGES), dtype=np.int64)
+        )
         for s in samples:
             commands[int(np.argmax(s["pose_mode"]))] += 1
+            if float(np.asarray(s["gt_ego_fut_masks"]).reshape(-1)[0]) > 0:
+                step = np.asarray(s["gt_ego_fut_trajs"], dtype=np.float64).reshape(-1, 2)[0]
+                v = float(np.hypot(*step)) / KEYFRAME_DT
+                hist[int(np.searchsorted(SPEED_BIN_EDGES, v, side="right")) - 1] += 1
             agents.update(str(n) for n in np.asarray(s["gt_names"]).reshape(-1))
             path = labels_path(data_root, scene, s["token"])
             if k % every == 0:
@@ -88,6 +104,7 @@ def check_dataset(
         mask_lidar_share=lidar_share / max(n_checked, 1),
         mask_camera_share=camera_share / max(n_checked, 1),
         bytes_on_disk=size,
+        speeds=speeds,
     )
 
 
@@ -130,5 +147,14 @@ def format_summary(s: DatasetSummary) -> str:
             "expert draws per scene (1 = first draw passed every check): "
             + "  ".join(f"{k}: {v}" for k, v in sorted(s.attempts.items()))
         )
+    if s.speeds:
+        edges = SPEED_BIN_EDGES
+        labels = [f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+        labels.append(f">={edges[-1]:g}")
+        width = max(len(k) for k in s.speeds)
+        lines.append("ego speed histogram (samples per speed bin [m/s], per scenario kind):")
+        lines.append(f"  {'kind':<{width}s} " + " ".join(f"{lab:>6s}" for lab in labels))
+        for kind, hist in sorted(s.speeds.items()):
+            lines.append(f"  {kind:<{width}s} " + " ".join(f"{int(n):>6d}" for n in hist))
     lines.append("annotated boxes: " + "  ".join(f"{k} {v}" for k, v in sorted(s.agents.items())))
     return "\n".join(lines)

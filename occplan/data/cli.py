@@ -13,7 +13,9 @@ from occplan.data.formats import SPLITS
 
 def _synth(args: argparse.Namespace) -> int:
     from occplan.data.synthetic import generate_dataset
+    from occplan.data.synthetic.config import resolve_kinds
 
+    kinds = resolve_kinds(args.kinds, args.mix)
     t0 = time.perf_counter()
     with tqdm(total=args.scenes, unit="scene", disable=args.quiet) as bar:
         path = generate_dataset(
@@ -23,6 +25,7 @@ def _synth(args: argparse.Namespace) -> int:
             seed=args.seed,
             split=args.split,
             progress=lambda n: bar.update(n - bar.n),
+            kinds=kinds,
         )
     dt = time.perf_counter() - t0
     print(f"wrote {path} ({args.scenes} scenes x {args.frames} frames) in {dt:.1f} s")
@@ -72,6 +75,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument(
         "--split", choices=SPLITS, default="train", help="split name (default train)"
+    )
+    synth.add_argument(
+        "--kinds",
+        default=None,
+        help="comma list of scenario kinds, assigned round-robin by scene index "
+        "(e.g. highway,dense; names: stopped_vehicle, cut_in, crossing_pedestrian, "
+        "lane_closure, follow, turn, highway, dense, merge, stop_and_go, turn_across)",
+    )
+    synth.add_argument(
+        "--mix",
+        default=None,
+        help="named set of kinds instead of --kinds: urban (the six original kinds, the "
+        "default), traffic (the five fast / dense kinds), all (every kind, equal shares)",
     )
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=_synth)
