@@ -7,7 +7,9 @@ split into simulation+rendering and writing. Pin it to one core, e.g.
 
     taskset -c 0 .venv/bin/python benchmarks/bench_synth.py --scenes 4 --frames 40
 
-Target (issue 2): >= 10 frames/s on one core.
+Target (issue 2): >= 10 frames/s on one core. ``--kinds highway,dense`` (or
+``--mix all``) times those scenario kinds (scene i has kind i mod len(kinds)); the
+default is the urban mix.
 
 Baselines on a dataset (``--data DIR --infos FILE``), over clean windows:
 * mIoU / IoU at 1, 2, 3 s of Copy & Paste (the current frame repeated) against
@@ -33,13 +35,13 @@ import shapely
 
 from occplan.constants import EGO_LENGTH, EGO_WIDTH, METRIC_EGO_BOX_OFFSET
 from occplan.data.dataset import WindowDataset
-from occplan.data.synthetic import generate_scene
+from occplan.data.synthetic import generate_scene, resolve_kinds
 from occplan.data.synthetic.generate import write_scene
 from occplan.data.types import warp_occupancy
 from occplan.eval.occupancy import confusion_matrices, iou_from_confusion
 
 
-def bench_speed(scenes: int, frames: int, repeats: int, seed: int) -> None:
+def bench_speed(scenes: int, frames: int, repeats: int, seed: int, kinds: tuple[str, ...]) -> None:
     best = None
     for rep in range(repeats):
         tmp = Path(tempfile.mkdtemp(prefix="bench_synth_"))
@@ -48,7 +50,7 @@ def bench_speed(scenes: int, frames: int, repeats: int, seed: int) -> None:
             gen_wall = write_wall = 0.0
             for i in range(scenes):
                 t0 = time.perf_counter()
-                scene = generate_scene(i, seed + rep, "train", frames)
+                scene = generate_scene(i, seed + rep, "train", frames, kinds=kinds)
                 t1 = time.perf_counter()
                 write_scene(tmp, scene, {"bench": True})
                 gen_wall += t1 - t0
@@ -68,7 +70,7 @@ def bench_speed(scenes: int, frames: int, repeats: int, seed: int) -> None:
             best = row
     print(
         f"best: {best[0]:.1f} frames/s wall ({best[1]:.1f} frames/s of CPU time), "
-        f"{scenes} scenes x {frames} frames, 200x200x16"
+        f"{scenes} scenes x {frames} frames, 200x200x16, kinds {','.join(kinds)}"
     )
 
 
@@ -143,9 +145,12 @@ def main() -> None:
     p.add_argument("--infos", type=Path, default=None, help="info pickle for the baselines")
     p.add_argument("--max-windows", type=int, default=200, help="windows for the baselines")
     p.add_argument("--skip-speed", action="store_true", help="only the baselines")
+    p.add_argument("--kinds", default=None, help="comma list of scenario kinds to time")
+    p.add_argument("--mix", default=None, help="named kind mix: urban (default), traffic, all")
     args = p.parse_args()
     if not args.skip_speed:
-        bench_speed(args.scenes, args.frames, args.repeats, args.seed)
+        kinds = resolve_kinds(args.kinds, args.mix)
+        bench_speed(args.scenes, args.frames, args.repeats, args.seed, kinds)
     if args.data is not None:
         bench_baselines(args.data, args.infos, args.max_windows)
 
