@@ -120,3 +120,5 @@ class ExpertLimits:
     lane_change_time: float = 3.5  # [s] nominal duration; the manoeuvre length is this x speed
     lane_change_length: tuple[float, float] = (14.0, 45.0)  # [m] bounds of that length
     lane_free_headway: float = 0.0  # [s] extra gap (x ego speed) a target lane needs, each side
+    cah: bool = False  # blend IDM with the constant-acceleration heuristic (ACC model, no
+    # panic braking when a faster car cuts in close ahead)

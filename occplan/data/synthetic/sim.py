@@ -31,6 +31,7 @@ IDM_HEADWAY = 1.3  # [s]
 IDM_MIN_GAP = 2.5  # [m]
 STATIC_STOP_GAP = 9.0  # [m] standstill gap to a static blockage when a lane change may follow
 LAT_ACCEL_CHECK = 4.0  # [m/s^2] asserted bound on the ego's lateral acceleration
+CAH_COOLNESS = 0.99  # weight of the CAH term in the ACC model (Treiber & Kesting's value)
 LANE_END_DECEL = 2.0  # [m/s^2] braking from which on the expert watches the end of its lane
 AGENT_MAX_DECEL = 7.0  # [m/s^2] braking limit of the simulated vehicles
 VEHICLE_GROUPS = (0, 1, 2, 3, 10, 20)  # 20: a vehicle on its own path (a turn across the ego)
@@ -91,6 +92,23 @@ def idm(
         return free
     s_star = s0 + max(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b)))
     return free - a_max * (s_star / max(gap, 0.1)) ** 2
+
+
+def acc_cah(a_idm: float, v: float, v_lead: float, gap: float, b: float) -> float:
+    """ACC acceleration [m/s^2]: IDM blended with the constant-acceleration heuristic (CAH).
+
+    Treiber & Kesting's ACC model with the leader's acceleration taken as 0: the CAH
+    acceleration is what a constant-velocity leader needs kinematically,
+    ``-(v - v_lead)^2 / (2 gap)`` when closing and 0 otherwise. Where IDM asks for
+    harder braking than that (a car cutting in close ahead but driving faster), the
+    result eases to about ``a_cah - b``; elsewhere it is IDM's. ``b`` [m/s^2] is the
+    comfortable deceleration, speeds [m/s], the bumper gap [m].
+    """
+    dv = v - v_lead
+    a_cah = -(dv**2) / (2.0 * max(gap, 0.1)) if dv > 0 else 0.0
+    if a_idm >= a_cah:
+        return a_idm
+    return (1.0 - CAH_COOLNESS) * a_idm + CAH_COOLNESS * (a_cah + b * np.tanh((a_idm - a_cah) / b))
 
 
 def _lateral(a: Agent) -> tuple[float, float]:
@@ -470,6 +488,8 @@ def _ego_accel(obstacles, ego_s, ego_v, d_plan, v_lim, path, v_des, cfg, s0_stat
         s0 = s0_static if static else IDM_MIN_GAP
         v_lead = 0.0 if is_ped else max(0.0, v_o)
         a_o = idm(ego_v, v0, gap, ego_v - v_lead, cfg.max_accel, 2.5, s0, lim.headway)
+        if lim.cah:
+            a_o = acc_cah(a_o, ego_v, v_lead, gap, 2.5)
         if gap < 0.3:
             a_o = -cfg.max_decel
         if a_o < a:

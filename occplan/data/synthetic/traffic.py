@@ -208,6 +208,7 @@ def build_highway_scene(
             lane_change_time=tcfg.lane_change_time,
             lane_change_length=(30.0, 160.0),
             lane_free_headway=0.5,
+            cah=True,
         ),
         lane_end=lane_end,
     )

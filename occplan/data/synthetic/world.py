@@ -416,6 +416,8 @@ def build_scene(
         agents=[],
         duration=duration,
     )
+    if kind == "turn_across":  # the ACC expert: no panic braking for a car turning across
+        layout_obj.limits = ExpertLimits(cah=True)
     layout_obj.ego_v0 = layout_obj.ego_v_des * float(rng.uniform(0.6, 1.0))
     _spawn_agents(layout_obj, rng, cfg, ego_lane, x_int)
     return layout_obj
