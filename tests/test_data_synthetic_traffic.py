@@ -12,12 +12,14 @@ import shapely
 
 from occplan.cli import main
 from occplan.constants import (
+    DETECTION_NAMES,
     DRIVEABLE_SURFACE,
     EGO_LENGTH,
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WIDTH,
     KEYFRAME_DT,
     LIDAR2EGO_TRANSLATION,
+    LIDARSEG_VEHICLE,
 )
 from occplan.data.check import SPEED_BIN_EDGES, check_dataset
 from occplan.data.formats import labels_path, load_infos, load_infos_file, load_labels
@@ -153,3 +155,29 @@ def test_wave_leader_brakes_holds_and_goes_again():
     _wave_update(a, 5.2)
     assert a.params["state"] == "cruise" and a.params["t_next"] == pytest.approx(15.2)
     assert a.v_des == 15.0
+
+
+def test_agents_written_with_the_real_conventions(traffic_data):
+    _, path = traffic_data
+    fast = 0
+    for samples in load_infos(path).values():
+        for s in samples:
+            agents = AgentSet.from_info(s)
+            assert set(agents.names) <= set(DETECTION_NAMES)
+            t = agents.lidarseg_type
+            vehicle = (t >= LIDARSEG_VEHICLE.start) & (t < LIDARSEG_VEHICLE.stop)
+            assert np.all(
+                vehicle | np.isin(agents.names, ["pedestrian", "barrier", "traffic_cone"])
+            )
+            np.testing.assert_allclose(
+                agents.boxes[:, 2], agents.boxes[:, 5] / 2 - LIDAR2EGO_TRANSLATION[2], atol=1e-6
+            )
+            assert np.all(np.abs(agents.boxes[:, :2]) <= 50.0)  # annotated within +-50 m
+            step = agents.fut_trajs[:, 0]
+            moving = (np.linalg.norm(step, axis=1) > 5.0) & (agents.fut_masks[:, 0] > 0)
+            if moving.any():  # >= 10 m/s: heading along the motion
+                motion = np.arctan2(step[moving, 1], step[moving, 0])
+                err = np.angle(np.exp(1j * (motion - agents.yaw_lidar[moving])))
+                assert np.all(np.abs(err) < 0.2)
+                fast += int(moving.sum())
+    assert fast > 50

@@ -659,7 +659,7 @@ def _spawn_agents(
                 d=0.0,
                 a_max=2.2,
                 params={
-                    "trigger_s": s_int_a - float(rng.uniform(35.0, 50.0)),
+                    "trigger_s": s_int_a - float(rng.uniform(45.0, 60.0)),
                     "v_go": float(rng.uniform(6.0, 9.0)),
                     "horizons": TURN_ACROSS_HORIZONS,
                 },
