@@ -63,6 +63,12 @@ def test_every_traffic_kind_generates_and_passes_the_check(traffic_data):
     meta = load_infos_file(path)["metadata"]
     assert meta["generator"]["kinds"] == list(TRAFFIC_KINDS)
     assert "highway_speed" in meta["generator"]["traffic"]
+    stamps = [f.stat().st_mtime_ns for f in sorted((root / "gts").rglob("labels.npz"))]
+    again = generate_dataset(
+        root, len(TRAFFIC_KINDS), FRAMES, seed=0, split="val", kinds=TRAFFIC_KINDS
+    )
+    assert again == path  # complete scenes are kept
+    assert [f.stat().st_mtime_ns for f in sorted((root / "gts").rglob("labels.npz"))] == stamps
     names = {
         str(n) for samples in load_infos(path).values() for s in samples for n in s["gt_names"]
     }
