@@ -91,7 +91,9 @@ class TrafficConfig:
     highway_speed: tuple[float, float] = (20.0, 33.0)  # [m/s] desired speed of highway traffic
     dense_speed: tuple[float, float] = (10.0, 22.0)  # [m/s] dense / stop-and-go traffic speed
     traffic_headway: tuple[float, float] = (1.0, 2.0)  # [s] time gaps in dense traffic
-    truck_share: float = 0.25  # share of heavy vehicles (truck, bus, trailer) on a highway
+    # chance that a vehicle of the two right lanes is heavy (truck or bus) is twice this, on
+    # the other lanes a fifth of it (highway kind; x 0.6 in dense / merge / stop_and_go)
+    truck_share: float = 0.25
     wave_decel: tuple[float, float] = (3.0, 6.0)  # [m/s^2] braking of stop-and-go leaders
     wave_low_speed: tuple[float, float] = (0.0, 6.0)  # [m/s] speed a wave brakes down to
     wave_period: tuple[float, float] = (9.0, 14.0)  # [s] time between two waves of one leader

@@ -49,6 +49,7 @@ TAPER = 50.0  # [m] length over which an acceleration lane narrows to the should
 BARRIER_SEGMENT = 12.0  # [m] length of one median-barrier / guard-rail block
 MIN_GAP = 2.5  # [m] bumper gap added to every time headway when vehicles are placed
 HEAVY = ("truck", "truck", "truck", "bus")  # heavy vehicles drawn (trucks three times as often)
+HEAVY_MAX_SPEED = 25.0  # [m/s] cap of a heavy vehicle's desired speed (then x 0.92)
 
 
 def build_highway_scene(
@@ -129,7 +130,7 @@ def build_highway_scene(
         s = s_lo
         while s < s_hi:  # guard rail just beyond the shoulder
             x, y, yaw = centre.pose(s + BARRIER_SEGMENT / 2, edge + side * 1.0)
-            if not _block(x, y, yaw, BARRIER_SEGMENT, 0.3).intersects(drivable):
+            if not _rect(float(x), float(y), float(yaw), BARRIER_SEGMENT, 0.3).intersects(drivable):
                 statics.append(
                     StaticBlock(MANMADE, float(x), float(y), float(yaw), BARRIER_SEGMENT, 0.3, 3, 4)
                 )
@@ -161,7 +162,7 @@ def build_highway_scene(
                 front, depth = float(rng.uniform(15.0, 35.0)), float(rng.uniform(10.0, 25.0))
                 d_c = edge + side * (float(rng.uniform(18.0, 30.0)) + depth / 2)
                 x, y, yaw = centre.pose(s + front / 2, d_c)
-                if not _block(x, y, yaw, front, depth).intersects(keep_out):
+                if not _rect(float(x), float(y), float(yaw), front, depth).intersects(keep_out):
                     top = int(rng.integers(8, 16))
                     statics.append(
                         StaticBlock(MANMADE, float(x), float(y), float(yaw), front, depth, 1, top)
@@ -216,10 +217,6 @@ def build_highway_scene(
     return sc
 
 
-def _block(x, y, yaw, length, width) -> Polygon:
-    return _rect(float(x), float(y), float(yaw), length, width)
-
-
 def _lane_speed(v_ref: float, v_top: float, n_fwd: int, lane: int) -> float:
     """Desired traffic speed [m/s] of forward lane ``lane`` (0 = the left, fastest lane)."""
     return min(v_top, v_ref * (1.0 + 0.06 * ((n_fwd - 1) / 2 - lane)))
@@ -249,26 +246,27 @@ def _spawn_traffic(
         return float(rng.uniform(1.5, 4.0))
 
     def name_for(lane: int) -> str:
-        heavy_p = tcfg.truck_share * (2.0 if lane >= n - 2 else 0.2) if lane < n else 0.0
+        heavy_p = tcfg.truck_share * (2.0 if lane >= n - 2 else 0.2)
         if kind != "highway":
             heavy_p *= 0.6
         if rng.random() < heavy_p:
             return str(rng.choice(HEAVY))
         return "motorcycle" if rng.random() < 0.03 else "car"
 
-    def vehicle(name, path, group, s, d, v_des, h, behaviour="cruise", **params) -> Agent:
+    def vehicle(name, path, group, s, d, v_des, h) -> Agent:
+        """A cruising vehicle at its desired speed; heavy ones drive at most 23 m/s."""
         if name in ("truck", "bus"):
-            v_des = min(v_des, 25.0) * 0.92
+            v_des = min(v_des, HEAVY_MAX_SPEED) * 0.92
         return _agent(
             name,
-            behaviour,
+            "cruise",
             path=path,
             group=group,
             s=s,
             d=d,
             v=v_des,
             v_des=v_des,
-            params={"headway": h, **params},
+            params={"headway": h},
         )
 
     def fill(path, group, d, s_from, s_to, lane, v_lane, direction, skip=()):
@@ -305,7 +303,7 @@ def _spawn_traffic(
                 else float(rng.uniform(1.5, 4.0))
             )
             lead = ego_c + EGO_LENGTH / 2 + MIN_GAP + h_e * sc.ego_v0
-            if any(True for _ in cutters):
+            if cutters:
                 lead += 12.0  # room for a cut-in
             first_lead = len(agents)
             fill(fwd, 0, d, lead, s0 + fwd_range, lane, v_lane, +1)
