@@ -11,6 +11,11 @@ Target (issue 2): >= 10 frames/s on one core. ``--kinds highway,dense`` (or
 ``--mix all``) times those scenario kinds (scene i has kind i mod len(kinds)); the
 default is the urban mix.
 
+Expert statistics (``--expert N``): simulates N scenes of every chosen kind (no
+rendering) and prints per kind how many draws the expert needed, its top speed,
+how many scenes braked harder than 5.5 m/s^2, its peak lateral acceleration and
+its lane changes: what a planner's vehicle model must allow to imitate it.
+
 Baselines on a dataset (``--data DIR --infos FILE``), over clean windows:
 * mIoU / IoU at 1, 2, 3 s of Copy & Paste (the current frame repeated) against
   an ego-motion oracle (the current frame warped into each future ego frame
@@ -28,15 +33,17 @@ import argparse
 import shutil
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import shapely
 
-from occplan.constants import EGO_LENGTH, EGO_WIDTH, METRIC_EGO_BOX_OFFSET
+from occplan.constants import EGO_LENGTH, EGO_WIDTH, KEYFRAME_DT, METRIC_EGO_BOX_OFFSET
 from occplan.data.dataset import WindowDataset
-from occplan.data.synthetic import generate_scene, resolve_kinds
-from occplan.data.synthetic.generate import write_scene
+from occplan.data.synthetic import SynthConfig, TrafficConfig, generate_scene, resolve_kinds
+from occplan.data.synthetic.generate import SPLIT_IDS, build_layout, write_scene
+from occplan.data.synthetic.sim import ExpertCheckError, simulate
 from occplan.data.types import warp_occupancy
 from occplan.eval.occupancy import confusion_matrices, iou_from_confusion
 
@@ -72,6 +79,35 @@ def bench_speed(scenes: int, frames: int, repeats: int, seed: int, kinds: tuple[
         f"best: {best[0]:.1f} frames/s wall ({best[1]:.1f} frames/s of CPU time), "
         f"{scenes} scenes x {frames} frames, 200x200x16, kinds {','.join(kinds)}"
     )
+
+
+def bench_expert(scenes: int, frames: int, seed: int, kinds: tuple[str, ...]) -> None:
+    cfg, traffic = SynthConfig(), TrafficConfig()
+    duration = (frames - 1) * KEYFRAME_DT
+    print(f"expert over {scenes} scenes x {frames} frames per kind (seed {seed}, train split):")
+    for kind in dict.fromkeys(kinds):
+        draws, rows = Counter(), []
+        for i in range(scenes):
+            for attempt in range(cfg.max_attempts):
+                rng = np.random.default_rng([seed, SPLIT_IDS["train"], i, attempt])
+                try:
+                    sim = simulate(build_layout(kind, rng, cfg, traffic, duration), cfg, frames)
+                except ExpertCheckError:
+                    continue
+                draws[attempt + 1] += 1
+                rows.append(
+                    (sim.ego[:, 3].max(), sim.max_decel, sim.max_lat_accel, sim.lane_changes)
+                )
+                break
+            else:
+                draws["failed"] += 1
+        r = np.array(rows).reshape(-1, 4)
+        hard = int((r[:, 1] > 5.5).sum())
+        print(
+            f"  {kind:<20s} draws {dict(sorted(draws.items(), key=str))}  "
+            f"top speed {r[:, 0].max():.1f} m/s  braking > 5.5 m/s^2 in {hard}"
+            f"  peak lateral {r[:, 2].max():.2f} m/s^2  lane changes {int(r[:, 3].sum())}"
+        )
 
 
 def bench_baselines(data: Path, infos: Path, max_windows: int) -> None:
@@ -147,7 +183,11 @@ def main() -> None:
     p.add_argument("--skip-speed", action="store_true", help="only the baselines")
     p.add_argument("--kinds", default=None, help="comma list of scenario kinds to time")
     p.add_argument("--mix", default=None, help="named kind mix: urban (default), traffic, all")
+    p.add_argument("--expert", type=int, default=0, help="expert statistics over N scenes/kind")
     args = p.parse_args()
+    if args.expert:
+        bench_expert(args.expert, args.frames, args.seed, resolve_kinds(args.kinds, args.mix))
+        return
     if not args.skip_speed:
         kinds = resolve_kinds(args.kinds, args.mix)
         bench_speed(args.scenes, args.frames, args.repeats, args.seed, kinds)

@@ -95,13 +95,14 @@ def _check_kinds(kinds: tuple[str, ...]) -> tuple[str, ...]:
     return kinds
 
 
-def _build(
+def build_layout(
     kind: str,
     rng: np.random.Generator,
     cfg: SynthConfig,
     traffic: TrafficConfig,
     duration: float,
 ) -> SceneLayout:
+    """Draw the layout and agents of one scene of ``kind`` lasting ``duration`` [s]."""
     if kind in HIGHWAY_KINDS:
         return build_highway_scene(kind, rng, cfg, traffic, duration)
     return build_scene(kind, rng, cfg, duration)
@@ -132,7 +133,7 @@ def generate_scene(
     errors = []
     for attempt in range(cfg.max_attempts):
         rng = np.random.default_rng([seed, SPLIT_IDS[split], index, attempt])
-        sc = _build(kind, rng, cfg, traffic, duration)
+        sc = build_layout(kind, rng, cfg, traffic, duration)
         try:
             sim = simulate(sc, cfg, num_frames)
         except ExpertCheckError as err:
@@ -429,4 +430,11 @@ def _previous_dataset(path: Path, params: dict) -> dict[str, dict]:
         return {}
 
 
-__all__ = ["GeneratedScene", "generate_dataset", "generate_scene", "scene_name", "write_scene"]
+__all__ = [
+    "GeneratedScene",
+    "build_layout",
+    "generate_dataset",
+    "generate_scene",
+    "scene_name",
+    "write_scene",
+]
