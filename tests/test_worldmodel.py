@@ -429,3 +429,80 @@ def test_checkpoint_config_without_ego_residual_loads_as_the_reference_head():
     del d["transformer"]["ego_acceleration"]
     assert config_from_dict(d).transformer.ego_residual is False
     assert config_from_dict(d).transformer.ego_acceleration is False
+
+
+def scene_windows(n_frames=8, seed=3):
+    """Sliding 5-frame windows over one random scene (the frames shared between windows
+    are the same tensors' values, as an evaluation walking a scene sees them)."""
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 18, (n_frames, *GRID), generator=g, dtype=torch.uint8)
+    disp = torch.randn(n_frames, 2, generator=g)
+    cmd = torch.zeros(n_frames, 3)
+    cmd[:, 2] = 1
+    return [(frames[i:i + 5][None].clone(), disp[i:i + 5][None], cmd[i:i + 5][None])
+            for i in range(n_frames - 4)]
+
+
+def assert_same_forecast(a, b):
+    for name in ("occ", "disp", "disp_modes", "mode", "code_indices", "logits", "code_logits"):
+        va, vb = getattr(a, name), getattr(b, name)
+        assert (va is None) == (vb is None), name
+        if va is not None:
+            assert torch.equal(va, vb), name
+
+
+@pytest.mark.parametrize("return_logits", [False, True])
+def test_frame_cache_sequential_is_bit_identical(model, return_logits):
+    """Walking a scene, the cached forecaster encodes one new frame per window and gives
+    the same bits as encoding every frame at every call."""
+    cached, plain = Forecaster(model), Forecaster(model, frame_cache_size=0)
+    windows = scene_windows()
+    for occ, disp, cmd in windows:
+        a = cached.forecast(occ, disp, cmd, steps=2, return_logits=return_logits)
+        b = plain.forecast(occ, disp, cmd, steps=2, return_logits=return_logits)
+        assert_same_forecast(a, b)
+    assert cached.frame_cache.misses == 5 + len(windows) - 1
+    assert cached.frame_cache.hits == 4 * (len(windows) - 1)
+    assert len(plain.frame_cache) == 0 and plain.frame_cache.hits == 0
+
+
+def test_frame_cache_is_bounded_lru(model):
+    fc = Forecaster(model, frame_cache_size=3)
+    occ, disp, cmd = scene_windows(n_frames=6)[0]
+    fc.forecast(occ, disp, cmd, steps=1)
+    assert len(fc.frame_cache) == 3
+    fc.forecast(occ, disp, cmd, steps=1)  # frames 0, 1 were evicted; 2..4 hit first, then lost
+    assert fc.frame_cache.hits == 0
+    fc.clear_frame_cache()
+    assert len(fc.frame_cache) == 0
+    with pytest.raises(ValueError, match="capacity"):
+        Forecaster(model, frame_cache_size=-1)
+
+
+def test_fused_class_decode_matches_logits_argmax(model):
+    idx = torch.randint(0, 32, (3, *model.config.tokenizer.latent_shape),
+                        generator=torch.Generator().manual_seed(0))
+    ref = model.tokenizer.decode(idx).argmax(1).to(torch.uint8)
+    for rows in (1, 5, 64):
+        assert torch.equal(model.tokenizer.decode_classes(idx, rows=rows), ref)
+
+
+@pytest.mark.parametrize("batch_size", [None, 2])
+def test_batched_windows_match_one_at_a_time(model, batch_size):
+    """Windows batched through the transformer give the same codes and classes as one at a
+    time; the float outputs agree to float32 rounding (a matmul's summation order depends
+    on how many rows it gets), the tokenizer's logits exactly (it runs frame by frame)."""
+    windows = scene_windows()
+    occ, disp, cmd = (torch.cat(parts) for parts in zip(*windows, strict=True))
+    batched = Forecaster(model, batch_size=batch_size).forecast(occ, disp, cmd, steps=3,
+                                                                return_logits=True)
+    for i, (o, d, c) in enumerate(windows):
+        one = Forecaster(model).forecast(o, d, c, steps=3, return_logits=True)
+        assert torch.equal(batched.occ[i], one.occ[0])
+        assert torch.equal(batched.code_indices[i], one.code_indices[0])
+        assert torch.equal(batched.mode[i], one.mode[0])
+        assert torch.equal(batched.logits[i], one.logits[0])
+        assert torch.allclose(batched.disp_modes[i], one.disp_modes[0], atol=1e-6, rtol=0)
+        assert torch.allclose(batched.code_logits[i], one.code_logits[0], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="batch_size"):
+        Forecaster(model, batch_size=0)

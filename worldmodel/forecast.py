@@ -6,10 +6,21 @@ paths of one frame per step, feeding back the argmax code of every latent
 position and the displacement of the selected command mode, as the published
 evaluation does. ``use_cache=False`` recomputes every frame at every step (the
 reference's procedure); both give the same outputs.
+
+Work that depends on a frame alone is not repeated across calls: the tokenizer's code
+indices of each history frame are kept in a bounded LRU (:class:`FrameCodeCache`) keyed
+by a digest of the frame's class ids, so a caller that walks a scene (an evaluation, a
+closed-loop replan every 0.5 s) encodes one new frame per call instead of five. The
+tokenizer runs one frame at a time, so a frame's codes and decoded classes are the same
+bits whichever frames share its call, cached or not, batched or not. The keys/values of
+the transformer are not reusable across calls: they carry the frame's position in the
+window (its time embedding).
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import torch
@@ -59,22 +70,95 @@ class Forecast:
             raise DataError(f"Forecast.mode: expected ({b},), got {tuple(self.mode.shape)}")
 
 
+DEFAULT_FRAME_CACHE_SIZE = 32
+"""Frames whose codes a :class:`Forecaster` keeps (a 5-frame window needs 5; 32 leave room
+for a few interleaved scenes, at 2.5 KB of codes per frame of the shipped model)."""
+
+
+def frame_key(frame: Tensor) -> bytes:
+    """Digest identifying one occupancy frame (X, Y, Z) by its class ids and shape:
+    BLAKE2b-128 of the uint8 bytes (about 1 ms for a 200 x 200 x 16 frame)."""
+    data = frame.detach().to("cpu", torch.uint8).contiguous().numpy()
+    h = hashlib.blake2b(data.tobytes(), digest_size=16)
+    h.update(repr(tuple(frame.shape)).encode())
+    return h.digest()
+
+
+class FrameCodeCache:
+    """Bounded LRU: frame digest (:func:`frame_key`) -> code indices (H, W) long.
+
+    ``capacity`` 0 keeps nothing. ``hits`` / ``misses`` count lookups since creation or
+    :meth:`clear`.
+    """
+
+    def __init__(self, capacity: int = DEFAULT_FRAME_CACHE_SIZE):
+        if not isinstance(capacity, int) or capacity < 0:
+            raise ValueError(f"frame cache capacity must be an int >= 0, got {capacity!r}")
+        self.capacity = capacity
+        self._items: OrderedDict[bytes, Tensor] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: bytes) -> Tensor | None:
+        idx = self._items.get(key)
+        if idx is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._items.move_to_end(key)
+        return idx
+
+    def put(self, key: bytes, indices: Tensor) -> None:
+        if self.capacity == 0:
+            return
+        self._items[key] = indices
+        self._items.move_to_end(key)
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        self._items.clear()
+        self.hits = self.misses = 0
+
+
 class Forecaster:
     """Thin stateful wrapper: validates inputs, runs the cached rollout under no_grad.
 
-    Device and dtype come from the model's parameters; inputs are moved there.
+    Device and dtype come from the model's parameters; inputs are moved there. The frame
+    code cache assumes the model's weights do not change while it is used: call
+    :meth:`clear_frame_cache` after changing them (training does not use a Forecaster's
+    cache across steps: the validation builds a fresh one).
     """
 
     def __init__(self, model: OccWorld, use_cache: bool = True,
-                 autocast_dtype: torch.dtype | None = None):
-        """``autocast_dtype=torch.bfloat16``: opt-in mixed precision (faster on CPUs with
-        AMX; outputs are then NOT those of the fp32 model). Default None: plain fp32."""
+                 autocast_dtype: torch.dtype | None = None,
+                 frame_cache_size: int = DEFAULT_FRAME_CACHE_SIZE,
+                 batch_size: int | None = None):  # fmt: skip
+        """``use_cache``: the key/value cache within one rollout (False: the reference's
+        full recomputation, same outputs).
+        ``autocast_dtype=torch.bfloat16``: opt-in mixed precision (outputs are then NOT
+        those of the fp32 model; docs/worldmodel.md has its speed and agreement).
+        Default None: plain fp32.
+        ``frame_cache_size``: frames whose tokenizer codes are kept across calls (0: none,
+        every history frame is encoded at every call; outputs are the same bits).
+        ``batch_size``: windows run through the transformer together (None: all the
+        windows of a call at once); the tokenizer always runs one frame at a time."""
         self.model = model.eval()
         self.use_cache = use_cache
         if autocast_dtype not in (None, torch.bfloat16, torch.float16):
             raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, "
                              f"got {autocast_dtype}")
         self.autocast_dtype = autocast_dtype
+        if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size must be a positive int or None, got {batch_size!r}")
+        self.batch_size = batch_size
+        self.frame_cache = FrameCodeCache(frame_cache_size)
+
+    def clear_frame_cache(self) -> None:
+        """Forget every cached frame's codes (needed after the weights change)."""
+        self.frame_cache.clear()
 
     @property
     def device(self) -> torch.device:
@@ -117,6 +201,18 @@ class Forecaster:
         """
         steps = self.model.config.num_future if steps is None else steps
         self.check_inputs(history_occ, history_disp, command, steps)
+        b = history_occ.shape[0]
+        n = b if self.batch_size is None else self.batch_size
+        parts = []
+        for i in range(0, b, n):
+            chunk = slice(i, i + n)
+            disp = history_disp[chunk] if history_disp is not None else None
+            cmd = command[chunk] if command is not None else None
+            parts.append(self._forecast(history_occ[chunk], disp, cmd, steps, return_logits))
+        return parts[0] if len(parts) == 1 else _concat(parts)
+
+    def _forecast(self, history_occ: Tensor, history_disp: Tensor | None,
+                  command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
         if self.autocast_dtype is None:
             return self._rollout(history_occ, history_disp, command, steps, return_logits)
         with torch.autocast(self.device.type, dtype=self.autocast_dtype):
@@ -126,6 +222,38 @@ class Forecaster:
             if value is not None:
                 setattr(fc, name, value.float())
         return fc
+
+    def encode_frames(self, occ: Tensor) -> Tensor:
+        """Code indices (N, H, W) long of frames (N, X, Y, Z), one tokenizer call per frame,
+        from the frame cache where a frame was seen before."""
+        tok = self.model.tokenizer
+        dev = self.device
+        out = []
+        for frame in occ:
+            key = None
+            if self.frame_cache.capacity:
+                key = frame_key(frame) + str(self.autocast_dtype).encode()
+                idx = self.frame_cache.get(key)
+                if idx is not None:
+                    out.append(idx)
+                    continue
+            idx, _ = tok.encode(frame[None].to(dev).long())
+            idx = idx[0]
+            if key is not None:
+                self.frame_cache.put(key, idx)
+            out.append(idx)
+        return torch.stack(out)
+
+    def decode_frames(self, code_idx: Tensor, return_logits: bool) -> tuple[Tensor,
+                                                                             Tensor | None]:
+        """Code indices (N, H, W) -> class ids (N, X, Y, Z) uint8 and, with
+        ``return_logits``, the class logits (N, C, X, Y, Z); one tokenizer call per frame.
+        Without logits the argmax is fused into the decode (no float logits are held)."""
+        tok = self.model.tokenizer
+        if not return_logits:
+            return torch.cat([tok.decode_classes(i[None]) for i in code_idx]), None
+        logits = torch.cat([tok.decode(i[None]) for i in code_idx])  # (N, C, X, Y, Z)
+        return logits.argmax(1).to(torch.uint8), logits
 
     def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
@@ -145,7 +273,7 @@ class Forecaster:
         else:
             mode = torch.full((b,), DEFAULT_COMMAND, dtype=torch.long, device=dev)
 
-        idx_hist, _ = model.tokenizer.encode(occ.flatten(0, 1).long())
+        idx_hist = self.encode_frames(occ.flatten(0, 1))
         idx_hist = idx_hist.view(b, t_hist, *idx_hist.shape[1:])  # (B, T, H, W)
         codes = tr.lookup(idx_hist)  # (B, T, C, H, W)
         ego = tr.encode_ego(disp, cmd) if use_ego else None
@@ -185,8 +313,8 @@ class Forecaster:
             q_codes, q_ego, q_idx = new_codes, new_ego, idx
 
         code_idx = torch.cat(step_idx, 1)  # (B, S, H, W)
-        class_logits = model.tokenizer.decode(code_idx.flatten(0, 1))  # (B*S, C, X, Y, Z)
-        occ_out = class_logits.argmax(1).to(torch.uint8).view(b, steps, *class_logits.shape[2:])
+        occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits)
+        occ_out = occ_out.view(b, steps, *occ_out.shape[1:])  # (B, S, X, Y, Z)
         disp_modes = torch.cat(step_modes, 1) if use_ego else None
         disp_sel = disp_modes[torch.arange(b, device=dev), :, mode] if use_ego else None
         return Forecast(
@@ -196,7 +324,18 @@ class Forecaster:
             mode=mode,
             code_indices=code_idx,
             logits=class_logits.view(b, steps, *class_logits.shape[1:]) if return_logits
-            else None,
+            else None,  # (B, S, C, X, Y, Z)
             code_logits=torch.cat(step_logits, 1).permute(0, 1, 3, 4, 2) if return_logits
             else None,
         )
+
+
+def _concat(parts: list[Forecast]) -> Forecast:
+    """One Forecast from forecasts of consecutive batch chunks (concatenated along B)."""
+    def cat(name):
+        values = [getattr(p, name) for p in parts]
+        return None if values[0] is None else torch.cat(values)
+
+    return Forecast(occ=cat("occ"), disp=cat("disp"), disp_modes=cat("disp_modes"),
+                    mode=cat("mode"), code_indices=cat("code_indices"), logits=cat("logits"),
+                    code_logits=cat("code_logits"))

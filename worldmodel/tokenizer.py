@@ -302,8 +302,9 @@ class SceneTokenizer(nn.Module):
         return indices, self.quantizer.lookup(indices)
 
     # --- decode (the one decode path) ---------------------------------------------------
-    def decode(self, codes_or_indices: Tensor) -> Tensor:
-        """Codes (B, D, H, W) float or indices (B, H, W) long -> class logits (B, C, X, Y, Z)."""
+    def decode_features(self, codes_or_indices: Tensor) -> Tensor:
+        """Codes (B, D, H, W) float or indices (B, H, W) long -> decoded BEV features
+        (B, Z*E, X, Y), the input of :meth:`class_logits`."""
         x = codes_or_indices
         if not x.dtype.is_floating_point:
             if x.dim() != 3:
@@ -314,10 +315,32 @@ class SceneTokenizer(nn.Module):
         if x.dim() != 4 or x.shape[1] != self.config.latent_dim:
             raise DataError(f"codes: expected (B, {self.config.latent_dim}, H, W), "
                             f"got {tuple(x.shape)}")
-        h = self.decoder(self.post_quant_conv(x))  # (B, Z*E, X, Y)
-        h = rearrange(h, "b (z e) x y -> b x y z e", e=self.config.class_dim)
-        logits = h @ self.class_embed.weight.t()  # (B, X, Y, Z, C)
+        return self.decoder(self.post_quant_conv(x))
+
+    def class_logits(self, features: Tensor) -> Tensor:
+        """Decoded features (B, Z*E, X', Y) (any X' rows) -> class logits (B, X', Y, Z, C):
+        each voxel's (E,) feature dotted with the class-embedding table."""
+        h = rearrange(features, "b (z e) x y -> b x y z e", e=self.config.class_dim)
+        return h @ self.class_embed.weight.t()
+
+    def decode(self, codes_or_indices: Tensor) -> Tensor:
+        """Codes (B, D, H, W) float or indices (B, H, W) long -> class logits (B, C, X, Y, Z)."""
+        logits = self.class_logits(self.decode_features(codes_or_indices))  # (B, X, Y, Z, C)
         return logits.permute(0, 4, 1, 2, 3)  # (B, C, X, Y, Z)
+
+    def decode_classes(self, codes_or_indices: Tensor, rows: int = 8) -> Tensor:
+        """Codes or indices as :meth:`decode` -> class ids (B, X, Y, Z) uint8, the argmax of
+        :meth:`decode`'s logits, without holding them: the logits of ``rows`` grid rows (X)
+        at a time are formed and reduced (the full float logits of a 200 x 200 x 16 frame
+        are 11.5 MB, ``rows=8`` of them 0.5 MB, which stays in cache)."""
+        features = self.decode_features(codes_or_indices)  # (B, Z*E, X, Y)
+        b, _, nx, ny = features.shape
+        out = torch.empty(b, nx, ny, self.config.grid_shape[2], dtype=torch.uint8,
+                          device=features.device)
+        for x0 in range(0, nx, rows):
+            logits = self.class_logits(features[:, :, x0:x0 + rows])  # (B, rows, Y, Z, C)
+            out[:, x0:x0 + rows] = logits.argmax(-1).to(torch.uint8)
+        return out
 
     def unreachable_classes(self) -> list[int]:
         """Class ids that :meth:`decode` can never predict, whatever the decoder outputs.

@@ -16,6 +16,10 @@ new frame. Teacher forcing is the same ``step`` over all T frames at once with a
 causal mask.
 
 Shape letters: B batch, T frames, H W latent plane, C channels, K codes, E ego width.
+
+Tokens rearranged for attention are made contiguous before they reach ``F.linear``: a
+permuted (N, L, C) input sends a bf16 linear into a batched-matmul path about 100x
+slower than the plain matmul (fp32 copies it anyway, so its results do not change).
 """
 
 from __future__ import annotations
@@ -75,7 +79,7 @@ class Attention(nn.Module):
             qi = torch.arange(lq, device=q.device)[:, None] + q_start
             mask = torch.arange(lk, device=q.device)[None, :] <= qi  # (Lq, Lk) True = attend
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.out_proj(rearrange(out, "n h l c -> n l (h c)"))
+        return self.out_proj(rearrange(out, "n h l c -> n l (h c)").contiguous())
 
     def forward(self, x: Tensor, context: Tensor) -> Tensor:
         """Unmasked attention of ``x`` (N, Lq, C) over ``context`` (N, Lk, C)."""
@@ -502,19 +506,19 @@ class WorldTransformer(nn.Module):
         return logits, (self.ego_out(e) if e is not None else None), out
 
     def _scene_kv(self, stage, x: Tensor, b: int) -> list[tuple[Tensor, Tensor] | None]:
-        tokens = rearrange(x, "(b t) c h w -> (b h w) t c", b=b)
+        tokens = rearrange(x, "(b t) c h w -> (b h w) t c", b=b).contiguous()
         return [layer.attn.project_kv(tokens) if layer.attn is not None else None
                 for layer in stage.temporal]
 
     def _scene_layers(self, stage, x: Tensor, kvs, t0: int, b: int) -> Tensor:
         h, w = x.shape[-2:]
-        q = rearrange(x, "(b t) c h w -> (b h w) t c", b=b)
+        q = rearrange(x, "(b t) c h w -> (b h w) t c", b=b).contiguous()
         for layer, kv in zip(stage.temporal, kvs, strict=True):
             q = layer(q, kv, t0)
         return rearrange(q, "(b h w) t c -> (b t) c h w", b=b, h=h, w=w)
 
     def _ego_layers(self, stage, ego: Tensor, kvs, t0: int, x: Tensor) -> Tensor:
-        scene = rearrange(x, "n c h w -> n (h w) c")
+        scene = rearrange(x, "n c h w -> n (h w) c").contiguous()
         for layer, kv in zip(stage.ego, kvs, strict=True):
             ego = layer(ego, kv, t0, scene)
         return ego
