@@ -1,41 +1,88 @@
 """End-to-end ``Planner.plan()`` latency on CPU, per stage.
 
     python benchmarks/bench_planner.py [--checkpoint occworld-tiny-synth] [--threads 2]
-        [--controllers osqp,casadi] [--samples 10]
+        [--wait-policy passive] [--controllers osqp,casadi] [--samples 10]
+    python benchmarks/bench_planner.py --sequential [--paths fast,uncached,bf16]
+        [--data DIR --infos PKL] [--samples 8]
 
-Plans on windows of a synthetic val split (generated into --data if absent) with the
-shipped tiny model by default, and prints the median (and p95) of each stage:
+Default mode: plans on windows of a synthetic val split (generated into --data if
+absent) with the shipped tiny model, and prints the median (and p95) of each stage:
 forecast (encode + cached rollout + decode), cost maps, MPC, total.
+
+``--sequential``: plans the consecutive windows of one scene, as an evaluation or a
+closed-loop replan does, with several forecast paths in the same process on the same
+weights, alternating path order from window to window:
+
+* ``fast``: the default Forecaster (frame-code cache, fused class decode, fp32);
+* ``uncached``: no frame cache, full float logits then argmax, fp32 (the path before
+  the cache);
+* ``bf16``: ``fast`` under bfloat16 autocast.
+
+The first window (every path encodes all five frames) is left out of the medians. The
+class ids of every path are compared with ``uncached``'s (identical for ``fast``; the
+fraction of voxels that differ for ``bf16``). Every report line gives the load average
+and the thread settings, since the machine may be shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from occplan.data.dataset import WindowDataset
-from occplan.data.synthetic import generate_dataset
-from occplan.planner import Planner
+PATHS = ("fast", "uncached", "bf16")
 
 
-def main() -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--checkpoint", default="occworld-tiny-synth")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    ap.add_argument("--wait-policy", choices=("passive", "active"), default=None,
+                    help="OpenMP wait policy (default: OCCPLAN_WAIT_POLICY, else passive)")
     ap.add_argument("--controllers", default="osqp,casadi")
-    ap.add_argument("--samples", type=int, default=10)
-    ap.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "occplan_bench_val"))
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    infos = generate_dataset(args.data, 2, 16, 4321, "val")
+    ap.add_argument("--samples", type=int, default=10, help="plans per controller / path")
+    ap.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "occplan_bench_val"),
+                    help="data root (a synthetic split is generated there when --infos is "
+                         "not given)")
+    ap.add_argument("--infos", default=None, help="info pickle of --data (default: generate)")
+    ap.add_argument("--sequential", action="store_true",
+                    help="consecutive windows of one scene, paths side by side")
+    ap.add_argument("--paths", default="fast,uncached",
+                    help=f"forecast paths for --sequential, from {','.join(PATHS)}")
+    ap.add_argument("--scene-start", type=int, default=0, help="first window (--sequential)")
+    return ap.parse_args(argv)
+
+
+def load_text() -> str:
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.wait_policy:
+        os.environ["OCCPLAN_WAIT_POLICY"] = args.wait_policy
+    from occplan import threads
+
+    threads.prepare_environment()  # before torch is imported
+    import numpy as np
+    import torch
+
+    from occplan.data.dataset import WindowDataset
+    from occplan.data.synthetic import generate_dataset
+    from occplan.planner import Planner
+
+    threads.set_threads(args.threads)
+    infos = args.infos or generate_dataset(args.data, 2, 16, 4321, "val")
     ds = WindowDataset(args.data, infos)
-    print(f"checkpoint {args.checkpoint}, {args.threads} threads, {args.samples} samples, "
-          f"torch {torch.__version__}")
+    print(f"checkpoint {args.checkpoint}, {threads.thread_settings()}, torch {torch.__version__}, "
+          f"{load_text()}")
+    if args.sequential:
+        return sequential(args, ds, np, torch, Planner)
     for name in args.controllers.split(","):
         planner = Planner.from_pretrained(args.checkpoint, controller=name)
         s0 = ds[0]
@@ -49,11 +96,72 @@ def main() -> None:
             for k, v in r.timings.items():
                 stages.setdefault(k, []).append(v)
             stages.setdefault("wall", []).append(wall)
-        print(f"\ncontroller {name}: median / p95 [ms]")
+        print(f"\ncontroller {name}: median / p95 [ms]; {load_text()}")
         for k, v in stages.items():
             v = 1000 * np.asarray(v)
             print(f"  {k:<15} {np.median(v):9.1f} {np.percentile(v, 95):9.1f}")
+    return 0
+
+
+def sequential(args, ds, np, torch, Planner) -> int:
+    from worldmodel import Forecaster
+
+    paths = args.paths.split(",")
+    bad = [p for p in paths if p not in PATHS]
+    if bad:
+        raise SystemExit(f"--paths: unknown {bad}; choose from {PATHS}")
+    controller = args.controllers.split(",")[0]
+    base = Planner.from_pretrained(args.checkpoint, controller=controller)
+    model = base.forecaster.model
+    forecasters = {
+        "fast": Forecaster(model),
+        "uncached": Forecaster(model, frame_cache_size=0, fused_decode=False),
+        "bf16": Forecaster(model, autocast_dtype=torch.bfloat16),
+    }
+    planners = {p: Planner(forecasters[p], base.controller, base.config) for p in paths}
+    scene0, _ = ds.index[args.scene_start]
+    windows = [i for i in range(args.scene_start, len(ds)) if ds.index[i][0] == scene0]
+    windows = windows[:args.samples + 1]
+    if len(windows) < 6:
+        raise SystemExit(f"scene {scene0}: {len(windows)} windows, need at least 6")
+    times = {p: [] for p in paths}
+    forecast_times = {p: [] for p in paths}
+    diff = {p: [] for p in paths}
+    loads = []
+    for k, i in enumerate(windows):
+        s = ds[i]
+        order = paths if k % 2 == 0 else paths[::-1]
+        occ = {}
+        for p in order:
+            t0 = time.perf_counter()
+            r = planners[p].plan_sample(s)
+            wall = time.perf_counter() - t0
+            occ[p] = r.forecast_occ
+            if k > 0:
+                times[p].append(wall)
+                forecast_times[p].append(r.timings["forecast"])
+        ref = occ.get("uncached", occ[paths[0]])
+        for p in paths:
+            diff[p].append(float(np.mean(occ[p] != ref)))
+        loads.append(os.getloadavg()[0])
+    print(f"\nsequential plan() over scene {scene0}, windows {windows[1]}..{windows[-1]} "
+          f"({len(windows) - 1} timed, controller {controller}); load average 1-min "
+          f"{min(loads):.2f}..{max(loads):.2f}")
+    print(f"  {'path':<9} {'plan med':>9} {'p95':>7} {'forecast med':>13} {'voxels != ':>11}")
+    for p in paths:
+        t, f = 1000 * np.asarray(times[p]), 1000 * np.asarray(forecast_times[p])
+        print(f"  {p:<9} {np.median(t):8.1f}ms {np.percentile(t, 95):6.0f} {np.median(f):12.1f}ms "
+              f"{100 * max(diff[p]):10.3f}%")
+    if "uncached" in paths:
+        for p in paths:
+            if p != "uncached":
+                print(f"  speed-up {p} / uncached (median plan): "
+                      f"{np.median(times['uncached']) / np.median(times[p]):.2f}x")
+    fc = forecasters["fast"].frame_cache
+    if "fast" in paths:
+        print(f"  fast frame cache: {fc.hits} hits, {fc.misses} misses")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -49,10 +49,11 @@ osqp:                   # SQP on OSQP
   qp_eps: 0.001         # OSQP eps_abs = eps_rel
   qp_rho: 0.1           # OSQP initial ADMM step (adaptive)
   qp_scaling: 2         # OSQP Ruiz equilibration passes (redone on every QP update)
-  time_limit: 0.2       # [s] wall time per solve, checked between QPs
+  time_limit: 0.2       # [s] wall time per solve, checked between QPs (null: iterations only;
+                        # occplan eval / ablate use null so tables do not depend on load)
 casadi:                 # IPOPT on per-step cubic B-spline windows of the SDF / off-road distance
   max_iterations: 60    # IPOPT max_iter (0 forces the fallback)
-  time_limit: 0.5       # [s] IPOPT max_wall_time
+  time_limit: 0.5       # [s] IPOPT max_wall_time (null: max_iterations only; eval uses null)
   tolerance: 0.0001     # IPOPT tol (acceptable_tol is 10x)
   spline_cells: [16, 16]  # nodes (x, y) of each step's window
   spline_resolution: 0.8  # [m] node spacing

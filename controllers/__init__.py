@@ -18,6 +18,7 @@ from controllers.problem import (
     MPCWeights,
     OSQPOptions,
     evaluate_cost,
+    without_time_limits,
 )
 from controllers.reference import (
     estimate_initial_state,
@@ -59,5 +60,5 @@ __all__ = [
     "BACKENDS", "CasadiOptions", "Footprint", "MPCConfig", "MPCResult", "MPCWeights",
     "OSQPOptions", "VehicleLimits", "VehicleState", "build_controller", "estimate_initial_state",
     "evaluate_cost", "footprint_discs", "lidar_waypoints_to_rear_axle", "limit_violation",
-    "rear_axle_to_lidar_waypoints", "saturate_controls", "simulate",
+    "rear_axle_to_lidar_waypoints", "saturate_controls", "simulate", "without_time_limits",
 ]  # fmt: skip

@@ -34,7 +34,8 @@ dynamics and the tracking cost are expanded SX functions mapped over the
 horizon, and the per-step map terms one MX function mapped over the horizon.
 Warm start: the previous result's states and controls, else the reference
 tracker's roll-out (laterally shifted when it is in conflict, as in the OSQP
-back end). IPOPT's ``max_iter`` and ``max_wall_time`` bound a solve.
+back end). IPOPT's ``max_iter`` and ``max_wall_time`` bound a solve (``time_limit``
+None: ``max_iter`` alone, a result independent of the machine's load).
 """
 
 from __future__ import annotations
@@ -220,11 +221,13 @@ class CasadiController:
         pvar = ca.vertcat(ca.vec(P_ref), P_sdf, P_off, ca.vec(P_org), P_spc)
         opts = config.casadi
         ipopt = {
-            "max_iter": int(opts.max_iterations), "max_wall_time": float(opts.time_limit),
+            "max_iter": int(opts.max_iterations),
             "tol": float(opts.tolerance), "acceptable_tol": 10 * float(opts.tolerance),
             "acceptable_iter": 3, "print_level": 0, "sb": "yes", "mu_strategy": "adaptive",
             "hessian_approximation": "exact" if opts.exact_hessian else "limited-memory",
         }  # fmt: skip
+        if opts.time_limit is not None:  # None: IPOPT's own (no wall-clock) limit
+            ipopt["max_wall_time"] = float(opts.time_limit)
         nlp_opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
         self._solver = ca.nlpsol("mpc", "ipopt", {"x": wvar, "p": pvar, "f": J, "g": g}, nlp_opts)
         self.compiled = False

@@ -38,7 +38,8 @@ same hinges active: the next QP would return the same point); when a
 collision-free iterate would be traded for a colliding one of about the same
 cost; after three rejected steps in a row; or when the slack stalls above
 0.3 m (a blocked reference); else after ``max_iterations`` QPs
-(``max_iterations``) or past ``time_limit`` (``time_limit``). All
+(``max_iterations``) or past ``time_limit`` (``time_limit``; None: no wall-clock
+limit, so the result does not depend on the machine's load). All
 linearisation is vectorised numpy.
 """
 
@@ -372,7 +373,7 @@ class OSQPController:
         trust = (opts.trust_position, opts.trust_yaw)
         status, it, rejected = STATUS_MAX_ITERATIONS, 0, 0
         while it < opts.max_iterations:
-            if time.perf_counter() - t0 > opts.time_limit:
+            if opts.time_limit is not None and time.perf_counter() - t0 > opts.time_limit:
                 status = STATUS_TIME_LIMIT
                 break
             Px, Ax, q, lo, hi = self._linearise(pb, x_lin, u_lin, trust, q_ref)

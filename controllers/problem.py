@@ -29,6 +29,7 @@ returned plan with the bilinear cost-map lookup, so their numbers compare.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -112,6 +113,21 @@ class MPCWeights:
                 raise ConfigError(f"MPCWeights.{name}: expected >= 0, got {value}")
 
 
+def _check_time_limit(value: float | None, owner: str) -> None:
+    if value is not None and not value > 0:
+        raise ConfigError(f"{owner}.time_limit: expected > 0 s or null (iterations only), "
+                          f"got {value}")
+
+
+def without_time_limits(config: MPCConfig) -> MPCConfig:
+    """``config`` with both back ends bounded by iterations only (``time_limit=None``): a
+    solve's result then depends on its inputs alone, not on how loaded the machine is
+    (what evaluations and ablations need; a real-time caller keeps a wall-clock limit)."""
+    return dataclasses.replace(
+        config, osqp=dataclasses.replace(config.osqp, time_limit=None),
+        casadi=dataclasses.replace(config.casadi, time_limit=None))
+
+
 @dataclass(frozen=True)
 class OSQPOptions:
     """Sequential convex programming (SQP on OSQP) settings."""
@@ -127,7 +143,12 @@ class OSQPOptions:
     qp_rho: float = 0.1  # OSQP initial ADMM step (adaptive)
     qp_scaling: int = 2  # OSQP Ruiz equilibration passes, redone on every QP's update (10 is
     # OSQP's default: same ADMM iterations here, 0.25 ms more per QP)
-    time_limit: float = 0.2  # [s] wall time for the whole solve (checked between QPs)
+    time_limit: float | None = 0.2  # [s] wall time for the whole solve (checked between QPs);
+    # None: no wall-clock limit, the solve is bounded by the iteration limits alone, so its
+    # result does not depend on the machine's load (evaluations; real time keeps a limit)
+
+    def __post_init__(self):
+        _check_time_limit(self.time_limit, "OSQPOptions")
 
 
 @dataclass(frozen=True)
@@ -135,7 +156,7 @@ class CasadiOptions:
     """IPOPT on a smooth (cubic B-spline) SDF."""
 
     max_iterations: int = 60  # IPOPT max_iter; 0 forces the fallback
-    time_limit: float = 0.5  # [s] IPOPT max_wall_time
+    time_limit: float | None = 0.5  # [s] IPOPT max_wall_time; None: iterations only (as OSQP)
     tolerance: float = 1e-4  # IPOPT tol (acceptable_tol is 10x)
     spline_cells: tuple[int, int] = (16, 16)  # nodes (x, y) of each step's spline window
     spline_resolution: float = 0.8  # [m] node spacing (>= the cost-map resolution)
@@ -144,6 +165,7 @@ class CasadiOptions:
     # (controllers.nlp_compile; interpreted when there is no compiler); "never": interpreted
 
     def __post_init__(self):
+        _check_time_limit(self.time_limit, "CasadiOptions")
         if self.compile not in COMPILE_MODES:
             raise ConfigError(f"CasadiOptions.compile: {self.compile!r} not in {COMPILE_MODES}")
 

@@ -5,6 +5,10 @@ Each sub-command lives next to the code it drives and exposes
 the parsed namespace, returning an exit code). Errors occplan raises on purpose
 (:class:`occplan.errors.OccplanError`) are printed as one line, exit status 2; any
 other failure (disk full, permission denied, a bug) as one line, exit status 1.
+
+Before anything imports torch, the OpenMP wait policy is set (passive unless
+``OCCPLAN_WAIT_POLICY`` / ``OMP_WAIT_POLICY`` say otherwise) and ``OCCPLAN_THREADS``
+sets torch's threads (:mod:`occplan.threads`; a command's ``--threads`` overrides it).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import argparse
 import os
 import sys
 
+from occplan import threads
 from occplan.errors import OccplanError
 
 
@@ -62,9 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     traceback with ``OCCPLAN_TRACEBACK=1``), 130 on Ctrl-C."""
     command = "occplan"
     try:
+        threads.prepare_environment()  # before build_parser's imports load torch
         parser = build_parser()
         args = parser.parse_args(argv)
         command = f"occplan {args.command}"
+        threads.set_threads()
         return int(args.func(args) or 0)
     except OccplanError as err:
         print(f"{command}: error: {_one_line(err)}", file=sys.stderr)

@@ -135,7 +135,7 @@ class Forecaster:
     def __init__(self, model: OccWorld, use_cache: bool = True,
                  autocast_dtype: torch.dtype | None = None,
                  frame_cache_size: int = DEFAULT_FRAME_CACHE_SIZE,
-                 batch_size: int | None = None):  # fmt: skip
+                 batch_size: int | None = None, fused_decode: bool = True):  # fmt: skip
         """``use_cache``: the key/value cache within one rollout (False: the reference's
         full recomputation, same outputs).
         ``autocast_dtype=torch.bfloat16``: opt-in mixed precision (outputs are then NOT
@@ -144,7 +144,9 @@ class Forecaster:
         ``frame_cache_size``: frames whose tokenizer codes are kept across calls (0: none,
         every history frame is encoded at every call; outputs are the same bits).
         ``batch_size``: windows run through the transformer together (None: all the
-        windows of a call at once); the tokenizer always runs one frame at a time."""
+        windows of a call at once); the tokenizer always runs one frame at a time.
+        ``fused_decode``: reduce the class logits to ids in slices (False: form them all,
+        then reduce; the same ids, kept to measure against)."""
         self.model = model.eval()
         self.use_cache = use_cache
         if autocast_dtype not in (None, torch.bfloat16, torch.float16):
@@ -155,6 +157,7 @@ class Forecaster:
             raise ValueError(f"batch_size must be a positive int or None, got {batch_size!r}")
         self.batch_size = batch_size
         self.frame_cache = FrameCodeCache(frame_cache_size)
+        self.fused_decode = fused_decode
 
     def clear_frame_cache(self) -> None:
         """Forget every cached frame's codes (needed after the weights change)."""
@@ -250,10 +253,10 @@ class Forecaster:
         ``return_logits``, the class logits (N, C, X, Y, Z); one tokenizer call per frame.
         Without logits the argmax is fused into the decode (no float logits are held)."""
         tok = self.model.tokenizer
-        if not return_logits:
+        if not return_logits and self.fused_decode:
             return torch.cat([tok.decode_classes(i[None]) for i in code_idx]), None
         logits = torch.cat([tok.decode(i[None]) for i in code_idx])  # (N, C, X, Y, Z)
-        return logits.argmax(1).to(torch.uint8), logits
+        return logits.argmax(1).to(torch.uint8), (logits if return_logits else None)
 
     def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
