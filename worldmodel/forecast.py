@@ -226,6 +226,7 @@ class Forecaster:
                 setattr(fc, name, value.float())
         return fc
 
+    @torch.no_grad()
     def encode_frames(self, occ: Tensor) -> Tensor:
         """Code indices (N, H, W) long of frames (N, X, Y, Z), one tokenizer call per frame,
         from the frame cache where a frame was seen before."""
@@ -247,6 +248,7 @@ class Forecaster:
             out.append(idx)
         return torch.stack(out)
 
+    @torch.no_grad()
     def decode_frames(self, code_idx: Tensor, return_logits: bool) -> tuple[Tensor,
                                                                              Tensor | None]:
         """Code indices (N, H, W) -> class ids (N, X, Y, Z) uint8 and, with

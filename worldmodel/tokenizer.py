@@ -82,7 +82,9 @@ class SelfAttention2d(nn.Module):
     def forward(self, x: Tensor) -> Tensor:  # (N, C, H, W)
         n, c, h, w = x.shape
         y = self.norm(x)
-        q, k, v = (rearrange(f(y), "n c h w -> n 1 (h w) c") for f in (self.q, self.k, self.v))
+        # contiguous: a permuted view sends batch-1 attention to SDPA's slower math kernel
+        q, k, v = (rearrange(f(y), "n c h w -> n 1 (h w) c").contiguous()
+                   for f in (self.q, self.k, self.v))
         out = F.scaled_dot_product_attention(q, k, v)  # (N, 1, HW, C)
         out = rearrange(out, "n 1 (h w) c -> n c h w", h=h, w=w)
         return x + self.proj(out)
