@@ -407,3 +407,21 @@ def test_plan_flags_unrepresentable_histories(disp_last, yaw, flag):
     else:
         assert r.status == STATUS_UNREPRESENTABLE_HISTORY
         assert len(r.warnings) == 1 and flag in r.warnings[0]
+
+
+def test_training_resume_with_other_inputs_is_refused(tmp_path):
+    from occplan.fingerprint import fingerprint, record_fingerprint
+
+    data = tmp_path / "infos.pkl"
+    data.write_bytes(b"a")
+    first = fingerprint({"stage": "tokenizer", "seed": 0}, checkpoints=[data])
+    record_fingerprint(tmp_path / "run", first, "training run", resume=False)
+    record_fingerprint(tmp_path / "run", first, "training run", resume=True)  # same: fine
+    data.write_bytes(b"b")
+    other = fingerprint({"stage": "tokenizer", "seed": 0}, checkpoints=[data])
+    with pytest.raises(DataError, match=r"--resume .* \(the checkpoint differ"):
+        record_fingerprint(tmp_path / "run", other, "training run", resume=True)
+    with pytest.raises(DataError, match="settings.seed"):
+        record_fingerprint(tmp_path / "run", first | {"settings": {"stage": "tokenizer",
+                                                                   "seed": 1}},
+                           "training run", resume=True)
