@@ -135,9 +135,9 @@ def guard_output_dir(path: str | os.PathLike, current: dict[str, Any], kind: str
     elif entries:
         if not force:
             shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
-            raise DataError(f"{path}: not empty ({shown}) and not an occplan {kind} of these "
-                            "inputs (no fingerprint.json); use another --out, or --force to "
-                            "write into it")
+            raise DataError(f"{path}: not empty ({shown}) and not an occplan {kind} (no "
+                            f"{FINGERPRINT_FILE}); use another --out, or --force to delete "
+                            "occplan's files there and write into it")
         _remove(path, owned)
     if write:
         path.mkdir(parents=True, exist_ok=True)
