@@ -37,6 +37,7 @@ from occplan.errors import DataError
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
 INFOS_FILENAME = "nuscenes_infos_{split}_temporal_v3_scene.pkl"
 SPLITS: tuple[str, ...] = ("train", "val")
+STATIC_GOAL = 9  # gt_agent_fut_goal of an agent that moves < 1 m over the horizon (VAD)
 
 
 # --- occupancy labels ---------------------------------------------------------------
@@ -139,6 +140,23 @@ def command_from_traj(cum_xy_lidar: np.ndarray) -> np.ndarray:
     else:
         cmd[CMD_STRAIGHT] = 1.0
     return cmd
+
+
+def agent_goal(fut: np.ndarray) -> np.ndarray:
+    """VAD's goal class (N,) of agent futures ``fut`` (N, 6, 2) [m] per-step displacements.
+
+    From the motion between the first and the last future position: 9 (static)
+    where no component of it reaches 1 m, else its direction binned in 8 sectors
+    of pi/4 counted from -pi (0..7; 8 only at exactly +pi). Float64 (N,).
+    The motion is rounded to 1 um first (and -0 made +0): motion along an axis
+    lies on a sector boundary, and without the rounding the float noise of two
+    equivalent frame transforms would pick either side of it.
+    """
+    cum = np.cumsum(np.asarray(fut, dtype=np.float64), axis=1)
+    diff = np.round(cum[:, -1] - cum[:, 0], 6) + 0.0
+    static = diff.max(axis=1) < 1.0
+    sector = (np.arctan2(diff[:, 1], diff[:, 0]) + np.pi) // (np.pi / 4)
+    return np.where(static, STATIC_GOAL, sector)
 
 
 # --- info pickle --------------------------------------------------------------------
@@ -340,6 +358,7 @@ __all__ = [
     "CMD_STRAIGHT",
     "LABEL_KEYS",
     "OccLabels",
+    "agent_goal",
     "check_labels",
     "command_from_traj",
     "infos_path",

@@ -32,6 +32,7 @@ from occplan.constants import (
 )
 from occplan.data.formats import (
     OccLabels,
+    agent_goal,
     command_from_traj,
     infos_path,
     labels_path,
@@ -53,15 +54,28 @@ from occplan.data.synthetic.world import SceneLayout, build_scene
 from occplan.errors import ConfigError, DataError
 from occplan.geometry import invert_se3, lidar2ego_matrix, se3, wrap_angle, yaw_to_quat
 
-GENERATOR_VERSION = "occplan-synthetic-1"
+GENERATOR_VERSION = "occplan-synthetic-2"  # 2: agent velocity / futures follow the tracks
 DEFAULT_CONFIG = SynthConfig()
 DEFAULT_TRAFFIC = TrafficConfig()
 ANNOTATION_RANGE = 50.0  # [m] |x|, |y| bound (lidar frame) of annotated agents
 POINTS_PER_VOXEL = 4  # num_lidar_pts = visible voxels of the box x this
-STATIC_GOAL = 9  # gt_agent_fut_goal of an agent that moves < 1 m over the horizon
 SPLIT_IDS = {"train": 0, "val": 1}
 MIN_FRAMES = 2
 BASE_TIMESTAMP = 1_533_000_000_000_000  # [us]
+
+
+@dataclass
+class FrameAnnotations:
+    """The agents annotated in one keyframe, GLOBAL frame: what nuScenes' sample_annotation holds.
+
+    agent: int (N,) index into ``SimResult.agents``; center: (N, 3) box centre [m];
+    yaw: (N,) heading [rad] about +z; num_lidar_pts: int64 (N,).
+    """
+
+    agent: np.ndarray
+    center: np.ndarray
+    yaw: np.ndarray
+    num_lidar_pts: np.ndarray
 
 
 @dataclass
@@ -75,6 +89,7 @@ class GeneratedScene:
     infos: list[dict]
     labels: list[OccLabels]
     sim: SimResult
+    annotations: list[FrameAnnotations]  # per keyframe, global frame (for the nuScenes tables)
 
 
 def scene_name(split: str, seed: int, index: int) -> str:
@@ -139,8 +154,8 @@ def generate_scene(
         except ExpertCheckError as err:
             errors.append(str(err))
             continue
-        infos, labels = _render_scene(sc, sim, name, rng)
-        return GeneratedScene(name, kind, sc.layout, attempt + 1, infos, labels, sim)
+        infos, labels, annotations = _render_scene(sc, sim, name, rng)
+        return GeneratedScene(name, kind, sc.layout, attempt + 1, infos, labels, sim, annotations)
     raise RuntimeError(
         f"scene {name}: every one of {cfg.max_attempts} draws failed an expert check: {errors}"
     )
@@ -148,7 +163,7 @@ def generate_scene(
 
 def _render_scene(
     sc: SceneLayout, sim: SimResult, name: str, rng: np.random.Generator
-) -> tuple[list[dict], list[OccLabels]]:
+) -> tuple[list[dict], list[OccLabels], list[FrameAnnotations]]:
     num_frames = len(sim.ego)
     smap = build_static_map(sc, sim.ego[:, :2])
     renderer = FrameRenderer(smap)
@@ -173,7 +188,16 @@ def _render_scene(
         ],
         axis=-1,
     )
-    infos, labels = [], []
+    # --- which agents are annotated in which keyframe, as sample_annotation rows would be
+    agent_lidar = (
+        np.einsum("fij,faj->fai", T_lidar_world[:, :3, :3], agent_world)
+        + T_lidar_world[:, None, :3, 3]
+    )  # (F, A, 3)
+    annotated = (np.abs(agent_lidar[..., 0]) <= ANNOTATION_RANGE) & (
+        np.abs(agent_lidar[..., 1]) <= ANNOTATION_RANGE
+    )  # (F, A): one track per run of consecutive annotated keyframes
+    times = np.array([_timestamp(t) for t in range(num_frames)], dtype=np.int64)
+    infos, labels, annotations = [], [], []
     for t in range(num_frames):
         # --- occupancy
         R_ew = T_world_ego[t, :2, :2].T
@@ -196,32 +220,29 @@ def _render_scene(
             else:
                 cum[k - 1] = cum[k - 2] if k > 1 else 0.0
         disp = np.diff(np.concatenate([np.zeros((1, 2)), cum]), axis=0) * mask[:, None]
-        # --- agents in this lidar frame
-        p_l = agent_world[t] @ T_lidar_world[t, :3, :3].T + T_lidar_world[t, :3, 3]
-        keep = (np.abs(p_l[:, 0]) <= ANNOTATION_RANGE) & (np.abs(p_l[:, 1]) <= ANNOTATION_RANGE)
-        idx = np.flatnonzero(keep)
+        # --- agents in this lidar frame; velocity and futures follow each agent's track
+        p_l = agent_lidar[t]
+        idx = np.flatnonzero(annotated[t])
         lidar_yaw_world = sim.ego[t, 2] + LIDAR2EGO_YAW
         yaw_l = wrap_angle(sim.agent_pose[t, idx, 2] - lidar_yaw_world)
-        vel = np.concatenate([sim.agent_vel[t, idx], np.zeros((len(idx), 1))], axis=1)
-        vel_l = (vel @ T_lidar_world[t, :3, :3].T)[:, :2]
+        vel_l = _track_velocity(agent_world, annotated, times, t, idx, T_lidar_world[t, :3, :3])
         fut = np.zeros((len(idx), NUM_FUTURE, 2))
         fut_mask = np.zeros((len(idx), NUM_FUTURE), dtype=np.float32)
         fut_yaw = np.zeros((len(idx), NUM_FUTURE))
         prev_xy, prev_yaw = p_l[idx, :2], sim.agent_pose[t, idx, 2]
+        alive = np.ones(len(idx), dtype=bool)  # the track still goes on at step k
         for k in range(1, NUM_FUTURE + 1):
             if t + k >= num_frames:
                 break
+            alive &= annotated[t + k, idx]
             q = agent_world[t + k, idx] @ T_lidar_world[t, :3, :3].T + T_lidar_world[t, :3, 3]
-            fut[:, k - 1] = q[:, :2] - prev_xy
-            fut_yaw[:, k - 1] = wrap_angle(sim.agent_pose[t + k, idx, 2] - prev_yaw)
-            fut_mask[:, k - 1] = 1.0
+            fut[:, k - 1] = np.where(alive[:, None], q[:, :2] - prev_xy, 0.0)
+            fut_yaw[:, k - 1] = np.where(
+                alive, wrap_angle(sim.agent_pose[t + k, idx, 2] - prev_yaw), 0.0
+            )
+            fut_mask[:, k - 1] = alive
             prev_xy, prev_yaw = q[:, :2], sim.agent_pose[t + k, idx, 2]
-        total = fut.sum(axis=1)
-        goal = np.where(
-            np.linalg.norm(total, axis=1) < 1.0,
-            STATIC_GOAL,
-            (np.floor((np.arctan2(total[:, 1], total[:, 0]) + np.pi) / (np.pi / 4)) % 8),
-        )
+        goal = agent_goal(fut)
         vis_vox = np.zeros(len(agents))
         if len(agents):
             col_vis = mask_lidar[:, :, 3:].sum(axis=-1)
@@ -232,13 +253,21 @@ def _render_scene(
             [p_l[idx, 0], p_l[idx, 1], p_l[idx, 2], w, l, h, -yaw_l - np.pi / 2], axis=1
         )
         ego_q = _quat_global(T_global_world @ T_world_ego[t])
+        annotations.append(
+            FrameAnnotations(
+                agent=idx,
+                center=agent_world[t, idx] @ T_global_world[:3, :3].T + T_global_world[:3, 3],
+                yaw=wrap_angle(sim.agent_pose[t, idx, 2] + g_yaw),
+                num_lidar_pts=n_pts,
+            )
+        )
         infos.append(
             {
                 "token": _token(name, t),
                 "scene_token": hashlib.sha1(name.encode()).hexdigest()[:32],
                 "scene_name": name,
                 "frame_idx": t,
-                "timestamp": BASE_TIMESTAMP + int(round(t * KEYFRAME_DT * 1e6)),
+                "timestamp": int(times[t]),
                 "gt_ego_fut_trajs": disp.astype(np.float32),
                 "gt_ego_fut_masks": mask,
                 "pose_mode": command_from_traj(np.cumsum(disp, axis=0)),
@@ -255,7 +284,7 @@ def _render_scene(
                     [
                         p_l[idx, :2],
                         yaw_l[:, None],
-                        vel_l,
+                        np.nan_to_num(vel_l, nan=0.0),  # no velocity for a one-frame track
                         w[:, None],
                         l[:, None],
                         h[:, None],
@@ -270,7 +299,42 @@ def _render_scene(
                 "cams": {},
             }
         )
-    return infos, labels
+    return infos, labels, annotations
+
+
+def _timestamp(frame: int) -> int:
+    """Keyframe time [us] of frame ``frame`` (2 Hz from BASE_TIMESTAMP)."""
+    return BASE_TIMESTAMP + int(round(frame * KEYFRAME_DT * 1e6))
+
+
+def _track_velocity(
+    agent_world: np.ndarray,
+    annotated: np.ndarray,
+    times_us: np.ndarray,
+    t: int,
+    idx: np.ndarray,
+    R_lidar_world: np.ndarray,
+) -> np.ndarray:
+    """Velocity (N, 2) [m/s] of agents ``idx`` at frame t, lidar frame, as the devkit defines it.
+
+    nuScenes has no velocity field: ``NuScenes.box_velocity`` differences the box
+    centres of the previous and next annotation of the same track (or of the
+    current one where a neighbour is missing) over their time difference; a track
+    of one annotation has no velocity (NaN). ``agent_world`` (F, A, 3) box centres [m],
+    ``annotated`` (F, A) bool, ``times_us`` (F,) keyframe times [us].
+    """
+    num_frames = len(times_us)
+    has_prev = annotated[t - 1, idx] if t > 0 else np.zeros(len(idx), dtype=bool)
+    has_next = annotated[t + 1, idx] if t + 1 < num_frames else np.zeros(len(idx), dtype=bool)
+    first = np.where(has_prev, t - 1, t)
+    last = np.where(has_next, t + 1, t)
+    dt = (times_us[last] - times_us[first]) * 1e-6
+    diff = agent_world[last, idx] - agent_world[first, idx]  # (N, 3)
+    vel = np.full((len(idx), 3), np.nan)
+    ok = has_prev | has_next
+    vel[ok] = diff[ok] / dt[ok, None]
+    vel[:, 2] = 0.0  # VAD rotates (vx, vy, 0) into the lidar frame
+    return vel @ R_lidar_world.T[:, :2] if len(idx) else np.zeros((0, 2))
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -431,6 +495,7 @@ def _previous_dataset(path: Path, params: dict) -> dict[str, dict]:
 
 
 __all__ = [
+    "FrameAnnotations",
     "GeneratedScene",
     "build_layout",
     "generate_dataset",
