@@ -1,4 +1,5 @@
-"""``occplan data`` sub-commands: ``synth`` (generate a synthetic dataset) and ``check``."""
+"""``occplan data`` sub-commands: ``synth`` (generate a synthetic dataset), ``check`` and
+``nuscenes`` (nuScenes tables -> info pickle)."""
 
 from __future__ import annotations
 
@@ -57,8 +58,41 @@ def _check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _nuscenes(args: argparse.Namespace) -> int:
+    from occplan.data.nuscenes.convert import convert
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=0, unit="scene", disable=args.quiet)
+    stage = [""]
+
+    def progress(what: str, done: int, total: int) -> None:
+        if what != stage[0]:
+            stage[0] = what
+            bar.reset(total=total)
+            bar.set_description(what)
+        bar.update(done - bar.n)
+
+    try:
+        paths = convert(
+            args.tables,
+            args.version,
+            args.occ3d,
+            args.out,
+            splits=args.split,
+            can_bus=args.can_bus,
+            force=args.force,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+    for split, path in paths.items():
+        print(f"{split}: {path}")
+    print(f"done in {time.perf_counter() - t0:.1f} s; check with: occplan data check {args.out}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``occplan data synth`` and ``occplan data check``."""
+    """Add ``occplan data synth``, ``occplan data check`` and ``occplan data nuscenes``."""
     parser = subparsers.add_parser("data", help="generate and validate datasets")
     sub = parser.add_subparsers(dest="data_command", required=True, metavar="ACTION")
     synth = sub.add_parser(
@@ -106,3 +140,38 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     check.add_argument("--quiet", action="store_true", help="no progress bar")
     check.set_defaults(func=_check)
+    nus = sub.add_parser(
+        "nuscenes",
+        help="build the info pickle from the nuScenes tables (no nuscenes-devkit)",
+        description="Read the nuScenes metadata tables (JSON) and write "
+        "nuscenes_infos_{train,val}_temporal_v3_scene.pkl as VAD / OccWorld do, checking that "
+        "the Occ3D-nuScenes gts/ folder covers every sample. mini_train / mini_val are written "
+        "as the train / val pickles. A pickle already written from the same inputs is kept.",
+    )
+    nus.add_argument(
+        "--tables", required=True, type=Path, help="nuScenes root holding VERSION/ (or VERSION/)"
+    )
+    nus.add_argument(
+        "--version",
+        required=True,
+        help="v1.0-trainval or v1.0-mini (another folder name needs VERSION/splits.json)",
+    )
+    nus.add_argument(
+        "--occ3d", required=True, type=Path, help="Occ3D-nuScenes folder holding gts/ (or gts/)"
+    )
+    nus.add_argument("--out", required=True, type=Path, help="output folder for the info pickles")
+    nus.add_argument(
+        "--split",
+        action="append",
+        default=None,
+        help="train | val | mini_train | mini_val (repeatable; default: every split of VERSION)",
+    )
+    nus.add_argument(
+        "--can-bus",
+        type=Path,
+        default=None,
+        help="CAN bus expansion folder (can_bus/); without it the CAN ego-status entries are 0",
+    )
+    nus.add_argument("--force", action="store_true", help="rewrite pickles that are up to date")
+    nus.add_argument("--quiet", action="store_true", help="no progress bar")
+    nus.set_defaults(func=_nuscenes)

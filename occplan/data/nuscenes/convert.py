@@ -110,13 +110,12 @@ def resolve_splits(folder: Path, version: str, splits: list[str] | None) -> dict
 
     ``splits=None`` takes every split of the version. A devkit-style
     ``<version>/splits.json`` (``{split: [scene names]}``) supplies the splits of
-    versions other than v1.0-trainval / v1.0-mini.
+    versions other than v1.0-trainval / v1.0-mini (for those, the published lists
+    are used whatever the folder holds).
     """
-    available: dict[str, list[str]] = {
-        k: list(v) for k, v in VERSION_SPLITS.get(version, {}).items()
-    }
+    available = {k: list(v) for k, v in VERSION_SPLITS.get(version, {}).items()}
     custom = folder / "splits.json"
-    if custom.is_file():
+    if not available and custom.is_file():  # official versions always use the published lists
         try:
             data = json.loads(custom.read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
@@ -125,8 +124,7 @@ def resolve_splits(folder: Path, version: str, splits: list[str] | None) -> dict
             isinstance(v, list) and all(isinstance(n, str) for n in v) for v in data.values()
         ):
             raise DataError(f"{custom}: expected {{split name: [scene name, ...]}}")
-        for name, scenes in data.items():
-            available.setdefault(name, scenes)
+        available = dict(data)
     if not available:
         raise DataError(
             f"{folder}: version {version} has no published split and no splits.json; "
