@@ -15,9 +15,9 @@ from occplan.data.formats import load_infos
 from occplan.data.nuscenes import splits, tables
 from occplan.data.nuscenes.convert import can_bus_vector, convert
 from occplan.data.synthetic.generate import generate_scene, write_scene
-from occplan.data.synthetic.nuscenes_tables import SYNTHETIC_VERSION, write_tables
+from occplan.data.synthetic.nuscenes_tables import SYNTHETIC_VERSION, write_can_bus, write_tables
 from occplan.errors import DataError
-from occplan.geometry import wrap_angle
+from occplan.geometry import quat_yaw, wrap_angle
 
 SCENES = 6  # one of each scenario kind
 FRAMES = 10  # enough for full 6-step futures and tracks that end
@@ -204,6 +204,29 @@ def test_streaming_reader_matches_json_load(synth, monkeypatch, chunk):
     monkeypatch.setattr(tables, "CHUNK", chunk)
     path = root / "tables" / SYNTHETIC_VERSION / "calibrated_sensor.json"
     assert list(tables.iter_records(path)) == json.loads(path.read_text())
+
+
+def test_can_bus_fills_the_ego_status(synth):
+    root, scenes = synth
+    plain = load_infos(_convert(root)["val"])
+    can = write_can_bus(root / "canbus_root", scenes)
+    got = load_infos(
+        convert(root / "tables", SYNTHETIC_VERSION, root / "occ", root / "out_can", can_bus=can)[
+            "val"
+        ]
+    )
+    for sc in scenes:
+        for t, s in enumerate(got[sc.name]):
+            assert s["can_bus"][13] == pytest.approx(sc.sim.ego[t, 3])  # vel x [m/s]
+            assert s["gt_ego_lcf_feat"][7] == pytest.approx(sc.sim.ego[t, 3], rel=1e-6)
+            assert np.all(plain[sc.name][t]["can_bus"] == 0)
+            assert plain[sc.name][t]["gt_ego_lcf_feat"][7] == 0
+        # curvature = heading rate / speed, the heading taken from the ego poses
+        yaw = np.unwrap(quat_yaw(np.array([s["ego2global_rotation"] for s in sc.infos])))
+        speed = sc.sim.ego[:, 3]
+        want = np.where(speed > 0.1, np.gradient(yaw, 0.5) / np.maximum(speed, 0.1), 0.0)
+        kappa = np.array([s["gt_ego_lcf_feat"][8] for s in got[sc.name]])
+        assert np.allclose(kappa, want, atol=1e-5)
 
 
 def test_can_bus_vector_takes_the_last_message_before_the_sample():

@@ -62,13 +62,15 @@ def _nuscenes(args: argparse.Namespace) -> int:
     from occplan.data.nuscenes.convert import convert
 
     t0 = time.perf_counter()
-    bar = tqdm(total=0, unit="scene", disable=args.quiet)
+    bar = tqdm(total=0, disable=args.quiet, unit_scale=True)
     stage = [""]
 
     def progress(what: str, done: int, total: int) -> None:
-        if what != stage[0]:
+        if what != stage[0]:  # one bar, reset per stage: characters of a table, then scenes
             stage[0] = what
             bar.reset(total=total)
+            bar.unit = "scene" if what.startswith("convert") else "B"
+            bar.unit_scale = bar.unit == "B"
             bar.set_description(what)
         bar.update(done - bar.n)
 

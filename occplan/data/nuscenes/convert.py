@@ -143,17 +143,23 @@ def load_tables(
     tables_dir: str | os.PathLike,
     version: str,
     scene_names: set[str],
-    progress: Callable[[str], None] | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> Tables:
     """Read and cross-check what ``scene_names`` need from the tables; DataError on a fault.
 
     The big tables are streamed and filtered on the way in, so memory grows with the
-    requested scenes, not with the file sizes.
+    requested scenes, not with the file sizes. ``progress(stage, done, total)``
+    reports the characters read of each big table.
     """
     folder = version_dir(tables_dir, version)
-    say = progress or (lambda _msg: None)
+    report = progress or (lambda *_a: None)
+
+    def say(table: str) -> Callable[[int, int], None]:
+        stage = f"read {table}.json"
+        report(stage, 0, (folder / f"{table}.json").stat().st_size)
+        return lambda done, total: report(stage, min(done, total), total)
+
     # small tables, read whole
-    say("scene")
     scenes_by_token = read_table(folder, "scene")
     names = {r["name"]: r for r in scenes_by_token.values()}
     if version in VERSION_SPLITS:
@@ -182,8 +188,9 @@ def load_tables(
     lidar_calib = {
         t for t, r in calib.items() if sensors[r["sensor_token"]]["channel"] == LIDAR_CHANNEL
     }
-    say("instance")
-    instances = read_table(folder, "instance", fields=("token", "category_token"))
+    instances = read_table(
+        folder, "instance", fields=("token", "category_token"), on_read=say("instance")
+    )
     instance_category = {}
     for tok, rec in instances.items():
         cat = categories.get(rec["category_token"])
@@ -197,8 +204,7 @@ def load_tables(
             idx = LIDARSEG_ORDER.index(rec["name"]) if rec["name"] in LIDARSEG_ORDER else -1
         category_index[rec["name"]] = idx
     # samples of the requested scenes
-    say("sample")
-    all_samples = read_table(folder, "sample")
+    all_samples = read_table(folder, "sample", on_read=say("sample"))
     samples = {}
     for tok, rec in all_samples.items():
         if rec["scene_token"] not in scenes_by_token:
@@ -210,10 +216,9 @@ def load_tables(
         if rec["first_sample_token"] not in samples:
             raise _foreign(folder, "scene", rec["token"], "sample", rec["first_sample_token"])
     # LIDAR_TOP keyframes of those samples, then their ego poses
-    say("sample_data")
     lidar: dict[str, dict] = {}
     keep_fields = ("token", "ego_pose_token", "calibrated_sensor_token", "filename", "timestamp")
-    for rec in iter_records(folder / "sample_data.json", "sample_data"):
+    for rec in iter_records(folder / "sample_data.json", "sample_data", say("sample_data")):
         if not rec["is_key_frame"] or rec["sample_token"] not in samples:
             continue
         cs = rec["calibrated_sensor_token"]
@@ -228,18 +233,19 @@ def load_tables(
             f"{folder / 'sample_data.json'}: {len(lacking)} sample(s) have no {LIDAR_CHANNEL} "
             f"keyframe (e.g. sample {lacking[0]} of {scene})"
         )
-    say("ego_pose")
     pose_tokens = {r["ego_pose_token"] for r in lidar.values()}
-    poses = read_table(folder, "ego_pose", keep=lambda r: r["token"] in pose_tokens)
+    poses = read_table(
+        folder, "ego_pose", keep=lambda r: r["token"] in pose_tokens, on_read=say("ego_pose")
+    )
     if len(poses) != len(pose_tokens):
         miss = next(iter(pose_tokens - set(poses)))
         raise DataError(
             f"{folder / 'ego_pose.json'}: lacks ego pose {miss} of a {LIDAR_CHANNEL} keyframe"
         )
-    say("sample_annotation")
     annotations: dict[str, dict] = {}
     sample_anns: dict[str, list[str]] = {t: [] for t in samples}
-    for rec in iter_records(folder / "sample_annotation.json", "sample_annotation"):
+    on_read = say("sample_annotation")
+    for rec in iter_records(folder / "sample_annotation.json", "sample_annotation", on_read):
         if rec["sample_token"] not in samples:
             continue
         if rec["instance_token"] not in instance_category:
@@ -620,7 +626,7 @@ def convert(
     and links ``<out_dir>/gts`` to the Occ3D frames if ``out_dir`` has none. A
     pickle already written from the same tables, split and options is kept
     (``force`` rewrites it), so an interrupted run resumes with the next split.
-    ``progress(stage, done, total)`` reports table reading and scenes converted.
+    ``progress(stage, done, total)`` reports table reading (characters) and scenes converted.
     """
     report = progress or (lambda *_a: None)
     folder = version_dir(tables_dir, version)
@@ -657,9 +663,7 @@ def convert(
     todo = {n: v for n, v in targets.items() if force or not _up_to_date(*v)}
     if todo:
         scene_names = {s for n in todo for s in chosen[n]}
-        tab = load_tables(
-            folder, version, scene_names, progress=lambda stage: report(f"read {stage}.json", 0, 0)
-        )
+        tab = load_tables(folder, version, scene_names, progress=report)
         for name, (path, meta) in todo.items():
             infos: dict[str, list[dict]] = {}
             members = set(chosen[name])

@@ -89,28 +89,38 @@ def version_dir(tables: str | os.PathLike, version: str) -> Path:
     return folder
 
 
-def iter_records(path: str | os.PathLike, table: str | None = None) -> Iterator[dict]:
+def iter_records(
+    path: str | os.PathLike,
+    table: str | None = None,
+    on_read: Callable[[int, int], None] | None = None,
+) -> Iterator[dict]:
     """Yield the records of a JSON table (a top-level list of objects) one at a time.
 
     Memory is bounded by the largest record plus :data:`CHUNK`, whatever the file
     size. ``table`` (default: the file stem) selects the fields each record must hold.
+    ``on_read(chars_read, file_bytes)`` is called after each chunk (for a progress bar).
     """
     path = Path(path)
     table = table or path.stem
     fields = REQUIRED_FIELDS.get(table, ())
     decoder = json.JSONDecoder()
+    size = path.stat().st_size
     with open(path, encoding="utf-8") as f:
         buf, pos, n, offset = f.read(CHUNK), 0, 0, 0
         eof = len(buf) < CHUNK
+        consumed = len(buf)
 
         def more() -> bool:
-            nonlocal buf, pos, eof, offset
+            nonlocal buf, pos, eof, offset, consumed
             if eof:
                 return False
             chunk = f.read(CHUNK)
             eof = len(chunk) < CHUNK
             offset += pos
             buf, pos = buf[pos:] + chunk, 0
+            consumed += len(chunk)
+            if on_read is not None:
+                on_read(consumed, size)
             return bool(chunk)
 
         def skip_ws() -> None:
@@ -166,11 +176,12 @@ def read_table(
     table: str,
     keep: Callable[[dict], bool] | None = None,
     fields: tuple[str, ...] | None = None,
+    on_read: Callable[[int, int], None] | None = None,
 ) -> dict[str, dict]:
     """``{token: record}`` of a table, only records where ``keep(record)``, only ``fields``."""
     out: dict[str, dict] = {}
     path = folder / f"{table}.json"
-    for rec in iter_records(path, table):
+    for rec in iter_records(path, table, on_read):
         if keep is not None and not keep(rec):
             continue
         tok = rec["token"]

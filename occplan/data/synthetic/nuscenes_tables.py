@@ -402,4 +402,43 @@ def _attributes(name: str, speed: float) -> list[str]:
     return [token("attribute", attr)]
 
 
-__all__ = ["SYNTHETIC_VERSION", "TABLE_NAMES", "write_tables"]
+def write_can_bus(out_dir: str | os.PathLike, scenes: Iterable[GeneratedScene]) -> Path:
+    """Write the CAN bus expansion's ``pose`` and ``steeranglefeedback`` messages of ``scenes``.
+
+    ``<out_dir>/can_bus/<scene>_pose.json``: one message per keyframe (the real
+    bus runs at 50 Hz) with utime [us], pos [m] and orientation (w, x, y, z) of the
+    ego, vel [m/s], accel [m/s^2] and rotation_rate [rad/s] in the ego frame;
+    ``<scene>_steeranglefeedback.json``: utime and value, written so that VAD's
+    curvature rule (2 * value / wheelbase) gives the ego's path curvature [1/m].
+    Returns the ``can_bus`` folder; each file is written atomically.
+    """
+    from occplan.atomic import atomic_write_text
+    from occplan.constants import EGO_WHEELBASE
+
+    out = Path(out_dir) / "can_bus"
+    for sc in scenes:
+        ego = sc.sim.ego  # (F, 4) x, y, yaw, speed, world frame
+        speed = ego[:, 3]
+        yaw_rate = np.gradient(np.unwrap(ego[:, 2]), KEYFRAME_DT) if len(ego) > 1 else ego[:, 2] * 0
+        accel = np.gradient(speed, KEYFRAME_DT) if len(ego) > 1 else speed * 0
+        pose, steer = [], []
+        for t, s in enumerate(sc.infos):
+            utime = int(s["timestamp"])
+            pose.append(
+                {
+                    "utime": utime,
+                    "pos": [float(v) for v in s["ego2global_translation"]],
+                    "orientation": [float(v) for v in s["ego2global_rotation"]],
+                    "vel": [float(speed[t]), 0.0, 0.0],
+                    "accel": [float(accel[t]), float(speed[t] * yaw_rate[t]), 9.81],
+                    "rotation_rate": [0.0, 0.0, float(yaw_rate[t])],
+                }
+            )
+            kappa = float(yaw_rate[t] / speed[t]) if speed[t] > 0.1 else 0.0
+            steer.append({"utime": utime, "value": kappa * EGO_WHEELBASE / 2})
+        atomic_write_text(out / f"{sc.name}_pose.json", json.dumps(pose))
+        atomic_write_text(out / f"{sc.name}_steeranglefeedback.json", json.dumps(steer))
+    return out
+
+
+__all__ = ["SYNTHETIC_VERSION", "TABLE_NAMES", "write_can_bus", "write_tables"]
