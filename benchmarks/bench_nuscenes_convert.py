@@ -9,7 +9,7 @@ per keyframe of a real download. Defaults: 12 x 9 = 108 scenes x 40 frames =
 
 Then converts it in a child process (``occplan.data.nuscenes.convert``) and
 reports wall time, CPU time and the child's peak resident memory
-(``resource.getrusage(RUSAGE_CHILDREN).ru_maxrss``), plus the tracemalloc peak
+(``VmHWM`` of ``/proc/self/status``, else ``ru_maxrss``), plus the tracemalloc peak
 of the Python heap, the JSON bytes and rows per table, and the output size;
 ``--check`` also compares the pickle with the generator's, sample by sample.
 
@@ -30,7 +30,6 @@ import hashlib
 import json
 import os
 import pickle
-import resource
 import subprocess
 import sys
 import time
@@ -92,21 +91,32 @@ def build(out: Path, unique: int, copies: int, frames: int, seed: int) -> list[s
 
 
 CHILD = r"""
-import json, sys, time, tracemalloc, resource
+import json, resource, sys, time, tracemalloc
+
+def mem_kb(key):  # VmHWM (peak) / VmRSS of this process image (exec resets them, unlike ru_maxrss)
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
 t0 = time.perf_counter(); c0 = time.process_time()
 from occplan.data.nuscenes.convert import convert
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+base = mem_kb("VmRSS")
 if sys.argv[5] == "1":
     tracemalloc.start()
 paths = convert(sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], force=True)
 peak_py = tracemalloc.get_traced_memory()[1] if tracemalloc.is_tracing() else 0
 print(json.dumps({"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0,
-                  "import_rss_kb": base, "tracemalloc_peak": peak_py,
-                  "paths": {k: str(v) for k, v in paths.items()}}))
+                  "import_rss_kb": base, "peak_rss_kb": mem_kb("VmHWM"),
+                  "tracemalloc_peak": peak_py, "paths": {k: str(v) for k, v in paths.items()}}))
 """
 
 
 def run_child(out: Path, tracemalloc: bool) -> dict:
+    """Convert in a fresh interpreter; its own peak memory (VmHWM) and times."""
     from occplan.data.synthetic.nuscenes_tables import SYNTHETIC_VERSION
 
     args = [str(out / "tables"), SYNTHETIC_VERSION, str(out / "occ"), str(out / "infos")]
@@ -116,9 +126,7 @@ def run_child(out: Path, tracemalloc: bool) -> dict:
         text=True,
         check=True,
     )
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    res["peak_rss_kb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return res
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def table_stats(folder: Path) -> tuple[int, dict[str, tuple[int, int]]]:
@@ -179,8 +187,9 @@ def main() -> None:
           f"pickle {pkl.stat().st_size / 1e6:.1f} MB")  # fmt: skip
     scale_t = TRAINVAL_JSON_BYTES / total
     scale_m = max(TRAINVAL_ROWS[k] / stats[k][1] for k in ("sample", "sample_annotation"))
-    print(f"extrapolated to v1.0-trainval (both splits, x{scale_t:.0f} JSON bytes, "
-          f"x{scale_m:.1f} kept records): about {res['wall'] * scale_t / 60:.0f} min, "
+    print(f"extrapolated to v1.0-trainval (both splits, x{scale_t:.1f} JSON bytes, "
+          f"x{scale_m:.1f} kept records): about {res['cpu'] * scale_t / 60:.0f} min of CPU "
+          f"({res['wall'] * scale_t / 60:.0f} min at this run's wall/CPU ratio), "
           f"peak RSS about {(base + (rss - base) * scale_m) / 1024:.1f} GiB, "
           f"pickles about {pkl.stat().st_size * scale_m / 1e6:.0f} MB")  # fmt: skip
     if args.check:

@@ -32,8 +32,9 @@ import hashlib
 import json
 import os
 import pickle
+from array import array
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,83 @@ CAN_BUS_SIZE = (
 
 
 @dataclass
+class AnnotationStore:
+    """The kept ``sample_annotation`` rows as arrays (N rows; about 100 B a row, not 1.5 kB).
+
+    center / size / rotation: (N, 3) / (N, 3) / (N, 4) float64, global frame,
+    size (w, l, h) [m], quaternion (w, x, y, z); num_lidar / num_radar: int64 (N,);
+    prev / next: int64 (N,) row of the neighbouring annotation of the track (-1:
+    none, or outside the requested scenes); time_us: int64 (N,) timestamp of the
+    row's sample; category: the category name of each row; by_sample: sample
+    token -> its rows in table order.
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    rotation: np.ndarray
+    num_lidar: np.ndarray
+    num_radar: np.ndarray
+    prev: np.ndarray
+    next: np.ndarray
+    time_us: np.ndarray
+    category: list[str]
+    by_sample: dict[str, list[int]]
+
+
+class _AnnotationBuilder:
+    """Accumulates annotation rows compactly while the table streams past."""
+
+    def __init__(self, samples: dict[str, dict]) -> None:
+        self.samples = samples
+        self.index: dict[str, int] = {}
+        self.values = array("d")  # per row: centre 3, size 3, rotation 4
+        self.ints = array("q")  # per row: num_lidar, num_radar, time_us
+        self.links: list[tuple[str, str]] = []  # (prev token, next token), resolved at the end
+        self.category: list[str] = []
+        self.by_sample: dict[str, list[int]] = {t: [] for t in samples}
+
+    def add(self, rec: dict, category: str, where: Path) -> None:
+        try:
+            vals = [float(v) for v in (*rec["translation"], *rec["size"], *rec["rotation"])]
+            ints = (int(rec["num_lidar_pts"]), int(rec["num_radar_pts"]))
+        except (TypeError, ValueError):
+            raise DataError(
+                f"{where}: record {rec['token']}: non-numeric box or point count"
+            ) from None
+        if len(vals) != 10:
+            raise DataError(
+                f"{where}: record {rec['token']}: translation / size / rotation "
+                "are not 3 / 3 / 4 numbers"
+            )
+        self.index[rec["token"]] = len(self.category)
+        self.values.extend(vals)
+        self.ints.extend((*ints, int(self.samples[rec["sample_token"]]["timestamp"])))
+        self.links.append((rec["prev"], rec["next"]))
+        self.category.append(category)
+        self.by_sample[rec["sample_token"]].append(len(self.category) - 1)
+
+    def build(self) -> AnnotationStore:
+        n = len(self.category)
+        vals = np.frombuffer(self.values, dtype=np.float64).reshape(n, 10).copy()
+        ints = np.frombuffer(self.ints, dtype=np.int64).reshape(n, 3).copy()
+        get = self.index.get
+        prev = np.array([get(p, -1) if p else -1 for p, _ in self.links], dtype=np.int64)
+        nxt = np.array([get(q, -1) if q else -1 for _, q in self.links], dtype=np.int64)
+        return AnnotationStore(
+            center=vals[:, 0:3],
+            size=vals[:, 3:6],
+            rotation=vals[:, 6:10],
+            num_lidar=ints[:, 0],
+            num_radar=ints[:, 1],
+            prev=prev.reshape(n),
+            next=nxt.reshape(n),
+            time_us=ints[:, 2],
+            category=self.category,
+            by_sample=self.by_sample,
+        )
+
+
+@dataclass
 class Tables:
     """The records of one nuScenes version that the requested scenes need (token -> record)."""
 
@@ -97,12 +175,10 @@ class Tables:
     lidar: dict[str, dict]  # sample token -> its LIDAR_TOP keyframe sample_data
     ego_pose: dict[str, dict]
     calibrated_sensor: dict[str, dict]
-    annotations: dict[str, dict]
-    sample_anns: dict[str, list[str]]  # sample token -> annotation tokens in table order
+    annotations: AnnotationStore
     instance_category: dict[str, str]  # instance token -> category name
     category_index: dict[str, int]  # category name -> lidarseg index (-1 unknown)
     location: dict[str, str]  # scene name -> log location
-    custom_splits: dict[str, list[str]] = field(default_factory=dict)
 
 
 def resolve_splits(folder: Path, version: str, splits: list[str] | None) -> dict[str, list[str]]:
@@ -242,18 +318,17 @@ def load_tables(
         raise DataError(
             f"{folder / 'ego_pose.json'}: lacks ego pose {miss} of a {LIDAR_CHANNEL} keyframe"
         )
-    annotations: dict[str, dict] = {}
-    sample_anns: dict[str, list[str]] = {t: [] for t in samples}
-    on_read = say("sample_annotation")
-    for rec in iter_records(folder / "sample_annotation.json", "sample_annotation", on_read):
+    anns = _AnnotationBuilder(samples)
+    path = folder / "sample_annotation.json"
+    for rec in iter_records(path, "sample_annotation", say("sample_annotation")):
         if rec["sample_token"] not in samples:
             continue
-        if rec["instance_token"] not in instance_category:
+        category = instance_category.get(rec["instance_token"])
+        if category is None:
             raise _foreign(
                 folder, "sample_annotation", rec["token"], "instance", rec["instance_token"]
             )
-        annotations[rec["token"]] = {k: rec[k] for k in ANN_FIELDS}
-        sample_anns[rec["sample_token"]].append(rec["token"])
+        anns.add(rec, category, path)
     return Tables(
         folder=folder,
         version=version,
@@ -262,28 +337,13 @@ def load_tables(
         lidar=lidar,
         ego_pose=poses,
         calibrated_sensor=calib,
-        annotations=annotations,
-        sample_anns=sample_anns,
+        annotations=anns.build(),
         instance_category=instance_category,
         category_index=category_index,
         location={
             r["name"]: logs.get(r["log_token"], {}).get("location", "") for r in wanted.values()
         },
     )
-
-
-ANN_FIELDS = (  # what the converter keeps of a sample_annotation record
-    "token",
-    "sample_token",
-    "instance_token",
-    "translation",
-    "size",
-    "rotation",
-    "prev",
-    "next",
-    "num_lidar_pts",
-    "num_radar_pts",
-)
 
 
 def _foreign(folder: Path, table: str, tok: str, other: str, ref: str) -> DataError:
@@ -370,22 +430,24 @@ def _lidar_pose(tab: Tables, sample_token: str) -> tuple[np.ndarray, dict, dict]
     return T, pose, cs
 
 
-def _box_velocity(tab: Tables, ann: dict) -> np.ndarray:
-    """Global velocity (3,) [m/s] of an annotation as ``NuScenes.box_velocity`` (NaN if none)."""
-    prev = tab.annotations.get(ann["prev"]) if ann["prev"] else None
-    nxt = tab.annotations.get(ann["next"]) if ann["next"] else None
-    if prev is None and nxt is None:
-        return np.full(3, np.nan)
-    first = prev if prev is not None else ann
-    last = nxt if nxt is not None else ann
-    dt = 1e-6 * (
-        tab.samples[last["sample_token"]]["timestamp"]
-        - tab.samples[first["sample_token"]]["timestamp"]
-    )
-    limit = MAX_VELOCITY_DT * (2 if prev is not None and nxt is not None else 1)
-    if dt > limit or dt <= 0:
-        return np.full(3, np.nan)
-    return (np.asarray(last["translation"], float) - np.asarray(first["translation"], float)) / dt
+def box_velocity(store: AnnotationStore, rows: np.ndarray) -> np.ndarray:
+    """Global velocity (N, 3) [m/s] of annotation ``rows`` as ``NuScenes.box_velocity``.
+
+    The centre difference of the previous and next annotation of the track over
+    their time difference (the current one standing in for a missing neighbour);
+    NaN for a track of one annotation or neighbours more than 1.5 s (3 s for
+    both) apart.
+    """
+    prev, nxt = store.prev[rows], store.next[rows]
+    has_prev, has_next = prev >= 0, nxt >= 0
+    first = np.where(has_prev, prev, rows)
+    last = np.where(has_next, nxt, rows)
+    dt = 1e-6 * (store.time_us[last] - store.time_us[first])
+    limit = MAX_VELOCITY_DT * np.where(has_prev & has_next, 2.0, 1.0)
+    ok = (has_prev | has_next) & (dt > 0) & (dt <= limit)
+    vel = np.full((len(rows), 3), np.nan)
+    vel[ok] = (store.center[last[ok]] - store.center[first[ok]]) / dt[ok, None]
+    return vel
 
 
 def scene_samples(tab: Tables, scene: dict) -> list[dict]:
@@ -431,36 +493,34 @@ def convert_scene(
         disp = np.diff(cum[:, :2], axis=0)
         pose_mode = command_from_traj(cum[1:, :2])
         # --- agents
-        anns = [tab.annotations[a] for a in tab.sample_anns[s["token"]]]
-        m = len(anns)
-        centers = np.array([a["translation"] for a in anns], dtype=np.float64).reshape(m, 3)
-        sizes = np.array([a["size"] for a in anns], dtype=np.float64).reshape(m, 3)
-        rots = quat_to_matrix(
-            np.array([a["rotation"] for a in anns], dtype=np.float64).reshape(m, 4)
-        )
-        p_l = centers @ R_lg.T + p_lg
-        yaw_l = _yaw(R_lg @ rots) if m else np.zeros(0)
-        vel_g = np.array([_box_velocity(tab, a) for a in anns]).reshape(m, 3)
-        vel_g[:, 2] = 0.0
+        store = tab.annotations
+        rows = np.array(store.by_sample[s["token"]], dtype=np.int64)
+        m = len(rows)
+        sizes = store.size[rows]
+        p_l = store.center[rows] @ R_lg.T + p_lg
+        yaw_l = _yaw(R_lg @ quat_to_matrix(store.rotation[rows])) if m else np.zeros(0)
+        vel_g = box_velocity(store, rows)
+        vel_g[:, 2] = 0.0  # VAD rotates (vx, vy, 0)
         vel_l = (vel_g @ R_lg.T)[:, :2]
         fut = np.zeros((m, NUM_FUTURE, 2))
         fut_yaw = np.zeros((m, NUM_FUTURE))
         fut_mask = np.zeros((m, NUM_FUTURE), dtype=np.float32)
-        for i, a in enumerate(anns):
-            cur_xy, cur_yaw, cur = p_l[i, :2], yaw_l[i], a
-            for k in range(NUM_FUTURE):
-                nxt = tab.annotations.get(cur["next"]) if cur["next"] else None
-                if nxt is None:
-                    break
-                xy = (R_lg @ np.asarray(nxt["translation"], float) + p_lg)[:2]
-                yaw = float(_yaw(R_lg @ quat_to_matrix(np.asarray(nxt["rotation"], float))))
-                fut[i, k] = xy - cur_xy
-                fut_yaw[i, k] = wrap_angle(yaw - cur_yaw)
-                fut_mask[i, k] = 1.0
-                cur_xy, cur_yaw, cur = xy, yaw, nxt
-        cats = [tab.instance_category[a["instance_token"]] for a in anns]
-        n_lidar = np.array([a["num_lidar_pts"] for a in anns], dtype=np.int64)
-        n_radar = np.array([a["num_radar_pts"] for a in anns], dtype=np.int64)
+        cur, cur_xy, cur_yaw = rows, p_l[:, :2], yaw_l
+        alive = np.ones(m, dtype=bool)
+        for k in range(NUM_FUTURE):  # follow each track's next links
+            nxt = store.next[cur]
+            alive &= nxt >= 0
+            if not alive.any():
+                break
+            nxt = np.where(alive, nxt, cur)
+            xy = (store.center[nxt] @ R_lg.T + p_lg)[:, :2]
+            yaw = _yaw(R_lg @ quat_to_matrix(store.rotation[nxt]))
+            fut[alive, k] = (xy - cur_xy)[alive]
+            fut_yaw[alive, k] = wrap_angle(yaw - cur_yaw)[alive]
+            fut_mask[alive, k] = 1.0
+            cur, cur_xy, cur_yaw = nxt, xy, yaw
+        cats = [store.category[r] for r in rows.tolist()]
+        n_lidar, n_radar = store.num_lidar[rows], store.num_radar[rows]
         w, l, h = sizes[:, 0], sizes[:, 1], sizes[:, 2]
         lcf = np.concatenate(
             [
