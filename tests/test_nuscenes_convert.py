@@ -21,7 +21,9 @@ from occplan.geometry import quat_yaw, wrap_angle
 
 SCENES = 6  # one of each scenario kind
 FRAMES = 10  # enough for full 6-step futures and tracks that end
-ANGLE_KEYS = {"gt_boxes": 6, "gt_agent_lcf_feat": 2}  # column holding a heading [rad]
+# key -> the column holding an angle [rad] (None: every entry), compared modulo 2 pi: a
+# heading or turn of exactly +-pi may come out on either side of the wrap
+ANGLE_KEYS = {"gt_boxes": 6, "gt_agent_lcf_feat": 2, "gt_agent_fut_yaw": None}
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +65,11 @@ def assert_same_sample(ref: dict, got: dict, where: str) -> None:
             a, b = want.astype(np.float64), have.astype(np.float64)
             if key in ANGLE_KEYS and len(a):
                 c = ANGLE_KEYS[key]
-                assert np.allclose(wrap_angle(a[:, c] - b[:, c]), 0.0, atol=1e-6), f"{where} {key}"
-                a, b = np.delete(a, c, axis=1), np.delete(b, c, axis=1)
+                cols = slice(None) if c is None else [c]
+                turn = wrap_angle(a[:, cols] - b[:, cols])
+                assert np.allclose(turn, 0.0, atol=1e-6), f"{where} {key}"
+                a, b = a.copy(), b.copy()
+                a[:, cols] = b[:, cols] = 0.0
             assert np.allclose(a, b, rtol=0.0, atol=1e-6, equal_nan=True), f"{where} {key}"
         elif isinstance(want, np.ndarray):
             assert np.array_equal(want, np.asarray(have)), f"{where} {key}"
