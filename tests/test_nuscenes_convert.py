@@ -250,3 +250,18 @@ def test_can_bus_vector_takes_the_last_message_before_the_sample():
     assert vec.shape == (18,)
     assert vec[0] == 20 and vec[7] == pytest.approx(2.0) and vec[13] == 5.0
     assert np.all(vec[16:] == 0)
+
+
+def test_cli_converts_and_fails_in_one_line(synth, capsys):
+    from occplan.cli import main
+
+    root, _ = synth
+    args = ["data", "nuscenes", "--tables", str(root / "tables"), "--occ3d", str(root / "occ")]
+    out = root / "out_cli"
+    assert main([*args, "--version", SYNTHETIC_VERSION, "--out", str(out), "--quiet"]) == 0
+    assert "val: " in capsys.readouterr().out
+    assert main(["data", "check", str(out), "--quiet"]) == 0  # gts/ linked into --out
+    capsys.readouterr()
+    rc = main([*args, "--version", "v1.0-mini", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "v1.0-mini" in err
