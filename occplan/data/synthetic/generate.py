@@ -189,10 +189,12 @@ def _render_scene(
         axis=-1,
     )
     # --- which agents are annotated in which keyframe, as sample_annotation rows would be
-    agent_lidar = (
-        np.einsum("fij,faj->fai", T_lidar_world[:, :3, :3], agent_world)
-        + T_lidar_world[:, None, :3, 3]
-    )  # (F, A, 3)
+    agent_lidar = np.stack(  # (F, A, 3)
+        [
+            agent_world[t] @ T_lidar_world[t, :3, :3].T + T_lidar_world[t, :3, 3]
+            for t in range(num_frames)
+        ]
+    )
     annotated = (np.abs(agent_lidar[..., 0]) <= ANNOTATION_RANGE) & (
         np.abs(agent_lidar[..., 1]) <= ANNOTATION_RANGE
     )  # (F, A): one track per run of consecutive annotated keyframes
