@@ -260,12 +260,15 @@ def _digest(obj, h=None) -> str:
 # seed 0, val: info pickle incl. metadata + every labels array), the lane-closure and turn
 # scenes of ``extra_scenes`` and scene 4 (follow) of seed 0 at 10 frames. A change here
 # means existing datasets and the shipped checkpoint's world changed: regenerate and retrain
-# on purpose, then update these constants.
-DEFAULT_SPLIT_DIGEST = "7b53ca784874629052152b28680e4ffae572fa87aad4f49b19efaa9ef4a57641"
+# on purpose, then update these constants. Updated once, for generator version 2 (issue 31):
+# agent velocity, agent futures past the end of a track and the goal class follow the
+# nuScenes / VAD definitions; occupancy labels, ego poses / futures / commands and boxes are
+# bit-identical to version 1.
+DEFAULT_SPLIT_DIGEST = "3cb3d1668d5e6b24b22b380e89c8619a9bd8bdb36e09e9765495c0465586d95e"
 DEFAULT_SCENE_DIGESTS = {
-    "lane_closure": "a2b6db13641aeb0b811eb23656e2902d03bbff40c72d4e08d7d9ce2e7c8814c0",
-    "turn": "830b56626270196d52edcf001daf8290201d9836d3fab73633eaf7ca7e887dae",
-    "follow": "11b172533ccff45bde6795e12148e554d023bb99a1885cf077fac38b039db7da",
+    "lane_closure": "04d49567a84a4022d5dff6eb44817861fdb398ad0c3619c6afdfd2e5665460f1",
+    "turn": "55dd1e4aaf57ef62e158054f5d1110fa275738f4a95f4b0f2c809c76bfc700b7",
+    "follow": "ef230e85a7d3c365b8ad3a7fe1e2bfbe1b930d8375cc2e8870f1196608f270a8",
 }
 
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import pickle
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +42,7 @@ from occplan.constants import EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, NUM_FUTURE
 from occplan.data.formats import agent_goal, command_from_traj, infos_path, labels_path, save_infos
 from occplan.data.nuscenes.splits import PICKLE_SPLIT, VERSION_SPLITS, version_scenes
 from occplan.data.nuscenes.tables import iter_records, read_table, version_dir
+from occplan.data.safe_pickle import safe_load
 from occplan.errors import DataError
 from occplan.geometry import invert_se3, pose_matrix, quat_to_matrix, wrap_angle
 
@@ -662,9 +662,7 @@ def _up_to_date(path: Path, meta: dict) -> bool:
     if not path.is_file():
         return False
     try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)
-        return data.get("metadata") == meta
+        return safe_load(path).get("metadata") == meta  # plain data only, as every reader
     except Exception:  # noqa: BLE001 - an unreadable pickle is rewritten
         return False
 
