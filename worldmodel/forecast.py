@@ -15,18 +15,31 @@ tokenizer runs one frame at a time, so a frame's codes and decoded classes are t
 bits whichever frames share its call, cached or not, batched or not. The keys/values of
 the transformer are not reusable across calls: they carry the frame's position in the
 window (its time embedding).
+
+Sampled futures (:class:`SamplingConfig`, :class:`SampledForecast`): ``K`` futures per
+window in one batched rollout. The history is encoded once and its first step (the
+keys/values of every history frame and the logits of the first future frame, which do
+not depend on the sample) runs once per window; the cache and the first logits are then
+repeated ``K`` times and the remaining steps and the decoder run on ``B * K`` rows. Each
+latent position's code is drawn from its temperature-scaled, top-k-truncated softmax by
+the Gumbel-max rule, with one ``torch.Generator`` per window seeded from
+(``seed``, window index in the call): the same seed gives the same samples whatever
+``batch_size`` splits the call into and whether the frame cache was hit.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from numbers import Real
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from occplan.errors import DataError
+from occplan.errors import ConfigError, DataError
 from worldmodel.config import DISP_DIM, NUM_COMMANDS
 from worldmodel.model import OccWorld
 from worldmodel.transformer import DEFAULT_COMMAND, KVCache, check_ego_inputs, default_command
@@ -68,6 +81,134 @@ class Forecast:
                             f"{tuple(self.disp_modes.shape)}")
         if tuple(self.mode.shape) != (b,):
             raise DataError(f"Forecast.mode: expected ({b},), got {tuple(self.mode.shape)}")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How :meth:`Forecaster.forecast` draws sampled futures (the default, ``None`` there,
+    is the single argmax rollout and its :class:`Forecast`)."""
+
+    num_samples: int = 1
+    """K >= 1: futures drawn per window, run as one batch of B * K rows."""
+    temperature: float = 0.0
+    """>= 0: the code logits are divided by it before the softmax; 0 takes the argmax
+    (every sample is then the argmax rollout)."""
+    top_k: int | None = None
+    """None or >= 1: only the ``top_k`` most likely codes of each latent position can be
+    drawn (1: the argmax at any temperature; >= the codebook size: no truncation)."""
+    seed: int = 0
+    """>= 0: seeds one generator per window from (seed, window index in the call), so the
+    samples do not depend on ``batch_size`` splitting or on the frame cache."""
+
+    def __post_init__(self) -> None:
+        k, t, top, seed = self.num_samples, self.temperature, self.top_k, self.seed
+        if not _is_int(k) or k < 1:
+            raise ConfigError(f"SamplingConfig.num_samples: expected an int >= 1, got {k!r}")
+        if isinstance(t, bool) or not isinstance(t, Real) or not math.isfinite(t) or t < 0:
+            raise ConfigError(f"SamplingConfig.temperature: expected a finite number >= 0, "
+                              f"got {t!r}")
+        if top is not None and (not _is_int(top) or top < 1):
+            raise ConfigError(f"SamplingConfig.top_k: expected None or an int >= 1, got {top!r}")
+        if not _is_int(seed) or seed < 0:
+            raise ConfigError(f"SamplingConfig.seed: expected an int >= 0, got {seed!r}")
+
+    @property
+    def greedy(self) -> bool:
+        """True when every draw is the argmax (temperature 0 or top_k 1)."""
+        return self.temperature == 0 or self.top_k == 1
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+@dataclass
+class SampledForecast:
+    """``K`` sampled forecasts of ``S`` future frames (0.5 s apart) for ``B`` windows.
+
+    occ: (B, K, S, X, Y, Z) uint8 class ids, ego frame of the window's current sample.
+    disp: (B, K, S, 2) [m] per-step ego displacement of the selected mode in each sample
+        (each in its own frame's lidar frame; the ego head's output given that sample's
+        scene).
+    disp_modes: (B, K, S, 3, 2) [m] displacement of every command mode per sample.
+    mode: (B,) long, the command mode selected for ``disp`` (the same in every sample).
+    code_indices: (B, K, S, H, W) long, the drawn codes fed back.
+    sampling: the settings they were drawn with.
+    """
+
+    occ: Tensor
+    disp: Tensor | None
+    disp_modes: Tensor | None
+    mode: Tensor
+    code_indices: Tensor
+    sampling: SamplingConfig
+
+    def __post_init__(self) -> None:
+        if self.occ.dtype != torch.uint8 or self.occ.dim() != 6:
+            raise DataError(f"SampledForecast.occ: expected (B, K, S, X, Y, Z) uint8, got "
+                            f"{tuple(self.occ.shape)} {self.occ.dtype}")
+        b, k, s = self.occ.shape[:3]
+        if k != self.sampling.num_samples:
+            raise DataError(f"SampledForecast.occ: {k} samples, expected "
+                            f"{self.sampling.num_samples}")
+        if self.disp is not None and tuple(self.disp.shape) != (b, k, s, DISP_DIM):
+            raise DataError(f"SampledForecast.disp: expected ({b}, {k}, {s}, 2), got "
+                            f"{tuple(self.disp.shape)}")
+        if self.disp_modes is not None and tuple(self.disp_modes.shape) != (
+                b, k, s, NUM_COMMANDS, DISP_DIM):
+            raise DataError(f"SampledForecast.disp_modes: expected ({b}, {k}, {s}, 3, 2), got "
+                            f"{tuple(self.disp_modes.shape)}")
+        if tuple(self.mode.shape) != (b,):
+            raise DataError(f"SampledForecast.mode: expected ({b},), got "
+                            f"{tuple(self.mode.shape)}")
+
+
+class CodeSampler:
+    """Draws code indices from code logits, one generator per window (Gumbel-max rule:
+    the argmax of ``logits / temperature - log E``, E ~ Exp(1), is a draw from the
+    softmax; top-k sets the logits below the k-th largest to -inf first)."""
+
+    def __init__(self, config: SamplingConfig, first_window: int, num_windows: int,
+                 device: torch.device):
+        self.config = config
+        self.generators = [torch.Generator(device=device).manual_seed(
+            window_seed(config.seed, first_window + i)) for i in range(num_windows)]
+
+    def draw(self, logits: Tensor) -> Tensor:
+        """Code logits (B*K, T, C, H, W), rows b*K + k -> code indices (B*K, T, H, W)."""
+        cfg = self.config
+        if cfg.greedy:
+            return logits.argmax(2)
+        z = logits.float() / cfg.temperature
+        if cfg.top_k is not None and cfg.top_k < z.shape[2]:
+            kth = z.topk(cfg.top_k, dim=2).values[:, :, -1:]  # (B*K, T, 1, H, W)
+            z = z.masked_fill(z < kth, float("-inf"))
+        k = cfg.num_samples
+        noise = torch.cat([torch.empty((k, *z.shape[1:]), device=z.device).exponential_(
+            generator=g) for g in self.generators])  # (B*K, T, C, H, W) ~ Exp(1)
+        return (z - noise.clamp_min(torch.finfo(z.dtype).tiny).log()).argmax(2)
+
+
+def window_seed(seed: int, window: int) -> int:
+    """64-bit generator seed of one window from the call's seed and the window's index."""
+    return int(np.random.SeedSequence([int(seed), int(window)]).generate_state(1, np.uint64)[0])
+
+
+def _repeat_rows(x: Tensor, k: int) -> Tensor:
+    """(B, ...) -> (B*K, ...), row b*K + j a copy of row b."""
+    return x.repeat_interleave(k, 0)
+
+
+def _repeat_cache(cache: KVCache, b: int, k: int) -> KVCache:
+    """A KVCache of B windows as one of B*K rows (scene entries are (B*H*W, h, L, c) in
+    (b h w) order, ego entries (B, h, L, c))."""
+    def rep(layers, per_window):
+        return [None if kv is None else tuple(
+            _repeat_rows(x.reshape(b, per_window(x), *x.shape[1:]), k).flatten(0, 1) for x in kv)
+            for kv in layers]
+
+    return KVCache(scene=[rep(s, lambda x: x.shape[0] // b) for s in cache.scene],
+                   ego=[rep(s, lambda x: 1) for s in cache.ego], length=cache.length)
 
 
 DEFAULT_FRAME_CACHE_SIZE = 32
@@ -191,7 +332,8 @@ class Forecaster:
     @torch.no_grad()
     def forecast(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None = None, steps: int | None = None,
-                 return_logits: bool = False) -> Forecast:
+                 return_logits: bool = False,
+                 sampling: SamplingConfig | None = None) -> Forecast | SampledForecast:
         """Forecast ``steps`` (default num_future = 6) frames after the history.
 
         history_occ: (B, 5, X, Y, Z) integer class ids, oldest first, current frame last.
@@ -201,9 +343,20 @@ class Forecaster:
             conditioned on the command of the last history frame and feed back the
             displacement of that mode. None: all three modes are still returned in
             ``disp_modes``; conditioning and feedback use DEFAULT_COMMAND (straight).
+        sampling: None (default): the argmax rollout, a :class:`Forecast`. Given: its
+            ``num_samples`` futures per window, a :class:`SampledForecast` (no logits;
+            ``batch_size`` still counts windows, so the transformer sees up to
+            ``batch_size * num_samples`` rows).
         """
         steps = self.model.config.num_future if steps is None else steps
         self.check_inputs(history_occ, history_disp, command, steps)
+        if sampling is not None:
+            if not isinstance(sampling, SamplingConfig):
+                raise ConfigError(f"sampling: expected a SamplingConfig or None, got "
+                                  f"{type(sampling).__name__}")
+            if return_logits:
+                raise ConfigError("return_logits: not available with sampling (the argmax "
+                                  "rollout returns them)")
         b = history_occ.shape[0]
         n = b if self.batch_size is None else self.batch_size
         parts = []
@@ -211,17 +364,23 @@ class Forecaster:
             chunk = slice(i, i + n)
             disp = history_disp[chunk] if history_disp is not None else None
             cmd = command[chunk] if command is not None else None
-            parts.append(self._forecast(history_occ[chunk], disp, cmd, steps, return_logits))
+            sampler = None if sampling is None else CodeSampler(
+                sampling, i, min(n, b - i), self.device)
+            parts.append(self._forecast(history_occ[chunk], disp, cmd, steps, return_logits,
+                                        sampler))
         return parts[0] if len(parts) == 1 else _concat(parts)
 
     def _forecast(self, history_occ: Tensor, history_disp: Tensor | None,
-                  command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
+                  command: Tensor | None, steps: int, return_logits: bool,
+                  sampler: CodeSampler | None = None) -> Forecast | SampledForecast:
         if self.autocast_dtype is None:
-            return self._rollout(history_occ, history_disp, command, steps, return_logits)
+            return self._rollout(history_occ, history_disp, command, steps, return_logits,
+                                 sampler)
         with torch.autocast(self.device.type, dtype=self.autocast_dtype):
-            fc = self._rollout(history_occ, history_disp, command, steps, return_logits)
+            fc = self._rollout(history_occ, history_disp, command, steps, return_logits,
+                               sampler)
         for name in ("disp", "disp_modes", "logits", "code_logits"):
-            value = getattr(fc, name)
+            value = getattr(fc, name, None)
             if value is not None:
                 setattr(fc, name, value.float())
         return fc
@@ -261,7 +420,8 @@ class Forecaster:
         return logits.argmax(1).to(torch.uint8), (logits if return_logits else None)
 
     def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
-                 command: Tensor | None, steps: int, return_logits: bool) -> Forecast:
+                 command: Tensor | None, steps: int, return_logits: bool,
+                 sampler: CodeSampler | None = None) -> Forecast | SampledForecast:
         model = self.model
         dev = self.device
         dtype = next(model.parameters()).dtype
@@ -283,6 +443,8 @@ class Forecaster:
         codes = tr.lookup(idx_hist)  # (B, T, C, H, W)
         ego = tr.encode_ego(disp, cmd) if use_ego else None
 
+        k = 1 if sampler is None else sampler.config.num_samples
+        mode_rows = mode  # (B*K,) after the first step
         step_logits, step_idx, step_modes = [], [], []
         cache = KVCache()
         if self.use_cache and t_hist > 1:  # keys/values of all history frames but the last
@@ -299,15 +461,27 @@ class Forecaster:
                 logits, ego_out = tr.forward_codes(codes, ego)
                 logits, ego_out = logits[:, -1:], (ego_out[:, -1:] if use_ego else None)
             logits = tr.add_copy_prior(logits, q_idx, q_disp, q_prev)
-            idx = logits.argmax(2)  # (B, 1, H, W)
+            if sampler is not None and step == 0 and k > 1:  # the history ends: K rows each
+                logits, ego_out = _repeat_rows(logits, k), (
+                    _repeat_rows(ego_out, k) if use_ego else None)
+                cache = _repeat_cache(cache, b, k) if self.use_cache else cache
+                if not self.use_cache:
+                    codes = _repeat_rows(codes, k)
+                    ego = _repeat_rows(ego, k) if use_ego else None
+                if use_ego:
+                    q_disp, q_prev = _repeat_rows(q_disp, k), _repeat_rows(q_prev, k)
+                    future_cmd = _repeat_rows(future_cmd, k)
+                mode_rows = _repeat_rows(mode, k)
+            # (B*K, 1, H, W); K = 1 without sampling
+            idx = logits.argmax(2) if sampler is None else sampler.draw(logits)
             step_logits.append(logits)
             step_idx.append(idx)
             new_codes = tr.lookup(idx)
             new_ego = None
             if use_ego:
-                modes = tr.decode_ego(ego_out, q_disp, q_prev)  # (B, 1, 3, 2)
+                modes = tr.decode_ego(ego_out, q_disp, q_prev)  # (B*K, 1, 3, 2)
                 step_modes.append(modes)
-                sel = modes[torch.arange(b, device=dev), :, mode]  # (B, 1, 2)
+                sel = modes[torch.arange(len(modes), device=dev), :, mode_rows]  # (B*K, 1, 2)
                 new_ego = tr.encode_ego(sel, future_cmd)
                 q_prev, q_disp = q_disp, sel
             if step == steps - 1:
@@ -317,11 +491,19 @@ class Forecaster:
                 ego = torch.cat([ego, new_ego], 1) if use_ego else None
             q_codes, q_ego, q_idx = new_codes, new_ego, idx
 
-        code_idx = torch.cat(step_idx, 1)  # (B, S, H, W)
+        code_idx = torch.cat(step_idx, 1)  # (B*K, S, H, W)
         occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits)
-        occ_out = occ_out.view(b, steps, *occ_out.shape[1:])  # (B, S, X, Y, Z)
+        occ_out = occ_out.view(b * k, steps, *occ_out.shape[1:])  # (B*K, S, X, Y, Z)
         disp_modes = torch.cat(step_modes, 1) if use_ego else None
-        disp_sel = disp_modes[torch.arange(b, device=dev), :, mode] if use_ego else None
+        disp_sel = (disp_modes[torch.arange(b * k, device=dev), :, mode_rows] if use_ego
+                    else None)
+        if sampler is not None:
+            def per_window(x):  # (B*K, ...) -> (B, K, ...)
+                return None if x is None else x.view(b, k, *x.shape[1:])
+
+            return SampledForecast(occ=per_window(occ_out), disp=per_window(disp_sel),
+                                   disp_modes=per_window(disp_modes), mode=mode,
+                                   code_indices=per_window(code_idx), sampling=sampler.config)
         return Forecast(
             occ=occ_out,
             disp=disp_sel,
@@ -335,12 +517,12 @@ class Forecaster:
         )
 
 
-def _concat(parts: list[Forecast]) -> Forecast:
-    """One Forecast from forecasts of consecutive batch chunks (concatenated along B)."""
+def _concat(parts: list[Forecast] | list[SampledForecast]) -> Forecast | SampledForecast:
+    """One (sampled) forecast from those of consecutive batch chunks (concatenated along B)."""
     def cat(name):
         values = [getattr(p, name) for p in parts]
-        return None if values[0] is None else torch.cat(values)
+        if not isinstance(values[0], Tensor):
+            return values[0]  # None, or the SamplingConfig every chunk shares
+        return torch.cat(values)
 
-    return Forecast(occ=cat("occ"), disp=cat("disp"), disp_modes=cat("disp_modes"),
-                    mode=cat("mode"), code_indices=cat("code_indices"), logits=cat("logits"),
-                    code_logits=cat("code_logits"))
+    return type(parts[0])(**{f.name: cat(f.name) for f in fields(parts[0])})
