@@ -10,6 +10,18 @@ thread settings and the load average (the machine may be shared) and, given
 the same machine, see docs/worldmodel.md), the speed-up. Each call is a fresh window (a
 new random history), so the frame-code cache does not help; ``--no-frame-cache`` turns
 it off altogether.
+
+Sampled futures (``worldmodel.forecast.SamplingConfig``), one real window and a trained
+checkpoint::
+
+    .venv/bin/python benchmarks/bench_forecast.py --samples 1 4 8 --threads 1 --repeats 3 \
+        --checkpoint occplan/checkpoints/occworld-tiny-synth.safetensors \
+        --data DATA_ROOT --infos INFOS.pkl [--window 0] [--temperature 1.0]
+
+times the argmax rollout and then K sampled futures per call for each K on window
+``--window`` of the split (one untimed call first fills the frame-code cache, so every
+timed call encodes nothing: the figures are the transformer and decoder work that K
+changes), medians of ``--repeats`` calls, and the ratio to K argmax calls.
 """
 
 from __future__ import annotations
@@ -74,6 +86,41 @@ def time_forecast(config_path: str, num_threads: int, repeats: int, batch: int =
             "peak_rss_gib": peak_rss_gib(), "frames": config.num_future * batch}
 
 
+def time_sampled(checkpoint: str, data_root: str, infos: str, window: int, samples: list[int],
+                 num_threads: int, repeats: int, temperature: float) -> list[dict]:
+    """Median wall times [s] of the argmax forecast and of K sampled futures per K, all on
+    one window of a split, each after one untimed call (frame-code cache filled)."""
+    from occplan.data.dataset import WindowDataset
+    from worldmodel import load_checkpoint
+    from worldmodel.forecast import SamplingConfig
+
+    threads.set_threads(num_threads)
+    model, _, _ = load_checkpoint(checkpoint, map_location="cpu")
+    forecaster = Forecaster(model)
+    s = WindowDataset(data_root, infos, load_future_occ=False)[window]
+    occ = torch.from_numpy(s.history_occ.astype("int64"))[None]
+    disp = torch.from_numpy(s.history_disp)[None]
+    cmd = torch.from_numpy(s.history_command)[None]
+    runs = [("argmax", None)] + [(f"K={k}", SamplingConfig(num_samples=k, temperature=temperature))
+                                 for k in samples]
+    rows = []
+    for name, sampling in runs:
+        forecaster.forecast(occ, disp, cmd, sampling=sampling)  # fills the frame-code cache
+        times = []
+        for r in range(repeats):
+            if sampling is not None:
+                sampling = SamplingConfig(num_samples=sampling.num_samples,
+                                          temperature=temperature, seed=r)
+            t0 = time.perf_counter()
+            out = forecaster.forecast(occ, disp, cmd, sampling=sampling)
+            times.append(time.perf_counter() - t0)
+        k = 1 if sampling is None else sampling.num_samples
+        assert out.occ.shape[0] == 1 and (sampling is None or out.occ.shape[1] == k)
+        rows.append({"name": name, "k": k, "median_s": statistics.median(times),
+                     "times_s": times, "load": os.getloadavg()[0]})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default="configs/worldmodel/occworld.yaml",
@@ -91,8 +138,32 @@ def main(argv: list[str] | None = None) -> int:
                    help="opt-in bfloat16 autocast (outputs differ from the fp32 default)")
     p.add_argument("--reference-seconds", type=float, default=None,
                    help="reference autoregressive evaluation time measured on this machine")
+    p.add_argument("--samples", type=int, nargs="+", default=None, metavar="K",
+                   help="time K sampled futures per call for each K (needs --checkpoint, "
+                        "--data, --infos)")
+    p.add_argument("--checkpoint", default=None, help="trained checkpoint (--samples)")
+    p.add_argument("--data", default=None, help="split's data root (--samples)")
+    p.add_argument("--infos", default=None, help="split's info pickle (--samples)")
+    p.add_argument("--window", type=int, default=0, help="window index of the split (--samples)")
+    p.add_argument("--temperature", type=float, default=1.0,
+                   help="sampling temperature (--samples)")
     args = p.parse_args(argv)
     load0 = os.getloadavg()[0]
+    if args.samples:
+        if not (args.checkpoint and args.data and args.infos):
+            p.error("--samples needs --checkpoint, --data and --infos")
+        rows = time_sampled(args.checkpoint, args.data, args.infos, args.window, args.samples,
+                            args.threads, args.repeats, args.temperature)
+        print(f"checkpoint={args.checkpoint} window={args.window} "
+              f"temperature={args.temperature} {threads.thread_settings()} "
+              f"load average 1-min {load0:.2f} -> {os.getloadavg()[0]:.2f}")
+        base = rows[0]["median_s"]
+        for row in rows:
+            print(f"{row['name']:>7}: median {row['median_s']:.2f} s of "
+                  f"{[round(t, 2) for t in row['times_s']]}, {row['median_s'] / base:.2f}x "
+                  f"argmax ({row['median_s'] / (row['k'] * base):.2f}x K argmax calls); "
+                  f"load {row['load']:.2f}")
+        return 0
     r = time_forecast(args.config, args.threads, args.repeats, args.batch, not args.no_cache,
                       bf16=args.bf16, frame_cache=not args.no_frame_cache)
     print(f"config={args.config} batch={args.batch} cache={not args.no_cache} "

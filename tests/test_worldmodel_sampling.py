@@ -12,8 +12,7 @@ from occplan.costmap.build import bev_masks_reference
 from occplan.costmap.probability import occupancy_probability
 from occplan.errors import ConfigError, DataError
 from tests.test_worldmodel import assert_same_forecast, inputs, scene_windows, small_config
-from worldmodel import Forecaster, build_occworld
-from worldmodel.forecast import SampledForecast, SamplingConfig
+from worldmodel import Forecaster, SampledForecast, SamplingConfig, build_occworld
 
 STEPS = 3
 

@@ -14,7 +14,7 @@ from worldmodel.config import (
     TransformerConfig,
     load_occworld_config,
 )
-from worldmodel.forecast import Forecast, Forecaster
+from worldmodel.forecast import Forecast, Forecaster, SampledForecast, SamplingConfig
 from worldmodel.model import OccWorld, build_occworld, count_parameters
 from worldmodel.tokenizer import SceneTokenizer, TokenizerOutput
 from worldmodel.transformer import DEFAULT_COMMAND, KVCache, WorldTransformer
@@ -26,6 +26,8 @@ __all__ = [
     "KVCache",
     "OccWorld",
     "OccWorldConfig",
+    "SampledForecast",
+    "SamplingConfig",
     "SceneTokenizer",
     "TokenizerConfig",
     "TokenizerOutput",
