@@ -13,6 +13,7 @@ from occplan.costmap.probability import occupancy_probability
 from occplan.errors import ConfigError, DataError
 from tests.test_worldmodel import assert_same_forecast, inputs, scene_windows, small_config
 from worldmodel import Forecaster, SampledForecast, SamplingConfig, build_occworld
+from worldmodel.forecast import CodeSampler
 
 STEPS = 3
 
@@ -112,6 +113,21 @@ def test_top_k_draws_only_the_k_most_likely_codes(model, windows):
     drawn = s.code_indices[..., None]  # (B, K, 1, H, W, 1)
     assert bool((drawn == top[:, None]).any(-1).all())
     assert bool((s.code_indices != fc.code_indices[:, None]).any())  # not only the argmax
+
+
+@pytest.mark.parametrize("temperature, top_k", [(1.0, None), (2.0, None), (0.5, 2)])
+def test_draws_follow_the_tempered_truncated_softmax(temperature, top_k):
+    """10,000 positions with the same logits: the share of each code matches
+    softmax(logits / T) over the top-k codes (4 sigma of a binomial share is 0.02)."""
+    logits = torch.tensor([0.0, 1.0, 2.0, 3.0, -1.0])
+    config = SamplingConfig(num_samples=2, temperature=temperature, top_k=top_k, seed=5)
+    sampler = CodeSampler(config, first_window=0, num_windows=1, device=torch.device("cpu"))
+    drawn = sampler.draw(logits[None, None, :, None, None].expand(2, 1, 5, 50, 100))
+    share = torch.bincount(drawn.flatten(), minlength=5).double() / drawn.numel()
+    keep = logits >= logits.topk(top_k or 5).values[-1]
+    expected = torch.softmax((logits / temperature).masked_fill(~keep, -torch.inf), 0)
+    assert torch.allclose(share, expected.double(), atol=0.02, rtol=0)
+    assert bool((share[~keep] == 0).all())
 
 
 def test_sampled_forecast_rejects_inconsistent_shapes(argmax):

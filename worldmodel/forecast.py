@@ -165,8 +165,8 @@ class SampledForecast:
 
 class CodeSampler:
     """Draws code indices from code logits, one generator per window (Gumbel-max rule:
-    the argmax of ``logits / temperature - log E``, E ~ Exp(1), is a draw from the
-    softmax; top-k sets the logits below the k-th largest to -inf first)."""
+    the argmax of ``logits / temperature - log E``, E = -log U ~ Exp(1), is a draw from
+    the softmax; with top-k only the k largest logits of each position get noise)."""
 
     def __init__(self, config: SamplingConfig, first_window: int, num_windows: int,
                  device: torch.device):
@@ -179,14 +179,16 @@ class CodeSampler:
         cfg = self.config
         if cfg.greedy:
             return logits.argmax(2)
-        z = logits.float() / cfg.temperature
+        z = logits.float() / cfg.temperature  # (B*K, T, C, H, W)
+        codes = None
         if cfg.top_k is not None and cfg.top_k < z.shape[2]:
-            kth = z.topk(cfg.top_k, dim=2).values[:, :, -1:]  # (B*K, T, 1, H, W)
-            z = z.masked_fill(z < kth, float("-inf"))
+            z, codes = z.topk(cfg.top_k, dim=2)  # (B*K, T, k, H, W) candidates
         k = cfg.num_samples
-        noise = torch.cat([torch.empty((k, *z.shape[1:]), device=z.device).exponential_(
-            generator=g) for g in self.generators])  # (B*K, T, C, H, W) ~ Exp(1)
-        return (z - noise.clamp_min(torch.finfo(z.dtype).tiny).log()).argmax(2)
+        u = torch.cat([torch.rand((k, *z.shape[1:]), generator=g, device=z.device)
+                       for g in self.generators])  # (B*K, T, C or k, H, W) ~ U[0, 1)
+        log_e = u.clamp_(min=torch.finfo(u.dtype).tiny).log_().neg_().log_()  # log E, finite
+        pick = z.sub_(log_e).argmax(2, keepdim=True)  # (B*K, T, 1, H, W)
+        return (pick if codes is None else codes.gather(2, pick)).squeeze(2)
 
 
 def window_seed(seed: int, window: int) -> int:
