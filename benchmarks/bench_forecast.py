@@ -21,7 +21,9 @@ checkpoint::
 times the argmax rollout and then K sampled futures per call for each K on window
 ``--window`` of the split (one untimed call first fills the frame-code cache, so every
 timed call encodes nothing: the figures are the transformer and decoder work that K
-changes), medians of ``--repeats`` calls, and the ratio to K argmax calls.
+changes), medians of ``--repeats`` calls, and the ratio to K argmax calls;
+``--sequential`` also times, for each K > 1, K one-sample calls (what the batched rollout
+replaces), alternating with the batched call.
 """
 
 from __future__ import annotations
@@ -87,9 +89,11 @@ def time_forecast(config_path: str, num_threads: int, repeats: int, batch: int =
 
 
 def time_sampled(checkpoint: str, data_root: str, infos: str, window: int, samples: list[int],
-                 num_threads: int, repeats: int, temperature: float) -> list[dict]:
+                 num_threads: int, repeats: int, temperature: float,
+                 sequential: bool = False) -> list[dict]:  # fmt: skip
     """Median wall times [s] of the argmax forecast and of K sampled futures per K, all on
-    one window of a split, each after one untimed call (frame-code cache filled)."""
+    one window of a split, each after one untimed call (frame-code cache filled); with
+    ``sequential`` also of K one-sample calls per K > 1."""
     from occplan.data.dataset import WindowDataset
     from worldmodel import load_checkpoint
     from worldmodel.forecast import SamplingConfig
@@ -106,18 +110,24 @@ def time_sampled(checkpoint: str, data_root: str, infos: str, window: int, sampl
     rows = []
     for name, sampling in runs:
         forecaster.forecast(occ, disp, cmd, sampling=sampling)  # fills the frame-code cache
-        times = []
+        k = 1 if sampling is None else sampling.num_samples
+        times, seq_times = [], []
         for r in range(repeats):
             if sampling is not None:
-                sampling = SamplingConfig(num_samples=sampling.num_samples,
-                                          temperature=temperature, seed=r)
+                sampling = SamplingConfig(num_samples=k, temperature=temperature, seed=r)
             t0 = time.perf_counter()
             out = forecaster.forecast(occ, disp, cmd, sampling=sampling)
             times.append(time.perf_counter() - t0)
-        k = 1 if sampling is None else sampling.num_samples
+            if sequential and k > 1:
+                t0 = time.perf_counter()
+                for j in range(k):
+                    forecaster.forecast(occ, disp, cmd, sampling=SamplingConfig(
+                        temperature=temperature, seed=r * k + j))
+                seq_times.append(time.perf_counter() - t0)
         assert out.occ.shape[0] == 1 and (sampling is None or out.occ.shape[1] == k)
         rows.append({"name": name, "k": k, "median_s": statistics.median(times),
-                     "times_s": times, "load": os.getloadavg()[0]})
+                     "times_s": times, "load": os.getloadavg()[0],
+                     "seq_median_s": statistics.median(seq_times) if seq_times else None})
     return rows
 
 
@@ -147,13 +157,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=int, default=0, help="window index of the split (--samples)")
     p.add_argument("--temperature", type=float, default=1.0,
                    help="sampling temperature (--samples)")
+    p.add_argument("--sequential", action="store_true",
+                   help="also time K one-sample calls per K > 1 (--samples)")
     args = p.parse_args(argv)
     load0 = os.getloadavg()[0]
     if args.samples:
         if not (args.checkpoint and args.data and args.infos):
             p.error("--samples needs --checkpoint, --data and --infos")
         rows = time_sampled(args.checkpoint, args.data, args.infos, args.window, args.samples,
-                            args.threads, args.repeats, args.temperature)
+                            args.threads, args.repeats, args.temperature, args.sequential)
         print(f"checkpoint={args.checkpoint} window={args.window} "
               f"temperature={args.temperature} {threads.thread_settings()} "
               f"load average 1-min {load0:.2f} -> {os.getloadavg()[0]:.2f}")
@@ -163,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{[round(t, 2) for t in row['times_s']]}, {row['median_s'] / base:.2f}x "
                   f"argmax ({row['median_s'] / (row['k'] * base):.2f}x K argmax calls); "
                   f"load {row['load']:.2f}")
+            if row["seq_median_s"] is not None:
+                print(f"{'':>7}  {row['k']} one-sample calls: median {row['seq_median_s']:.2f} s "
+                      f"(batched / sequential {row['median_s'] / row['seq_median_s']:.2f})")
         return 0
     r = time_forecast(args.config, args.threads, args.repeats, args.batch, not args.no_cache,
                       bf16=args.bf16, frame_cache=not args.no_frame_cache)
