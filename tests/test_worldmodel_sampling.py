@@ -82,6 +82,31 @@ def test_same_seed_same_samples_split_or_not_cached_or_not(model, windows):
         assert torch.equal(fc.disp, ref.disp)
 
 
+@pytest.mark.parametrize("override", [
+    {"temporal_attention": False},
+    {"use_ego": False},
+    {"ego_temporal_attention": False},
+])
+def test_ablations_sample_the_same_cached_or_not(override):
+    """The repeated history cache holds None where an ablation removed an attention."""
+    torch.manual_seed(0)
+    m = build_occworld(small_config(**override)).eval()
+    windows = inputs(b=2)
+    config = SamplingConfig(num_samples=3, temperature=1.0, seed=2)
+    a = Forecaster(m).forecast(*windows, steps=2, sampling=config)
+    b = Forecaster(m, use_cache=False).forecast(*windows, steps=2, sampling=config)
+    assert a.occ.shape == (2, 3, 2, *windows[0].shape[2:])
+    assert torch.equal(a.code_indices, b.code_indices)
+    assert (a.disp is None) == (not m.config.transformer.use_ego)
+
+
+def test_sampling_under_bf16_autocast_returns_float_displacements(model, windows):
+    fc = Forecaster(model, autocast_dtype=torch.bfloat16).forecast(
+        *windows, steps=2, sampling=SamplingConfig(num_samples=2, temperature=1.0))
+    assert fc.disp.dtype == torch.float32 and fc.disp_modes.dtype == torch.float32
+    assert fc.occ.shape[:3] == (windows[0].shape[0], 2, 2)
+
+
 def test_a_window_samples_the_same_wherever_it_sits_in_the_call(model):
     """Window i's samples are seeded by (seed, i): a window's draws do not depend on the
     other windows of the call."""
