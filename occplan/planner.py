@@ -67,6 +67,8 @@ from worldmodel import Forecaster, load_checkpoint
 OccupancySource = Literal["forecast", "gt", "copy"]
 OCCUPANCY_SOURCES: tuple[str, ...] = ("forecast", "gt", "copy")
 CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
+LEARNED = "none"
+"""Key of the learned plan (no MPC) in :meth:`Planner.plan_sources`' results."""
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
 
@@ -357,13 +359,12 @@ class Planner:
     """
 
     def __init__(self, forecaster: Forecaster | None, controller=None,
-                 config: PlannerConfig | None = None, limits: VehicleLimits | None = None,
+                 config: PlannerConfig | None = None,
                  lidar2ego: np.ndarray | None = None):  # fmt: skip
         self.forecaster = forecaster
         self.controller = controller
         self.config = config or PlannerConfig()
-        self.limits = limits or (controller.config.limits if controller is not None
-                                 else VehicleLimits())  # fmt: skip
+        self.limits = controller.config.limits if controller is not None else VehicleLimits()
         self.footprint = footprint_discs(self.limits)
         self.lidar2ego = lidar2ego_matrix() if lidar2ego is None else np.asarray(lidar2ego)
 
@@ -421,10 +422,9 @@ class Planner:
     def plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
              command: np.ndarray | None = None, *, history_command: np.ndarray | None = None,
              occupancy: OccupancySource = "forecast", future_occ: np.ndarray | None = None,
-             future_poses: np.ndarray | None = None, yaw_change: float | None = None,
-             learned_modes_lidar: np.ndarray | None = None,
-             forecast_occ: np.ndarray | None = None) -> PlanResult:  # fmt: skip
-        """Plan from 5 history frames.
+             future_poses: np.ndarray | None = None,
+             yaw_change: float | None = None) -> PlanResult:  # fmt: skip
+        """Plan from 5 history frames with this planner's controller.
 
         history_occ: (5, 200, 200, 16) class ids, each frame in its own ego frame.
         history_disp: (5, 2) [m] ego displacement into each history frame, lidar frame.
@@ -434,87 +434,122 @@ class Planner:
             ``future_poses`` (6, 4, 4) T_ego_now <- ego_k.
         yaw_change: [rad] heading change over the last history step (the initial steering,
             and the previous frame's pose for the forecast gate; None: 0).
-        learned_modes_lidar: (3, 6, 2) precomputed learned plans and
-        forecast_occ: (6, X, Y, Z) the precomputed forecast: with the plans, the world model
-            is not run again (the evaluator forecasts once per sample for all sources).
+        """
+        plans = self.plan_sources(history_occ, history_disp, command,
+                                  history_command=history_command, sources=(occupancy,),
+                                  future_occ=future_occ, future_poses=future_poses,
+                                  yaw_change=yaw_change)  # fmt: skip
+        name = LEARNED if self.controller is None else self.controller.backend
+        return plans[occupancy][name]
+
+    def plan_sources(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                     command: np.ndarray | None = None, *,
+                     history_command: np.ndarray | None = None,
+                     sources: tuple[str, ...] = ("forecast",),
+                     future_occ: np.ndarray | None = None,
+                     future_poses: np.ndarray | None = None, yaw_change: float | None = None,
+                     controllers: tuple | None = None
+                     ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
+        """One forecast, planned on several occupancy sources with several controllers.
+
+        Arguments as :meth:`plan`; ``sources`` are the cost-map sources to plan on and
+        ``controllers`` the MPC back ends that refine the learned plan on each (default:
+        this planner's own, if any). Returns ``plans[source][name]``: ``name`` is
+        :data:`LEARNED` for the learned plan alone (no MPC) and each controller's
+        ``backend`` for its refinement. The world model runs once (the learned plans and
+        the forecast are shared by every source); each source's cost maps are built once
+        and shared by its controllers. This is the planning path of :meth:`plan`, the
+        evaluation and the ablations.
         """
         t0 = time.perf_counter()
-        timings: dict[str, float] = {}
         occ_hist, disp, cmd_hist, flags = _check_history(
             history_occ, history_disp, command, history_command, yaw_change, self.limits)
         command = None if command is None else np.asarray(command, dtype=np.float32)
-        if occupancy not in OCCUPANCY_SOURCES:
-            raise DataError(f"occupancy: {occupancy!r} is not one of {OCCUPANCY_SOURCES}")
-
-        need_forecast = learned_modes_lidar is None or (occupancy == "forecast"
-                                                         and forecast_occ is None)
-        if need_forecast:
-            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
-            timings["forecast"] = time.perf_counter() - t0
-        else:
-            modes = np.asarray(learned_modes_lidar, dtype=np.float64)
-            if modes.shape != (3, NUM_FUTURE, 2) or not np.all(np.isfinite(modes)):
-                raise DataError(f"learned_modes_lidar: expected finite (3, 6, 2), "
-                                f"got {modes.shape}")
+        sources = tuple(sources)
+        bad = [s for s in sources if s not in OCCUPANCY_SOURCES]
+        if bad or not sources:
+            raise DataError(f"occupancy: {bad or 'none given'} is not one of "
+                            f"{OCCUPANCY_SOURCES}")  # fmt: skip
+        if controllers is None:
+            controllers = () if self.controller is None else (self.controller,)
+        forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
+        t_forecast = time.perf_counter() - t0
 
         # The mode the cost maps are warped with (forecast): the command's, else the default.
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
-        t1 = time.perf_counter()
         previous = self.previous_frame(occ_hist, disp, yaw_change)
-        costmaps = self.costmaps_for(occupancy, occ_hist[-1], forecast_occ, modes[default_mode],
-                                     future_occ, future_poses, previous=previous)  # fmt: skip
-        timings["costmaps"] = time.perf_counter() - t1
-
-        t2 = time.perf_counter()
-        if command is not None:
-            mode, selection = default_mode, "command"
-        else:
-            mode, selection = self.select_mode(modes, costmaps), "cost"
-        timings["mode_selection"] = time.perf_counter() - t2
-        learned = modes[mode]
-
-        optimized = optimized_poses = mpc = None
-        if self.controller is not None:
+        plans: dict[str, dict[str, PlanResult]] = {}
+        for source in sources:
+            t1 = time.perf_counter()
+            costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ,
+                                         modes[default_mode], future_occ, future_poses,
+                                         previous=previous)  # fmt: skip
+            t2 = time.perf_counter()
+            if command is not None:
+                mode, selection = default_mode, "command"
+            else:
+                mode, selection = self.select_mode(modes, costmaps), "cost"
             t3 = time.perf_counter()
-            optimized, optimized_poses, mpc = self.refine(learned, disp, costmaps, yaw_change)
-            timings["mpc"] = time.perf_counter() - t3
-        timings["total"] = time.perf_counter() - t0
-        return PlanResult(
-            learned_modes_lidar=modes, selected_mode=mode, mode_selection=selection,
-            learned_lidar=learned, optimized_lidar=optimized,
-            optimized_poses_ego=optimized_poses, mpc=mpc, forecast_occ=forecast_occ,
-            costmaps=costmaps, occupancy=occupancy, timings=timings,
-            status=STATUS_UNREPRESENTABLE_HISTORY if flags else STATUS_OK,
-            warnings=tuple(flags),
-        )  # fmt: skip
+            timings = {"forecast": t_forecast, "costmaps": t2 - t1, "mode_selection": t3 - t2}
+            learned = modes[mode]
+            common = dict(learned_modes_lidar=modes, selected_mode=mode,
+                          mode_selection=selection, learned_lidar=learned,
+                          forecast_occ=forecast_occ, costmaps=costmaps, occupancy=source,
+                          status=STATUS_UNREPRESENTABLE_HISTORY if flags else STATUS_OK,
+                          warnings=tuple(flags))
+            results = {LEARNED: PlanResult(
+                optimized_lidar=None, optimized_poses_ego=None, mpc=None,
+                timings=timings | {"total": t_forecast + t3 - t1}, **common)}
+            for controller in controllers:
+                t4 = time.perf_counter()
+                optimized, poses, mpc = self.refine(learned, disp, costmaps, yaw_change,
+                                                    controller=controller)  # fmt: skip
+                t_mpc = time.perf_counter() - t4
+                results[controller.backend] = PlanResult(
+                    optimized_lidar=optimized, optimized_poses_ego=poses, mpc=mpc,
+                    timings=timings | {"mpc": t_mpc, "total": t_forecast + t3 - t1 + t_mpc},
+                    **common)  # fmt: skip
+            plans[source] = results
+        return plans
 
     def plan_sample(self, sample, occupancy: OccupancySource = "forecast",
-                    use_command: bool = True, **kwargs) -> PlanResult:  # fmt: skip
-        """Plan for a :class:`occplan.data.dataset.PlanningSample` (evaluation helper)."""
-        return self.plan(
+                    use_command: bool = True) -> PlanResult:  # fmt: skip
+        """:meth:`plan` for a :class:`occplan.data.dataset.PlanningSample` (its GT future
+        feeds the ``gt`` source; ``use_command=False`` withholds the command)."""
+        name = LEARNED if self.controller is None else self.controller.backend
+        return self.plan_sample_sources(sample, (occupancy,), use_command)[occupancy][name]
+
+    def plan_sample_sources(self, sample, sources: tuple[str, ...] = OCCUPANCY_SOURCES,
+                            use_command: bool = True, controllers: tuple | None = None
+                            ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
+        """:meth:`plan_sources` for a :class:`occplan.data.dataset.PlanningSample`."""
+        return self.plan_sources(
             sample.history_occ, sample.history_disp,
             command=sample.command if use_command else None,
             history_command=sample.history_command if use_command else None,
-            occupancy=occupancy, future_occ=sample.future_occ,
-            future_poses=sample.future_poses, yaw_change=history_yaw_change(sample),
-            **kwargs,
+            sources=sources, future_occ=sample.future_occ, future_poses=sample.future_poses,
+            yaw_change=history_yaw_change(sample), controllers=controllers,
         )  # fmt: skip
 
     # --- parts ------------------------------------------------------------------------
     def refine(self, learned_lidar: np.ndarray, history_disp: np.ndarray, costmaps: CostMaps,
-               yaw_change: float | None = None) -> tuple[np.ndarray, np.ndarray, MPCResult]:
+               yaw_change: float | None = None, controller=None
+               ) -> tuple[np.ndarray, np.ndarray, MPCResult]:  # fmt: skip
         """MPC refinement of a learned plan (6, 2) on cost maps.
 
+        controller: the MPC back end (default: this planner's own); the initial state is
+        estimated within that controller's vehicle limits.
         Returns the optimized lidar-origin waypoints (6, 2), its rear-axle poses (6, 3) in
         the ego frame, and the controller's result (never NaN: a failed solve falls back,
         flagged in ``MPCResult.fallback``).
         """
-        if self.controller is None:
+        controller = self.controller if controller is None else controller
+        if controller is None:
             raise DataError("refine: this Planner has no controller")
-        state = estimate_initial_state(history_disp, self.limits, yaw_change=yaw_change,
-                                       lidar2ego=self.lidar2ego)  # fmt: skip
+        state = estimate_initial_state(history_disp, controller.config.limits,
+                                       yaw_change=yaw_change, lidar2ego=self.lidar2ego)
         reference = lidar_waypoints_to_rear_axle(learned_lidar, self.lidar2ego)
-        mpc = self.controller.solve(state, reference, costmaps)
+        mpc = controller.solve(state, reference, costmaps)
         optimized = rear_axle_to_lidar_waypoints(mpc.waypoints, self.lidar2ego)
         return optimized, mpc.waypoints, mpc
 

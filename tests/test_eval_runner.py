@@ -13,7 +13,7 @@ from occplan.constants import CLASS_NAMES
 from occplan.data.dataset import WindowDataset
 from occplan.data.types import warp_occupancy
 from occplan.errors import DataError
-from occplan.eval.records import record_path
+from occplan.eval.records import read_record, record_path
 from occplan.eval.results import EvalResults
 from occplan.eval.runner import EvalSettings, evaluate
 from occplan.planner import Planner, history_commands, poses_from_waypoints
@@ -89,6 +89,38 @@ def test_rows_and_files(reference_run):
         out / "table.md").read_text()
 
 
+@pytest.mark.parametrize("use_command", [True, False])
+def test_every_row_is_the_planner_called_directly(settings, reference_run, use_command):
+    """One planning path: each row of the evaluation (the records on disk, or the evaluator
+    without the command) equals Planner.plan_sample on the same window (the MPC rows to
+    float rounding: an OSQP solve's last digits depend on the solves before it)."""
+    import dataclasses
+
+    from occplan.eval.runner import SampleEvaluator, configs_of, open_dataset
+
+    out, _ = reference_run
+    settings = dataclasses.replace(settings, use_command=use_command, max_samples=2)
+    pcfg, mcfg = configs_of(settings)
+    direct = {c: Planner.from_pretrained(settings.checkpoint, controller=c, mpc_config=mcfg,
+                                         config=pcfg) for c in ("none", "osqp")}  # fmt: skip
+    evaluator = None if use_command else SampleEvaluator(settings)
+    dataset = open_dataset(settings)
+    for i in range(2):
+        sample = dataset[i]
+        rows = read_record(out, i).rows if use_command else evaluator(i, sample).rows
+        for src in settings.occupancy:
+            learned = direct["none"].plan_sample(sample, src, use_command)
+            name = "learned" if use_command else f"learned/{src}"
+            np.testing.assert_array_equal(rows[name].traj_lidar, learned.learned_lidar)
+            assert rows[name].selected_mode == learned.selected_mode
+            mpc = direct["osqp"].plan_sample(sample, src, use_command)
+            row = rows[f"osqp/{src}"]
+            np.testing.assert_allclose(row.traj_lidar, mpc.optimized_lidar, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(row.heading_ego, mpc.optimized_poses_ego[:, 2], rtol=0,
+                                       atol=1e-9)  # fmt: skip
+            assert row.status == mpc.mpc.status
+
+
 def test_resume_gives_the_same_metrics(settings, reference_run, tmp_path):
     ref_out, ref = reference_run
     # a run interrupted after the first sample: only its record is on disk
@@ -159,7 +191,7 @@ def test_cli_planner_config_reaches_the_planner(synthetic_data, micro_checkpoint
     assert main(base + ["--out", str(tmp_path / "o2"), "--planner-config", str(off)]) == 0
     settings = load_settings(tmp_path / "o2")
     assert settings.planner_overrides == {"forecast_gate": {"enabled": False}}
-    assert not SampleEvaluator(settings).base.config.forecast_gate.enabled
+    assert not SampleEvaluator(settings).planner.config.forecast_gate.enabled
 
 
 def test_demo_quick_mode(micro_checkpoint, tmp_path, capsys):

@@ -60,14 +60,24 @@ def test_plan_without_command_picks_mode_by_cost(planner, sample):
     assert costs[r.selected_mode] == pytest.approx(costs.min())
 
 
-def test_gt_source_with_precomputed_plans_skips_the_world_model(sample):
-    planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())))
-    modes = np.stack([sample.gt_traj] * 3)
-    r = planner.plan(sample.history_occ, sample.history_disp, sample.command, occupancy="gt",
-                     future_occ=sample.future_occ, future_poses=sample.future_poses,
-                     learned_modes_lidar=modes)  # fmt: skip
-    assert r.forecast_occ is None and "forecast" not in r.timings
-    assert np.all(np.isfinite(r.optimized_lidar))
+def test_plan_sources_forecasts_once_and_equals_plan(planner, sample):
+    """One forecast for every source and controller; each result equals a plan() call (the
+    MPC to float rounding: an OSQP solve's last digits depend on the solves before it)."""
+    calls = []
+    forecast = planner.forecast
+    planner.forecast = lambda *a: calls.append(1) or forecast(*a)
+    try:
+        plans = planner.plan_sample_sources(sample, ("forecast", "gt", "copy"))
+    finally:
+        del planner.forecast
+    assert len(calls) == 1
+    for source, by_name in plans.items():
+        assert set(by_name) == {"none", "osqp"}
+        assert by_name["none"].mpc is None and by_name["none"].occupancy == source
+        direct = planner.plan_sample(sample, source)
+        np.testing.assert_allclose(by_name["osqp"].optimized_lidar, direct.optimized_lidar,
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(by_name["none"].learned_lidar, direct.learned_lidar)
 
 
 def test_cv_helper_and_trajectory_rule():

@@ -40,7 +40,7 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
                           source: str | None = None) -> list[Path]:  # fmt: skip
     """Render the BEV figure, the GIF and the forecast strip of one evaluated sample."""
     from occplan.eval.runner import SampleEvaluator, open_dataset
-    from occplan.planner import history_commands, history_yaw_change
+    from occplan.planner import LEARNED
     from occplan.viz import SampleView, TrajectoryView, render_forecast_strip, render_gif
     from occplan.viz import render_sample as render_bev
 
@@ -52,18 +52,11 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
     if record is None:
         raise DataError(f"{results_dir}: sample {token} (index {index}) has no record yet")
     sample = dataset[index]
-    evaluator = SampleEvaluator(settings)
-    base = evaluator.base
-    cmd = sample.command if settings.use_command else None
-    hist_cmd = history_commands(cmd, sample.history_command)
-    forecast_occ, modes = base.forecast(np.asarray(sample.history_occ),
-                                        np.asarray(sample.history_disp, np.float64), hist_cmd)
     source = source or settings.occupancy[0]
-    mode = int(np.argmax(cmd)) if cmd is not None else 2
-    occ_hist = np.asarray(sample.history_occ)
-    previous = base.previous_frame(occ_hist, sample.history_disp, history_yaw_change(sample))
-    maps = base.costmaps_for(source, occ_hist[-1], forecast_occ, modes[mode],
-                             sample.future_occ, sample.future_poses, previous=previous)  # fmt: skip
+    planner = SampleEvaluator(settings).planner
+    plan = planner.plan_sample_sources(sample, (source,), settings.use_command,
+                                       controllers=())[source][LEARNED]  # fmt: skip
+    maps, forecast_occ = plan.costmaps, plan.forecast_occ
     trajs = []
     for name, row in record.rows.items():
         controller, _, src = name.partition("/")

@@ -44,13 +44,13 @@ from occplan.eval.scoring import RowScorer, merge_scorers, summarize, table_mark
 from occplan.fingerprint import fingerprint, guard_output_dir
 from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
+    LEARNED,
     OCCUPANCY_SOURCES,
     Planner,
     PlannerConfig,
+    PlanResult,
     constant_velocity_lidar,
     default_mpc_config,
-    history_commands,
-    history_yaw_change,
     make_controller,
     resolve_checkpoint,
 )
@@ -140,59 +140,67 @@ def configs_of(settings: EvalSettings):
 
 
 class SampleEvaluator:
-    """Builds the planners of one evaluation once and turns samples into records."""
+    """Builds the planner of one evaluation once and turns samples into records: plan
+    (:meth:`occplan.planner.Planner.plan_sample_sources`), then one row per plan."""
 
     def __init__(self, settings: EvalSettings, device: str = "cpu"):
         from worldmodel import Forecaster, load_checkpoint
 
         self.settings = settings
         model, _, _ = load_checkpoint(resolve_checkpoint(settings.checkpoint), map_location=device)
-        forecaster = Forecaster(model.to(device))
         pcfg, mcfg = configs_of(settings)
-        self.base = Planner(forecaster, None, pcfg)
-        self.mpc = {c: Planner(forecaster, make_controller(c, mcfg), pcfg)
-                    for c in settings.controllers if c in MPC_BACKENDS}  # fmt: skip
+        self.planner = Planner(Forecaster(model.to(device)), None, pcfg)
+        self.controllers = tuple(make_controller(c, mcfg) for c in settings.controllers
+                                 if c in MPC_BACKENDS)  # fmt: skip
+
+    def plan(self, sample) -> dict[str, dict[str, PlanResult]]:
+        """The plans of one window, ``plans[source][controller]`` (``"none"``: learned)."""
+        s = self.settings
+        return self.planner.plan_sample_sources(sample, s.occupancy, s.use_command,
+                                                self.controllers)  # fmt: skip
 
     def __call__(self, index: int, sample) -> SampleRecord:
-        s = self.settings
         t0 = time.perf_counter()
-        cmd = sample.command if s.use_command else None
-        hist_cmd = sample.history_command if s.use_command else None
-        occ_hist = np.asarray(sample.history_occ)
-        disp = np.asarray(sample.history_disp, dtype=np.float64)
-        forecast_occ, modes = self.base.forecast(occ_hist, disp, history_commands(cmd, hist_cmd))
-        timings = {"forecast": time.perf_counter() - t0}
-        default_mode = int(np.argmax(cmd)) if cmd is not None else 2
-        yaw_change = history_yaw_change(sample)
-        previous = self.base.previous_frame(occ_hist, disp, yaw_change)
-        rows: dict[str, RowRecord] = {}
-        if "learned" in s.controllers and s.use_command:
-            rows["learned"] = RowRecord(modes[default_mode], selected_mode=default_mode)
-        t_maps = t_mpc = 0.0
-        for src in s.occupancy:
-            t1 = time.perf_counter()
-            maps = self.base.costmaps_for(src, occ_hist[-1], forecast_occ, modes[default_mode],
-                                          sample.future_occ, sample.future_poses,
-                                          previous=previous)  # fmt: skip
-            mode = default_mode if s.use_command else self.base.select_mode(modes, maps)
-            t_maps += time.perf_counter() - t1
-            if "learned" in s.controllers and not s.use_command:
-                rows[f"learned/{src}"] = RowRecord(modes[mode], selected_mode=mode)
-            for name, planner in self.mpc.items():
-                t2 = time.perf_counter()
-                opt, poses, res = planner.refine(modes[mode], disp, maps, yaw_change)
-                t_mpc += time.perf_counter() - t2
-                rows[f"{name}/{src}"] = RowRecord(
-                    opt, heading_ego=poses[:, 2], status=res.status,
-                    solve_time=finite_or_none(res.solve_time),
-                    slack_max=finite_or_none(res.slack_max), fallback=res.fallback,
-                    iterations=int(res.iterations), limit_hit=_limit_hit(res), selected_mode=mode,
-                )  # fmt: skip
-        rows["cv"] = RowRecord(constant_velocity_lidar(disp))
+        plans = self.plan(sample)
+        rows = rows_of_plans(self.settings, plans)
+        rows["cv"] = RowRecord(constant_velocity_lidar(sample.history_disp))
         rows["gt"] = RowRecord(np.where(np.asarray(sample.gt_traj_mask)[:, None] > 0,
                                         sample.gt_traj, 0.0))  # fmt: skip
-        timings.update(costmaps=t_maps, mpc=t_mpc, total=time.perf_counter() - t0)
+        results = [r for by_name in plans.values() for r in by_name.values()]
+        timings = {
+            "forecast": results[0].timings["forecast"],
+            "costmaps": sum(by_name[LEARNED].timings["costmaps"]
+                            + by_name[LEARNED].timings["mode_selection"]
+                            for by_name in plans.values()),
+            "mpc": sum(r.timings.get("mpc", 0.0) for r in results),
+            "total": time.perf_counter() - t0,
+        }  # fmt: skip
         return SampleRecord(index, sample.scene, sample.token, rows, timings)
+
+
+def rows_of_plans(settings: EvalSettings, plans: dict[str, dict[str, PlanResult]]
+                  ) -> dict[str, RowRecord]:  # fmt: skip
+    """The planner rows of one window (``EvalSettings.row_names`` without the baselines)."""
+    rows: dict[str, RowRecord] = {}
+    if "learned" in settings.controllers and settings.use_command:
+        first = next(iter(plans.values()))[LEARNED]
+        rows["learned"] = RowRecord(first.learned_lidar, selected_mode=first.selected_mode)
+    for src, by_name in plans.items():
+        if "learned" in settings.controllers and not settings.use_command:
+            r = by_name[LEARNED]
+            rows[f"learned/{src}"] = RowRecord(r.learned_lidar, selected_mode=r.selected_mode)
+        for name, r in by_name.items():
+            if name == LEARNED:
+                continue
+            res = r.mpc
+            rows[f"{name}/{src}"] = RowRecord(
+                r.optimized_lidar, heading_ego=r.optimized_poses_ego[:, 2], status=res.status,
+                solve_time=finite_or_none(res.solve_time),
+                slack_max=finite_or_none(res.slack_max), fallback=res.fallback,
+                iterations=int(res.iterations), limit_hit=_limit_hit(res),
+                selected_mode=r.selected_mode,
+            )  # fmt: skip
+    return rows
 
 
 def _limit_hit(res) -> bool:
