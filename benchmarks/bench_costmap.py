@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stages", action="store_true", help="also time each stage")
     parser.add_argument("--sdf-clip", type=float, default=None,
                         help="[m] SDF saturation (default: CostMapConfig's; the planner uses "
-                             "occplan.planner.PLANNING_SDF_CLIP)")
+                             "3.0 m, configs/planner.yaml)")
     args = parser.parse_args(argv)
     cfg = CostMapConfig(time_rule=args.time_rule)
     if args.sdf_clip is not None:

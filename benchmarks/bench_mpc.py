@@ -123,16 +123,17 @@ def main(argv=None) -> int:
     parser.add_argument("--config", choices=("mpc", "planner"), default="mpc",
                         help="'mpc': the controllers' defaults (MPCConfig); 'planner': the "
                              "settings the planner solves with (occplan.planner."
-                             "default_mpc_config: tighter limits, 0.8 m clearance, lateral "
-                             "weight 50, more iterations; cost maps clipped at 3.0 m)")
+                             "default_mpc_config, configs/planner.yaml: tighter limits, "
+                             "0.4 m clearance, lateral weight 50, more iterations; cost maps "
+                             "clipped at 3.0 m)")
     parser.add_argument("--json", default=None, help="also write the summary to this JSON file")
     args = parser.parse_args(argv)  # fmt: skip
     rng = np.random.default_rng(args.seed)
     if args.config == "planner":  # the planner's MPC settings and cost maps (SDF clip 3.0 m)
-        from occplan.planner import PlannerConfig, default_mpc_config
+        from occplan.planner import default_mpc_config, default_planner_config
 
         config = dataclasses.replace(default_mpc_config(), dt=args.dt)
-        cm_cfg = PlannerConfig().costmap
+        cm_cfg = default_planner_config().costmap
     else:
         config = MPCConfig(dt=args.dt)
         cm_cfg = CostMapConfig()

@@ -20,7 +20,7 @@ y_range: [-40.0, 40.0]
 # "union" of the two bracketing frames.
 time_rule: nearest
 # [m] the SDF and the off-road distance saturate at +-sdf_clip (gradient 0 beyond).
-# The planner builds its cost maps with 3.0 (occplan.planner.PLANNING_SDF_CLIP): the MPC
+# The planner builds its cost maps with 3.0 (configs/planner.yaml): the MPC
 # refuses maps whose clip does not clear its clearance thresholds (controllers.problem).
 sdf_clip: 2.0
 # Input occupancy grid (each frame in its own ego frame): Occ3D-nuScenes.

@@ -32,6 +32,10 @@ import numpy as np
 from controllers.kernels import limits_vector, saturated_rollout
 from occplan.constants import (
     EGO_LENGTH,
+    EGO_MAX_ACCEL,
+    EGO_MAX_STEER,
+    EGO_MAX_STEER_RATE,
+    EGO_MIN_ACCEL,
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WHEELBASE,
     EGO_WIDTH,
@@ -68,10 +72,10 @@ class VehicleLimits:
     length: float = EGO_LENGTH  # [m] collision box length
     width: float = EGO_WIDTH  # [m] collision box width
     rear_axle_to_center: float = EGO_REAR_AXLE_TO_CENTER  # [m] box centre ahead of the rear axle
-    max_steer: float = 0.5  # [rad] |front wheel angle|
-    max_steer_rate: float = 0.6  # [rad/s] |d steer / dt|
-    min_accel: float = -6.0  # [m/s^2] strongest braking
-    max_accel: float = 2.5  # [m/s^2]
+    max_steer: float = EGO_MAX_STEER  # [rad] |front wheel angle|
+    max_steer_rate: float = EGO_MAX_STEER_RATE  # [rad/s] |d steer / dt|
+    min_accel: float = EGO_MIN_ACCEL  # [m/s^2] strongest braking
+    max_accel: float = EGO_MAX_ACCEL  # [m/s^2]
     min_speed: float = 0.0  # [m/s] no reversing
     max_speed: float = 20.0  # [m/s]
     max_lateral_accel: float = 4.0  # [m/s^2] soft limit on v^2 tan(steer) / L

@@ -72,6 +72,12 @@ EGO_LENGTH = 4.084  # [m]
 EGO_WIDTH = 1.85  # [m]
 EGO_WHEELBASE = 2.588  # [m]
 EGO_REAR_AXLE_TO_CENTER = 1.385  # [m] box centre ahead of the rear axle (ego origin)
+# Actuation limits of the vehicle: the MPC's hard bounds (controllers.VehicleLimits) and the
+# kinematic-feasibility judge's (the planner plans within tighter ones, configs/planner.yaml).
+EGO_MAX_STEER = 0.5  # [rad] |front wheel angle|
+EGO_MAX_STEER_RATE = 0.6  # [rad/s]
+EGO_MIN_ACCEL = -6.0  # [m/s^2] strongest braking
+EGO_MAX_ACCEL = 2.5  # [m/s^2]
 METRIC_EGO_BOX_OFFSET = 0.5  # [m] published metric: ego box centre ahead of the waypoint
 
 # --- LIDAR_TOP extrinsics written by the synthetic generator (real nuScenes values) ---

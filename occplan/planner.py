@@ -33,9 +33,9 @@ horizon; the lowest score wins, ties going to the mode of the default command
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -72,107 +72,70 @@ LEARNED = "none"
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
 
-PLANNING_LIMIT_MARGINS = {"max_accel": 1.8, "min_accel": -5.0, "max_lateral_accel": 3.3,
-                          "max_steer": 0.45}
-"""Vehicle limits the planner's MPC plans within ([m/s^2]; steering [rad]), tighter than
-the vehicle's (2.5, -6.0, 4.0 soft; 0.5). A plan is judged afterwards from its 0.5 s
-waypoints (the evaluation's kinematic-feasibility and comfort checks differentiate them
-with a 3-point Savitzky-Golay filter, whose end-point estimates overshoot the true
-acceleration by up to about 30 %); planning with this margin keeps the sampled plan
-within the vehicle's limits. Measured: without the acceleration margins 83 % of MPC plans
-passed the check on a synthetic val subset, with them 100 %. The steering margin came
-with the residual-ego-head checkpoint, whose faster references ask for sharper swerves:
-on 120 val windows (seed 1234) 1 - 4 plans per GT / copy row read a steering angle above
-0.5 rad from the waypoints (feasible 95.0 - 98.3 %); planning within 0.45 rad every
-forecast row and 4 of the 6 MPC rows are 100 % feasible (docs/eval_history.md)."""
-PLANNING_FALLBACK_DECEL = 5.0  # [m/s^2] braking of the fallback, within the planning limits
-PLANNING_LATERAL_WEIGHT = 50.0
-"""Weight of the lateral acceleration beyond its soft limit (MPC default 5): with 5, the
-sharper swerves the then 0.8 m margin asked for left 1 - 3 % of MPC plans above the judged
-4.89 m/s^2; with 50 every OSQP plan passed (120 val windows, all occupancy sources). The
-stiffer problems need more iterations: PLANNING_MAX_ITERATIONS."""
-PLANNING_MAX_ITERATIONS = {"osqp": 12, "casadi": 100}
-"""SQP / IPOPT iteration limits (MPC defaults 8 / 60): with the defaults, 2.5 % of the GT-
-occupancy solves of both back ends hit the limit (fallback); with these OSQP none."""
-PLANNING_SAFETY_MARGIN = 0.4
-"""[m] hard clearance beyond the footprint discs (MPC default 0.1): one BEV cell, which
-covers the nearest-neighbour warp's boundary shift (0.28 m). The published box collision
-rasterises agents and the ego box into 0.5 m cells, which inflates both by up to a cell;
-before PLANNING_PROTOCOL_BOX kept that box clear in its own right this margin had to
-absorb it, and was 0.8 m (measured then on 120 synthetic val windows, seed 1234, GT
-occupancy, box collision avg at t, OSQP / CasADi: 0.1 m 8.3 %, 0.5 m 3.9 / 1.9 %, 0.8 m
-1.4 / 0.6 %; 1.0 m: every plan had slack). With the protocol box and the forecast gate,
-18 Dec, the shipped checkpoint, 120 windows per split (box collision avg at t, L2 avg at
-t; forecast / GT rows): 0.8 m: split 1234 0.56 / 0.56 %, 1.19 / 1.25 m; GT 0 / 0 %, 1.09 /
-1.11 m (slack > 0 in 19 % of the forecast plans: a lane between parked trailers, scene 7,
-is narrower than 2 x 1.95 m, and the optimizer, CasADi the better, bought slack down with
-metres of deviation); 0.5 m: 0.56 / 0.56 %, 1.12 / 1.15 m, GT 1.05 / 1.04 m, and on split
-777 one CasADi plan infeasible and a fallback; 0.4 m (adopted): 1234 0.56 / 0.56 %,
-1.11 / 1.13 m, GT 0 / 0 %, 1.04 / 1.04 m; 777 0.83 / 0.83 %, 1.19 / 1.19 m (0.8 m: 0.83 /
-0.83 %, 1.25 / 1.26 m); 4242 1.67 / 1.39 %, 1.21 / 1.22 m, GT 0 / 0 % (0.8 m: 1.67 /
-1.67 %, 1.27 / 1.29 m, GT 0.28 / 0 %); 0.3 m: split 1234 OSQP forecast 1.11 %."""
-PLANNING_CLEARANCE_BUFFER = 0.85
-"""[m] soft clearance beyond the discs (MPC default 0.6; must stay >= the safety margin)."""
-PLANNING_SDF_CLIP = 3.0
-"""[m] saturation of the planner's cost-map SDF (cost-map default 2.0). The hard clearance
-radius (1.149 m) + PLANNING_SAFETY_MARGIN was 1.95 m with the 0.8 m margin of 17 Dec (1.55 m
-now; the soft radius + PLANNING_CLEARANCE_BUFFER is 2.0 m), and the CasADi back end adds
-0.1 m inside its NLP: with the 2.0 m clip free space itself violated that constraint, so every
-CasADi solve carried slack everywhere and chased the spline's ripples (split 1234, GT
-occupancy: L2 +22 % over the learned plan against OSQP's +4 %). The solvers now refuse
-cost maps whose clip does not clear their thresholds (``controllers.problem``); 3.0 m
-costs nothing measurable (bench_costmap: 4.1 vs 4.2 ms median for 6 steps)."""
+PLANNER_YAML = Path(__file__).parent / "configs" / "planner.yaml"
+"""The planner's defaults (PlannerConfig and the MPC's), shipped in the package; the
+repository's ``configs/planner.yaml`` is this file."""
 
-PLANNING_PROTOCOL_BOX = True
-"""Keep the published collision metric's ego box clear as well as the car
-(``MPCConfig.protocol_box``: D more discs, hard clearance only). That box is axis-aligned
-in the current lidar frame, so in a turn it reaches where the car is not: on split 1234
-every remaining box collision of the GT-occupancy rows (3 steps at 1 / 2 / 3 s, 0.83 %)
-was such a step, with the turned car 1.26 - 1.37 m from the agent. Measured on the
-forecasts of the shipped model, 120 windows, box collision avg at t / L2 avg at t
-(OSQP, CasADi): split 1234 GT 0.83 / 0.83 % -> 0 / 0 %, L2 1.07 / 1.10 -> 1.09 / 1.15 m;
-forecast 0.56 / 1.11 % -> 0.83 / 0.83 %, L2 1.41 / 1.51 -> 1.50 / 1.64 m (CasADi fallback
-0 -> 0.83 %); split 777 GT 0 / 0 % both, forecast 1.11 / 1.11 % both, L2 1.24 / 1.24 ->
-1.26 / 1.27 m. The car's own footprint collisions did not rise; the off-road share rose
-by up to 1.4 points in some rows (docs/eval_history.md)."""
+
+@functools.lru_cache(maxsize=1)
+def _planner_yaml() -> dict:
+    from occplan.config import load_yaml
+
+    data = load_yaml(PLANNER_YAML)
+    if set(data) != {"planner", "mpc"}:
+        raise ConfigError(f"{PLANNER_YAML}: expected the sections 'planner' and 'mpc', got "
+                          f"{sorted(data)}")  # fmt: skip
+    return data
+
+
+def load_planner_config(path: str | Path | None = None) -> tuple[PlannerConfig, MPCConfig]:
+    """(PlannerConfig, MPCConfig) from a planner YAML (sections ``planner`` and ``mpc``;
+    None: the shipped defaults, :data:`PLANNER_YAML`). Keys a file leaves out of ``mpc``
+    keep :class:`controllers.MPCConfig`'s; ``planner`` must be complete."""
+    from occplan.config import from_dict, load_yaml
+
+    data = _planner_yaml() if path is None else load_yaml(path)
+    where = str(PLANNER_YAML if path is None else path)
+    missing = {"planner", "mpc"} - set(data)
+    if missing:
+        raise ConfigError(f"{where}: missing section(s) {sorted(missing)}")
+    return (from_dict(PlannerConfig, data["planner"], f"{where}:planner"),
+            from_dict(MPCConfig, data["mpc"], f"{where}:mpc"))  # fmt: skip
+
+
+def default_planner_config() -> PlannerConfig:
+    """The planner's default :class:`PlannerConfig` (``configs/planner.yaml``)."""
+    return load_planner_config()[0]
 
 
 def default_mpc_config() -> MPCConfig:
-    """The MPC configuration the planner uses by default: :class:`controllers.MPCConfig`
-    with the vehicle limits tightened by :data:`PLANNING_LIMIT_MARGINS`, the clearance
-    margins of :data:`PLANNING_SAFETY_MARGIN` / :data:`PLANNING_CLEARANCE_BUFFER`, the
-    lateral weight :data:`PLANNING_LATERAL_WEIGHT`, :data:`PLANNING_MAX_ITERATIONS` and
-    :data:`PLANNING_PROTOCOL_BOX`."""
-    base = MPCConfig()
-    limits = dataclasses.replace(base.limits, **PLANNING_LIMIT_MARGINS)
-    weights = dataclasses.replace(base.weights, lateral=PLANNING_LATERAL_WEIGHT)
-    osqp = dataclasses.replace(base.osqp, max_iterations=PLANNING_MAX_ITERATIONS["osqp"])
-    casadi = dataclasses.replace(base.casadi, max_iterations=PLANNING_MAX_ITERATIONS["casadi"])
-    return dataclasses.replace(base, limits=limits, weights=weights, osqp=osqp, casadi=casadi,
-                               fallback_decel=PLANNING_FALLBACK_DECEL,
-                               safety_margin=PLANNING_SAFETY_MARGIN,
-                               clearance_buffer=PLANNING_CLEARANCE_BUFFER,
-                               protocol_box=PLANNING_PROTOCOL_BOX)
+    """The MPC configuration the planner uses by default (``configs/planner.yaml``):
+    :class:`controllers.MPCConfig` with vehicle limits tightened so that plans judged from
+    their 0.5 s waypoints stay within the vehicle's, one BEV cell of hard clearance, a stiff
+    lateral weight, more solver iterations and the published metric's box kept clear."""
+    return load_planner_config()[1]
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """How the planner turns a forecast into a plan."""
+    """How the planner turns a forecast into a plan. No defaults of its own: the planner's
+    are ``configs/planner.yaml`` (:func:`default_planner_config`); vary them with
+    ``dataclasses.replace(default_planner_config(), ...)``."""
 
-    costmap: CostMapConfig = field(
-        default_factory=lambda: CostMapConfig(sdf_clip=PLANNING_SDF_CLIP))
-    """Cost-map construction (class grouping, grid, time rule; SDF clip PLANNING_SDF_CLIP)."""
-    forecast_gate: ForecastGateConfig = field(default_factory=ForecastGateConfig)
+    costmap: CostMapConfig
+    """Cost-map construction (class grouping, grid, time rule, SDF clip: the clip must
+    clear the MPC's clearance radii, which the MPC checks)."""
+    forecast_gate: ForecastGateConfig
     """Drop forecast obstacles that no object observed in the last two history frames
     could reach (:mod:`occplan.costmap.gating`; the ``forecast`` source only)."""
-    static_world: StaticWorldConfig = field(default_factory=StaticWorldConfig)
+    static_world: StaticWorldConfig
     """Carry the current frame's static classes into the forecast, moved by the world
     model's plan (:mod:`occplan.static_world`)."""
-    mode_margin: float = 1.0
+    mode_margin: float
     """[m] clearance below which a disc is penalised when modes are scored by cost."""
-    mode_offroad_weight: float = 1.0
+    mode_offroad_weight: float
     """[1] weight of the off-road distance of the disc centres in the mode score."""
-    trajectory_rule: str = "arc"
+    trajectory_rule: str
     """How the world model's per-step displacements chain into waypoints: "arc" (each
     displacement is the one into its frame, in that frame: the clean protocol) or "sum"
     (the reference's cumulative sum, for the occworld protocol's parity)."""
@@ -363,7 +326,7 @@ class Planner:
                  lidar2ego: np.ndarray | None = None):  # fmt: skip
         self.forecaster = forecaster
         self.controller = controller
-        self.config = config or PlannerConfig()
+        self.config = config or default_planner_config()
         self.limits = controller.config.limits if controller is not None else VehicleLimits()
         self.footprint = footprint_discs(self.limits)
         self.lidar2ego = lidar2ego_matrix() if lidar2ego is None else np.asarray(lidar2ego)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -114,9 +116,10 @@ def test_masks_of_other_shapes_are_refused():
 
 
 def _planner(gate: ForecastGateConfig | None = None):
-    from occplan.planner import Planner, PlannerConfig
+    from occplan.planner import Planner, default_planner_config
 
-    return Planner(None, None, PlannerConfig(forecast_gate=gate or ForecastGateConfig()))
+    return Planner(None, None, replace(default_planner_config(),
+                                     forecast_gate=gate or ForecastGateConfig()))
 
 
 def test_forecast_cost_maps_drop_a_phantom_and_keep_the_parked_car():

@@ -34,7 +34,6 @@ from controllers.problem import (
     STATUS_TIME_LIMIT,
     MPCWeights,
 )
-from occplan.config import load_config
 from occplan.constants import (
     CAR,
     DRIVEABLE_SURFACE,
@@ -117,10 +116,6 @@ def controllers():
 @pytest.fixture(scope="module")
 def free_maps():
     return make_maps()
-
-
-def test_yaml_defaults_equal_dataclass():
-    assert load_config(MPCConfig, "configs/mpc.yaml") == MPCConfig()
 
 
 def test_config_validation():

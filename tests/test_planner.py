@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -9,9 +11,9 @@ import torch
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.planner import (
     Planner,
-    PlannerConfig,
     constant_velocity_lidar,
     default_mpc_config,
+    default_planner_config,
     make_controller,
 )
 
@@ -85,7 +87,7 @@ def test_cv_helper_and_trajectory_rule():
     disp[-1] = [0.1, 2.0]
     np.testing.assert_allclose(constant_velocity_lidar(disp)[-1], [0.6, 12.0])
     with pytest.raises(ConfigError, match="trajectory_rule"):
-        PlannerConfig(trajectory_rule="rotate")
+        replace(default_planner_config(), trajectory_rule="rotate")
 
 
 @pytest.mark.parametrize("rule", ["arc", "sum"])
@@ -94,7 +96,7 @@ def test_learned_modes_chain_the_forecast_displacements_by_the_rule(planner, sam
     (the occworld protocol's evaluation uses "sum", the reference's)."""
     from occplan.geometry import chain_displacements
 
-    p = Planner(planner.forecaster, None, PlannerConfig(trajectory_rule=rule))
+    p = Planner(planner.forecaster, None, replace(default_planner_config(), trajectory_rule=rule))
     cmd = np.asarray(sample.history_command, dtype=np.float32)
     _, modes = p.forecast(sample.history_occ, sample.history_disp, cmd)
     out = p.forecaster.forecast(torch.from_numpy(sample.history_occ)[None],
@@ -135,7 +137,8 @@ def test_forecast_smeared_over_the_ego_does_not_block_the_start():
     from occplan.costmap.gating import ForecastGateConfig
 
     # without the gate: no observed object could reach the ego, so it would drop the smear
-    ungated = PlannerConfig(forecast_gate=ForecastGateConfig(enabled=False))
+    ungated = replace(default_planner_config(),
+                      forecast_gate=ForecastGateConfig(enabled=False))
     planner = Planner(None, make_controller("osqp", untimed(default_mpc_config())), ungated)
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()

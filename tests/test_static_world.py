@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from occplan.config import from_dict
+from occplan.config import from_dict, to_dict
 from occplan.constants import (
     BARRIER,
     CAR,
@@ -17,7 +19,13 @@ from occplan.constants import (
     VOXEL_SIZE,
 )
 from occplan.errors import ConfigError, DataError
-from occplan.planner import Planner, PlannerConfig, history_commands, poses_from_waypoints
+from occplan.planner import (
+    Planner,
+    PlannerConfig,
+    default_planner_config,
+    history_commands,
+    poses_from_waypoints,
+)
 from occplan.static_world import (
     STATIC_CLASSES,
     STATIC_GROUND_CLASSES,
@@ -90,7 +98,8 @@ def test_classes_are_configurable_and_validated():
         StaticWorldConfig(classes=(FREE,))
     with pytest.raises(ConfigError, match="StaticWorldConfig.classes"):
         StaticWorldConfig(classes=(BARRIER, BARRIER))
-    cfg = from_dict(PlannerConfig, {"static_world": {"enabled": False}}, "planner")
+    data = to_dict(default_planner_config()) | {"static_world": {"enabled": False}}
+    cfg = from_dict(PlannerConfig, data, "planner")
     assert cfg.static_world == StaticWorldConfig(enabled=False)
 
 
@@ -130,7 +139,8 @@ def test_planner_forecast_is_the_decoded_one_with_the_static_world(micro_checkpo
 
     s = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
     on = Planner.from_pretrained(micro_checkpoint, controller="none")
-    off = Planner(on.forecaster, None, PlannerConfig(static_world=StaticWorldConfig(False)))
+    off = Planner(on.forecaster, None,
+                  replace(default_planner_config(), static_world=StaticWorldConfig(False)))
     cmd = history_commands(s.command, s.history_command)
     occ_hist, disp = np.asarray(s.history_occ), np.asarray(s.history_disp)
     decoded, modes, mode = on.decoded_forecast(occ_hist, disp, cmd)

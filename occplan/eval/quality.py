@@ -55,6 +55,10 @@ from scipy.signal import savgol_filter
 
 from occplan.constants import (
     EGO_LENGTH,
+    EGO_MAX_ACCEL,
+    EGO_MAX_STEER,
+    EGO_MAX_STEER_RATE,
+    EGO_MIN_ACCEL,
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WHEELBASE,
     EGO_WIDTH,
@@ -71,13 +75,14 @@ MIN_STEP_M = 1e-3  # [m] displacement below which the path heading is held (stan
 
 @dataclasses.dataclass(frozen=True)
 class FeasibilityLimits:
-    """Kinematic bicycle-model bounds (nuScenes Renault Zoe sized car)."""
+    """Kinematic bicycle-model bounds: the vehicle's (``occplan.constants``, the same the
+    MPC's :class:`controllers.VehicleLimits` default to), the lateral bound nuPlan's."""
 
     wheelbase_m: float = EGO_WHEELBASE  # [m]
-    max_abs_steer_rad: float = 0.5  # [rad] front-wheel angle
-    max_abs_steer_rate_radps: float = 0.6  # [rad/s]
-    min_accel_mps2: float = -6.0  # [m/s^2] longitudinal (braking)
-    max_accel_mps2: float = 2.5  # [m/s^2] longitudinal
+    max_abs_steer_rad: float = EGO_MAX_STEER  # [rad] front-wheel angle
+    max_abs_steer_rate_radps: float = EGO_MAX_STEER_RATE  # [rad/s]
+    min_accel_mps2: float = EGO_MIN_ACCEL  # [m/s^2] longitudinal (braking)
+    max_accel_mps2: float = EGO_MAX_ACCEL  # [m/s^2] longitudinal
     max_abs_lat_accel_mps2: float = 4.89  # [m/s^2]
     min_speed_for_steer_mps: float = 1.0  # [m/s] below: curvature undefined, steer not judged
 

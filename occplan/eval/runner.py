@@ -51,6 +51,7 @@ from occplan.planner import (
     PlanResult,
     constant_velocity_lidar,
     default_mpc_config,
+    default_planner_config,
     make_controller,
     resolve_checkpoint,
 )
@@ -126,15 +127,15 @@ def settings_from_dict(data: dict, where: str) -> EvalSettings:
 
 
 def configs_of(settings: EvalSettings):
-    """(PlannerConfig, MPCConfig) of an evaluation: the planner's defaults, the protocol's
-    trajectory rule, the MPC bounded by iterations only (no wall-clock limit, so a table
-    does not change with the machine's load), then the settings' overrides (ConfigError
-    naming the bad key)."""
+    """(PlannerConfig, MPCConfig) of an evaluation: the planner's defaults
+    (``configs/planner.yaml``), the protocol's trajectory rule, the MPC bounded by
+    iterations only (no wall-clock limit, so a table does not change with the machine's
+    load), then the settings' overrides (ConfigError naming the bad key)."""
     from controllers import MPCConfig, without_time_limits
     from occplan.config import from_dict
 
     rule = {"trajectory_rule": protocol_trajectory_rule(settings.protocol)}  # overridable
-    pcfg = _merge(to_dict(PlannerConfig()) | rule, settings.planner_overrides)
+    pcfg = _merge(to_dict(default_planner_config()) | rule, settings.planner_overrides)
     mcfg = _merge(to_dict(without_time_limits(default_mpc_config())), settings.mpc_overrides)
     return from_dict(PlannerConfig, pcfg, "planner"), from_dict(MPCConfig, mcfg, "mpc")
 

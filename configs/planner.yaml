@@ -1,0 +1,1 @@
+../occplan/configs/planner.yaml
