@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from occplan.constants import FREE, GRID_SHAPE, NUM_FUTURE
-from occplan.eval.occupancy import OccupancyMetricAccumulator
-from occplan.eval.planning import PlanningMetricAccumulator
+from occplan.metrics.occupancy import OccupancyMetricAccumulator
+from occplan.metrics.planning import PlanningMetricAccumulator
 
 PLANNING_TARGET_MS = 2.0
 OCCUPANCY_TARGET_MS = 20.0

@@ -45,7 +45,7 @@ from occplan.data.synthetic import SynthConfig, TrafficConfig, generate_scene, r
 from occplan.data.synthetic.generate import SPLIT_IDS, build_layout, write_scene
 from occplan.data.synthetic.sim import ExpertCheckError, simulate
 from occplan.data.types import warp_occupancy
-from occplan.eval.occupancy import confusion_matrices, iou_from_confusion
+from occplan.metrics.occupancy import confusion_matrices, iou_from_confusion
 
 
 def bench_speed(scenes: int, frames: int, repeats: int, seed: int, kinds: tuple[str, ...]) -> None:

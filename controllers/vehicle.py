@@ -199,7 +199,7 @@ def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
     radius 1.149 m, offsets (0.024, 1.385, 2.746) m.
 
     ``protocol_box`` adds D discs (hard clearance only, ``soft`` 0) covering the ego
-    box of the published collision metric (``occplan.eval.planning``): the same
+    box of the published collision metric (``occplan.metrics.planning``): the same
     ``length x width``, centred ``METRIC_EGO_BOX_OFFSET`` (0.5 m) ahead of the lidar
     waypoint along the planning frame's x axis and never turned with the heading
     (the current lidar frame's forward axis is the planning frame's x). The lidar

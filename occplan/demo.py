@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from occplan.data.synthetic import generate_dataset
-from occplan.eval.plots import write_eval_plots
-from occplan.eval.render import render_results_sample
 from occplan.eval.runner import EvalSettings, evaluate
+from occplan.viz.plots import write_eval_plots
+from occplan.viz.render import render_results_sample
 
 DEMO_SEED = 1234
 """Synthetic val seed of the demo split (the shipped model trained on other seeds)."""

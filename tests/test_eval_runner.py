@@ -14,8 +14,8 @@ from occplan.data.dataset import WindowDataset
 from occplan.data.types import warp_occupancy
 from occplan.errors import DataError
 from occplan.eval.records import read_record, record_path
-from occplan.eval.results import EvalResults
 from occplan.eval.runner import EvalSettings, evaluate
+from occplan.metrics.results import EvalResults
 from occplan.planner import Planner, history_commands, poses_from_waypoints
 
 from .planner_fixtures import UNTIMED_MPC, write_micro_checkpoint
@@ -80,7 +80,7 @@ def test_rows_and_files(reference_run):
     assert len(lines) == N and {"learned", "osqp/gt"} <= json.loads(lines[0])["rows"].keys()
     assert "L2 at t (m) 1s" in (out / "table.md").read_text()
     assert results.metadata["machine"]["cpu"]  # latencies name their machine
-    # every other row paired with the learned plan over the same windows (test_eval_paired)
+    # every other row paired with the learned plan over the same windows (test_metrics_paired)
     paired = results.metadata["paired_vs_learned"]
     assert list(paired) == ["osqp/forecast", "osqp/gt", "cv", "gt"]
     assert paired["gt"]["l2_change_pct"] == pytest.approx(-100.0)
@@ -173,8 +173,8 @@ def test_cli_planner_config_reaches_the_planner(synthetic_data, micro_checkpoint
                                                 capsys):  # fmt: skip
     """--planner-config: a bad key fails before any output with one line naming it; a good one
     is recorded in the settings and turns the forecast gate off in the evaluator's planners."""
-    from occplan.eval.render import load_settings
     from occplan.eval.runner import SampleEvaluator
+    from occplan.viz.render import load_settings
 
     base = ["eval", "--data-root", str(synthetic_data.data_root), "--infos",
             str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),
@@ -212,7 +212,7 @@ def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp
 
     import yaml
 
-    from occplan.eval.results import EvalResults
+    from occplan.metrics.results import EvalResults
 
     _, ref = reference_run
     out = tmp_path / "ddp"
@@ -386,7 +386,7 @@ def test_eval_compare_pairs_two_runs_window_by_window(settings, reference_run, s
     import dataclasses
     import shutil
 
-    from occplan.eval.planning import l2_per_step
+    from occplan.metrics.planning import l2_per_step
 
     ref_out, _ = reference_run
     same = tmp_path / "same"

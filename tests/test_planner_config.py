@@ -9,8 +9,8 @@ import pytest
 
 from controllers import MPCConfig, VehicleLimits, without_time_limits
 from occplan.errors import ConfigError
-from occplan.eval.quality import FeasibilityLimits
 from occplan.eval.runner import EvalSettings, configs_of
+from occplan.metrics.quality import FeasibilityLimits
 from occplan.planner import (
     PLANNER_YAML,
     Planner,

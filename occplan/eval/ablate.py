@@ -28,8 +28,8 @@ from pathlib import Path
 from occplan.atomic import atomic_write_text
 from occplan.config import load_yaml
 from occplan.errors import ConfigError
-from occplan.eval.results import EvalResults
 from occplan.eval.runner import EvalSettings, evaluate
+from occplan.metrics.results import EvalResults
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 VARIANT_KEYS = {"name", "mpc", "planner"} | {
@@ -90,12 +90,12 @@ def run_ablation(grid_path: str | Path, data_root: str, infos: str, out_dir: str
                              row.counts)  # fmt: skip
     combined.to_json(out_dir / "ablation.json")
     atomic_write_text(out_dir / "ablation.md", combined.to_markdown())
-    from occplan.eval.plots import scatter_rows
     from occplan.viz import plot_l2_vs_collision
+    from occplan.viz.plots import scatter_rows
 
     rows = [r for r in scatter_rows(combined) if not r["variant"].endswith(("cv", "gt"))]
     if rows:
-        from occplan.eval.plots import COL_KEY, L2_KEY
+        from occplan.viz.plots import COL_KEY, L2_KEY
 
         plot_l2_vs_collision(rows, out_dir / "l2_vs_collision.png", L2_KEY, COL_KEY)
     return combined

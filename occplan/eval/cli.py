@@ -117,7 +117,7 @@ def cmd_eval(args) -> int:
     if results is None:  # a non-zero torchrun rank
         return 0
     if args.plots:
-        from occplan.eval.plots import write_eval_plots
+        from occplan.viz.plots import write_eval_plots
 
         write_eval_plots(results, Path(args.out) / "plots")
     print_summary(results)
@@ -143,7 +143,7 @@ def cmd_eval_merge(args) -> int:
 
     results = merge_results(args.results, args.out)
     if args.plots:
-        from occplan.eval.plots import write_eval_plots
+        from occplan.viz.plots import write_eval_plots
 
         write_eval_plots(results, Path(args.out) / "plots")
     print(f"{results.metadata['samples']} windows from {len(args.results)} evaluations")

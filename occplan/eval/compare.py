@@ -3,7 +3,7 @@
 The question behind every checkpoint or planner change: is the candidate's row better
 than the base's on the same windows? Both sides are pooled as ``occplan eval-merge``
 pools (:func:`occplan.eval.merge.pool_runs`: records re-scored on their own splits),
-and every row the two sides share is compared with :func:`occplan.eval.paired.
+and every row the two sides share is compared with :func:`occplan.metrics.paired.
 paired_change`, the base's row as the reference: the candidate's L2 and box-collision
 change in %, with the 95 % scene-bootstrap interval. Pairing by window removes most of
 the between-window spread (both plans see the same scene), so the intervals are much
@@ -20,8 +20,8 @@ from pathlib import Path
 from occplan.atomic import atomic_write_text
 from occplan.errors import DataError
 from occplan.eval.merge import pool_runs, split_of
-from occplan.eval.paired import paired_change, paired_markdown
-from occplan.eval.results import _json_safe
+from occplan.metrics.paired import paired_change, paired_markdown
+from occplan.metrics.results import _json_safe
 
 
 def compare_runs(base_dirs: list[str | Path], candidate_dirs: list[str | Path],

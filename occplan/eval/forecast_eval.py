@@ -1,7 +1,7 @@
 """``occplan eval-forecast``: occupancy forecast mIoU / IoU beside Copy & Paste.
 
 The world model forecasts the six future frames of every window from its five
-history frames; the published protocol (``occplan.eval.occupancy``) scores them
+history frames; the published protocol (``occplan.metrics.occupancy``) scores them
 against the GT frames, each in its own ego frame, at 1 / 2 / 3 s, in both the
 parity and the default convention. Copy & Paste (the current frame repeated) is
 scored on the same windows: the baseline a world model must beat. Beside them:
@@ -24,8 +24,8 @@ import numpy as np
 from occplan.atomic import atomic_write_text
 from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
 from occplan.data.types import warp_occupancy
-from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
-from occplan.eval.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
+from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
+from occplan.metrics.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
 
 ROWS = ("world model", "world model, decoded only", "current frame moved by the plan",
         "copy & paste")

@@ -18,7 +18,6 @@ from pathlib import Path
 from occplan.atomic import atomic_write_text
 from occplan.errors import DataError
 from occplan.eval.records import read_record
-from occplan.eval.results import EvalResults
 from occplan.eval.runner import (
     EvalSettings,
     RowScorerSet,
@@ -27,6 +26,7 @@ from occplan.eval.runner import (
     settings_from_dict,
 )
 from occplan.eval.scoring import summarize, table_markdown
+from occplan.metrics.results import EvalResults
 
 SPLIT_FIELDS: tuple[str, ...] = ("data_root", "infos", "max_samples")
 """The settings allowed to differ between the merged runs."""

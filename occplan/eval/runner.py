@@ -300,7 +300,7 @@ def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: in
 
     Under ``torchrun`` (WORLD_SIZE > 1 in the environment) each rank evaluates its
     shard and rank 0 merges and writes; ``workers`` > 1 runs that many local
-    processes instead. Returns the :class:`occplan.eval.results.EvalResults`.
+    processes instead. Returns the :class:`occplan.metrics.results.EvalResults`.
     """
     results_dir = Path(results_dir)
     preflight(settings)

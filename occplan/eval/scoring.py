@@ -1,8 +1,8 @@
 """Score evaluation records: the published metrics plus occplan's quality metrics per row.
 
 A :class:`RowScorer` holds, for one row, the streaming accumulators of
-:mod:`occplan.eval.planning` (published L2 / box collision) and
-:mod:`occplan.eval.quality` (footprint collision and off-road against the GT
+:mod:`occplan.metrics.planning` (published L2 / box collision) and
+:mod:`occplan.metrics.quality` (footprint collision and off-road against the GT
 future occupancy warped into the current frame, feasibility, comfort,
 progress), plus the solver outcomes of MPC rows. Scorers of disjoint shards
 merge exactly.
@@ -13,12 +13,12 @@ from __future__ import annotations
 import numpy as np
 
 from occplan.costmap import CostMapConfig, build_costmaps
-from occplan.eval.paired import SampleScore, paired_markdown, paired_vs_reference
-from occplan.eval.planning import PlanningMetricAccumulator
-from occplan.eval.quality import QualityAccumulator
 from occplan.eval.records import RowRecord
-from occplan.eval.results import AVG, EvalResults, at_t
 from occplan.machine import describe_machine
+from occplan.metrics.paired import SampleScore, paired_markdown, paired_vs_reference
+from occplan.metrics.planning import PlanningMetricAccumulator
+from occplan.metrics.quality import QualityAccumulator
+from occplan.metrics.results import AVG, EvalResults, at_t
 
 GT_MAP_CONFIG = CostMapConfig()
 """GT obstacle / drivable masks for the quality metrics: the default class grouping."""
@@ -29,7 +29,7 @@ class RowScorer:
         self.name = name
         self.planning = PlanningMetricAccumulator()
         self.quality = QualityAccumulator()
-        self.scores: list[SampleScore] = []  # per scored window, for occplan.eval.paired
+        self.scores: list[SampleScore] = []  # per scored window, for occplan.metrics.paired
         self.solve_times: list[float] = []
         self.limit_hits = 0
         self.slack_positive = 0

@@ -16,7 +16,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from occplan.errors import ConfigError
-from occplan.eval.occupancy import OccupancyMetricAccumulator
+from occplan.metrics.occupancy import OccupancyMetricAccumulator
 from worldmodel.tokenizer import SceneTokenizer
 from worldmodel.train.config import TokenizerStageConfig
 from worldmodel.train.distributed import DistContext

@@ -33,8 +33,8 @@ from torch.utils.data import Dataset
 from occplan.constants import NUM_FUTURE
 from occplan.data.formats import labels_path, load_labels
 from occplan.errors import DataError
-from occplan.eval.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.geometry import chain_displacements, invert_se3, pose_matrix
+from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from worldmodel.train.config import WorldModelStageConfig
 from worldmodel.train.distributed import DistContext
 from worldmodel.train.losses import worldmodel_loss

@@ -66,9 +66,9 @@ from occplan.constants import (
     NUM_FUTURE,
 )
 from occplan.errors import DataError
-from occplan.eval.planning import validate_trajectory
-from occplan.eval.results import at_t, avg_up_to_t, expand
 from occplan.geometry import lidar2ego_matrix
+from occplan.metrics.planning import validate_trajectory
+from occplan.metrics.results import at_t, avg_up_to_t, expand
 
 MIN_STEP_M = 1e-3  # [m] displacement below which the path heading is held (standing still)
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from occplan.errors import DataError
-from occplan.eval import planning as P
+from occplan.metrics import planning as P
 
 GOLDEN = Path(__file__).parent / "data" / "planning_reference_golden.npz"
 S = 200  # published grid: 200 x 200 cells of 0.5 m

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from occplan.eval.results import EvalResults
+from occplan.metrics.results import EvalResults
 
 L2_KEY = "plan.l2_at_t.avg"
 COL_KEY = "plan.col_box_at_t.avg"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from occplan.errors import DataError
-from occplan.eval import occupancy as O
+from occplan.metrics import occupancy as O
 
 GOLDEN = Path(__file__).parent / "data" / "occupancy_reference_golden.npz"
 

@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from occplan.errors import DataError
-from occplan.eval.results import markdown_table
+from occplan.metrics.results import markdown_table
 
 REFERENCE_ROW = "learned"
 """The row every other row is compared with."""

@@ -9,7 +9,7 @@ from shapely.geometry import Point, Polygon
 
 from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 from occplan.errors import DataError
-from occplan.eval import quality as Q
+from occplan.metrics import quality as Q
 
 ORIGIN, RES, GRID = (-40.0, -40.0), 0.4, (200, 200)
 MOUNT = 0.943713  # lidar origin ahead of the rear axle [m] (nuScenes LIDAR_TOP)

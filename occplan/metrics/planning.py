@@ -57,7 +57,7 @@ from occplan.constants import (
     NUM_FUTURE,
 )
 from occplan.errors import DataError
-from occplan.eval.results import at_t, avg_up_to_t, expand
+from occplan.metrics.results import at_t, avg_up_to_t, expand
 
 FIXED_SHIFT = 16  # OpenCV's XY_SHIFT: bits of the fixed-point x in the scan-line fill
 NUM_LIDARSEG_CATEGORIES = 32  # nuScenes lidarseg list ('noise', 'animal', ...)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from occplan.errors import DataError
-from occplan.eval import results as R
+from occplan.metrics import results as R
 
 
 def test_conventions_from_per_step_values():

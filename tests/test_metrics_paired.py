@@ -1,4 +1,4 @@
-"""Paired change against the learned plan with a scene bootstrap (occplan.eval.paired)."""
+"""Paired change against the learned plan with a scene bootstrap (occplan.metrics.paired)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from occplan.errors import DataError
-from occplan.eval.paired import (
+from occplan.metrics.paired import (
     BOOTSTRAP_DRAWS,
     BOOTSTRAP_SEED,
     SampleScore,

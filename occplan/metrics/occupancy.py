@@ -28,7 +28,7 @@ import numpy as np
 
 from occplan.constants import FREE, NUM_CLASSES, NUM_FUTURE, NUM_SEMANTIC_CLASSES
 from occplan.errors import DataError
-from occplan.eval.results import at_frames, expand
+from occplan.metrics.results import at_frames, expand
 
 
 def _check_labels(name: str, arr: Any, shape: tuple[int, ...] | None) -> np.ndarray:
