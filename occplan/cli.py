@@ -38,12 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     worldmodel_cli.register(sub)
     from occplan import demo
-    from occplan.eval import ablate
     from occplan.eval import cli as eval_cli
     from occplan.viz import render
 
     eval_cli.register(sub)
-    ablate.register(sub)
+    eval_cli.register_ablate(sub)
     render.register(sub)
     demo.register(sub)
     return parser

@@ -59,18 +59,17 @@ from occplan.constants import (
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
-from occplan.errors import CheckpointError, ConfigError, DataError
+from occplan.errors import ConfigError, DataError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.static_world import StaticWorldConfig, carry_static_world
 from worldmodel import Forecaster, load_checkpoint
+from worldmodel.checkpoint import resolve_checkpoint
 
 OccupancySource = Literal["forecast", "gt", "copy"]
 OCCUPANCY_SOURCES: tuple[str, ...] = ("forecast", "gt", "copy")
 CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
 LEARNED = "none"
 """Key of the learned plan (no MPC) in :meth:`Planner.plan_sources`' results."""
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
-CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
 
 PLANNER_YAML = Path(__file__).parent / "configs" / "planner.yaml"
 """The planner's defaults (PlannerConfig and the MPC's), shipped in the package; the
@@ -626,17 +625,3 @@ def make_controller(name: str, mpc_config: MPCConfig | None = None):
     if name not in CONTROLLERS:
         raise DataError(f"controller: {name!r} is not one of {CONTROLLERS}")
     return build_controller(mpc_config or default_mpc_config(), backend=name)
-
-
-def resolve_checkpoint(name_or_path: str | Path) -> Path:
-    """A shipped checkpoint name (``occplan/checkpoints/<name>.*``) or a path -> existing path."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return path
-    for suffix in ("", *CHECKPOINT_SUFFIXES):
-        candidate = CHECKPOINT_DIR / f"{name_or_path}{suffix}"
-        if candidate.is_file():
-            return candidate
-    shipped = sorted(p.stem for p in CHECKPOINT_DIR.glob("*") if p.suffix in CHECKPOINT_SUFFIXES)
-    raise CheckpointError(f"checkpoint {str(name_or_path)!r} not found (not a file, and not a "
-                          f"shipped name; shipped: {shipped or 'none'})")  # fmt: skip

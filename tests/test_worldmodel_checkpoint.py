@@ -145,8 +145,8 @@ def test_cli_convert_checkpoint(tmp_path, capsys):
 
 
 def test_shipped_checkpoint_is_tiny_yaml_and_can_predict_every_class():
-    from occplan.planner import resolve_checkpoint
     from worldmodel import load_occworld_config
+    from worldmodel.checkpoint import resolve_checkpoint
 
     model, config, extra = load_checkpoint(resolve_checkpoint("occworld-tiny-synth"))
     assert config == load_occworld_config(ROOT / "configs/worldmodel/tiny.yaml")

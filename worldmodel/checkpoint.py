@@ -12,6 +12,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
+import occplan
 from occplan.atomic import atomic_path
 from occplan.errors import CheckpointError, ConfigError
 from worldmodel.config import OccWorldConfig, config_from_dict, config_to_dict
@@ -20,6 +21,9 @@ from worldmodel.model import OccWorld, build_occworld
 CHECKPOINT_FORMAT = "occplan.worldmodel"
 CHECKPOINT_VERSION = "1"
 MAX_LISTED_KEYS = 8  # keys named in an error message
+CHECKPOINT_DIR = Path(occplan.__file__).parent / "checkpoints"
+"""The shipped checkpoints (package data of ``occplan``), found by name."""
+CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth")
 
 
 def save_checkpoint(path: str | os.PathLike, model: OccWorld, config: OccWorldConfig,
@@ -104,3 +108,17 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     check_state_dict(state, model, str(path))
     model.load_state_dict(state, strict=True)
     return model.to(map_location).eval(), config, extra
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A shipped checkpoint name (``occplan/checkpoints/<name>.*``) or a path -> existing path."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    for suffix in ("", *CHECKPOINT_SUFFIXES):
+        candidate = CHECKPOINT_DIR / f"{name_or_path}{suffix}"
+        if candidate.is_file():
+            return candidate
+    shipped = sorted(p.stem for p in CHECKPOINT_DIR.glob("*") if p.suffix in CHECKPOINT_SUFFIXES)
+    raise CheckpointError(f"checkpoint {str(name_or_path)!r} not found (not a file, and not a "
+                          f"shipped name; shipped: {shipped or 'none'})")  # fmt: skip

@@ -16,7 +16,8 @@ A grid file (``configs/ablations/*.yaml``)::
 
 Each variant is evaluated into ``OUT/<name>/`` (resumable like ``occplan eval``);
 the combined table ``OUT/ablation.md`` / ``ablation.json`` has one row per
-(variant, row) and ``OUT/l2_vs_collision.png`` plots every variant's rows.
+(variant, row); ``occplan ablate`` also plots every variant's rows into
+``OUT/l2_vs_collision.png``.
 """
 
 from __future__ import annotations
@@ -90,38 +91,6 @@ def run_ablation(grid_path: str | Path, data_root: str, infos: str, out_dir: str
                              row.counts)  # fmt: skip
     combined.to_json(out_dir / "ablation.json")
     atomic_write_text(out_dir / "ablation.md", combined.to_markdown())
-    from occplan.viz import plot_l2_vs_collision
-    from occplan.viz.plots import scatter_rows
-
-    rows = [r for r in scatter_rows(combined) if not r["variant"].endswith(("cv", "gt"))]
-    if rows:
-        from occplan.viz.plots import COL_KEY, L2_KEY
-
-        plot_l2_vs_collision(rows, out_dir / "l2_vs_collision.png", L2_KEY, COL_KEY)
     return combined
 
 
-def register(sub) -> None:
-    from occplan.eval.cli import add_data_args
-
-    p = sub.add_parser("ablate", help="run an ablation grid through the evaluation")
-    p.add_argument("--grid", required=True, help="grid YAML (configs/ablations/*.yaml)")
-    add_data_args(p)
-    p.add_argument("--out", required=True, help="output directory (one sub-directory a variant)")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes")
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args) -> int:
-    import torch
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    combined = run_ablation(args.grid, args.data_root, args.infos, args.out, args.workers,
-                            checkpoint=args.checkpoint, protocol=args.protocol,
-                            max_samples=args.max_samples)  # fmt: skip
-    from occplan.eval.cli import SUMMARY_FAMILIES
-
-    print(combined.to_markdown(families=SUMMARY_FAMILIES))
-    print(f"wrote {Path(args.out) / 'ablation.md'}, ablation.json, l2_vs_collision.png")
-    return 0

@@ -90,6 +90,35 @@ def register(sub) -> None:
     c.set_defaults(func=cmd_eval_compare)
 
 
+def register_ablate(sub) -> None:
+    p = sub.add_parser("ablate", help="run an ablation grid through the evaluation")
+    p.add_argument("--grid", required=True, help="grid YAML (configs/ablations/*.yaml)")
+    add_data_args(p)
+    p.add_argument("--out", required=True, help="output directory (one sub-directory a variant)")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.set_defaults(func=cmd_ablate)
+
+
+def cmd_ablate(args) -> int:
+    import torch
+
+    from occplan.eval.ablate import run_ablation
+    from occplan.viz import plot_l2_vs_collision
+    from occplan.viz.plots import COL_KEY, L2_KEY, scatter_rows
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    combined = run_ablation(args.grid, args.data_root, args.infos, args.out, args.workers,
+                            checkpoint=args.checkpoint, protocol=args.protocol,
+                            max_samples=args.max_samples)  # fmt: skip
+    rows = [r for r in scatter_rows(combined) if not r["variant"].endswith(("cv", "gt"))]
+    if rows:
+        plot_l2_vs_collision(rows, Path(args.out) / "l2_vs_collision.png", L2_KEY, COL_KEY)
+    print(combined.to_markdown(families=SUMMARY_FAMILIES))
+    print(f"wrote {Path(args.out) / 'ablation.md'}, ablation.json, l2_vs_collision.png")
+    return 0
+
+
 def settings_from_args(args):
     from occplan.config import load_yaml
     from occplan.eval.runner import EvalSettings

@@ -44,9 +44,9 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
         Planner,
         history_commands,
         poses_from_waypoints,
-        resolve_checkpoint,
     )
     from worldmodel import Forecaster, load_checkpoint
+    from worldmodel.checkpoint import resolve_checkpoint
 
     dataset = WindowDataset(data_root, infos, protocol=protocol, load_future_occ=True)
     model, _, _ = load_checkpoint(resolve_checkpoint(checkpoint), map_location=device)

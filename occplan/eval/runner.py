@@ -53,8 +53,8 @@ from occplan.planner import (
     default_mpc_config,
     default_planner_config,
     make_controller,
-    resolve_checkpoint,
 )
+from worldmodel.checkpoint import resolve_checkpoint
 
 MPC_BACKENDS: tuple[str, ...] = ("osqp", "casadi")
 ROW_CONTROLLERS: tuple[str, ...] = ("learned", *MPC_BACKENDS)
