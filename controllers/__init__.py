@@ -17,6 +17,7 @@ from controllers.problem import (
     MPCResult,
     MPCWeights,
     OSQPOptions,
+    SolverStatus,
     evaluate_cost,
     without_time_limits,
 )
@@ -58,7 +59,8 @@ def build_controller(config: MPCConfig, backend: str = "osqp"):
 
 __all__ = [
     "BACKENDS", "CasadiOptions", "Footprint", "MPCConfig", "MPCResult", "MPCWeights",
-    "OSQPOptions", "VehicleLimits", "VehicleState", "build_controller", "estimate_initial_state",
+    "OSQPOptions", "SolverStatus", "VehicleLimits", "VehicleState", "build_controller",
+    "estimate_initial_state",
     "evaluate_cost", "footprint_discs", "lidar_waypoints_to_rear_axle", "limit_violation",
     "rear_axle_to_lidar_waypoints", "saturate_controls", "simulate", "without_time_limits",
 ]  # fmt: skip

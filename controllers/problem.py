@@ -30,6 +30,7 @@ returned plan with the bilinear cost-map lookup, so their numbers compare.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -75,12 +76,32 @@ SHIFTS = (-3.0, -1.5, 1.5, 3.0)
 SHIFT_RAMP = 1.0
 # CasadiOptions.compile values.
 COMPILE_MODES = ("auto", "never")
-# Status strings of MPCResult.
-STATUS_SOLVED = "solved"
-STATUS_MAX_ITERATIONS = "max_iterations"
-STATUS_TIME_LIMIT = "time_limit"
-STATUS_SOLVER_ERROR = "solver_error"
-STATUS_INFEASIBLE_START = "infeasible_start"
+
+
+class SolverStatus(str, enum.Enum):
+    """How a solve ended (``MPCResult.status``). A ``str`` enum: it compares equal to, and
+    is written to JSON as, its value (``"solved"``, ...)."""
+
+    SOLVED = "solved"
+    """converged (or no significant change left); the only status with ``success``"""
+    MAX_ITERATIONS = "max_iterations"
+    """the iteration limit ended the solve"""
+    TIME_LIMIT = "time_limit"
+    """the wall-clock limit ended the solve"""
+    SOLVER_ERROR = "solver_error"
+    """the QP / NLP solver failed"""
+    INFEASIBLE_START = "infeasible_start"
+    """the initial state violates a hard limit: nothing was solved"""
+
+    def __str__(self) -> str:
+        return self.value
+
+
+STATUS_SOLVED = SolverStatus.SOLVED
+STATUS_MAX_ITERATIONS = SolverStatus.MAX_ITERATIONS
+STATUS_TIME_LIMIT = SolverStatus.TIME_LIMIT
+STATUS_SOLVER_ERROR = SolverStatus.SOLVER_ERROR
+STATUS_INFEASIBLE_START = SolverStatus.INFEASIBLE_START
 # Fallback names of MPCResult.
 FALLBACK_LAST_ITERATE = "last_feasible_iterate"
 FALLBACK_LAST_ITERATE_IN_CONFLICT = "last_iterate_in_conflict"
@@ -229,8 +250,7 @@ class MPCConfig:
 class MPCResult:
     """A plan in the planning ego frame (rear axle); never contains a NaN.
 
-    status: one of ``solved``, ``max_iterations``, ``time_limit``, ``solver_error``,
-    ``infeasible_start``; success: status == solved; states (N+1, 5)
+    status: a :class:`SolverStatus`; success: status == solved; states (N+1, 5)
     ``(x, y, yaw, v, steer)``; controls (N, 2) ``(accel, steer_rate)``; waypoints
     (6, 3) ``(x, y, yaw)`` at 0.5 .. 3.0 s; cost_terms: name -> value (see
     :mod:`controllers.problem`); iterations: SQP iterations / IPOPT iterations;
@@ -239,7 +259,7 @@ class MPCResult:
     the returned plan; fallback: None or the name of the fallback used.
     """
 
-    status: str
+    status: SolverStatus
     success: bool
     states: np.ndarray
     controls: np.ndarray
@@ -453,7 +473,7 @@ def initial_start_blocked(problem: Problem) -> bool:
     return bool(np.min(problem._lookup.values(centers)[:, 0]) < 0.0)
 
 
-def _fallback_plan(problem: Problem, status: str,
+def _fallback_plan(problem: Problem, status: SolverStatus,
                    iterate: tuple[np.ndarray, np.ndarray] | None
                    ) -> tuple[np.ndarray, np.ndarray, str]:  # fmt: skip
     """The documented fallback order for a result that is not usable as it is.
@@ -486,7 +506,7 @@ def _fallback_plan(problem: Problem, status: str,
     return braking[0], braking[1], FALLBACK_REFERENCE_BRAKING
 
 
-def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterations: int,
+def finalize(problem: Problem, status: SolverStatus, controls: np.ndarray | None, iterations: int,
              t_start: float, candidate_ok: bool, states: np.ndarray | None = None
              ) -> MPCResult:  # fmt: skip
     """Turn a back end's controls into a checked MPCResult, with the documented fallback.
@@ -521,6 +541,7 @@ def finalize(problem: Problem, status: str, controls: np.ndarray | None, iterati
         states, controls = track_reference(problem, braking=True)
         fallback = FALLBACK_REFERENCE_BRAKING
         terms, slack_max = evaluate_cost(problem, states, controls)
+    status = SolverStatus(status)  # a back end may name it by its value
     return MPCResult(
         status=status, success=status == STATUS_SOLVED, states=states, controls=controls,
         waypoints=waypoints_from_states(states, cfg.dt), cost_terms=terms, iterations=iterations,

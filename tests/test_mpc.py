@@ -606,3 +606,13 @@ def test_a_cached_nlp_library_that_does_not_load_is_removed(tmp_path):
     with pytest.warns(RuntimeWarning, match="does not load"):
         assert load_library(bad, "mpc", {"print_time": False}) is None
     assert not bad.exists()
+
+
+def test_solver_status_is_an_enum_that_reads_as_its_value():
+    import json
+
+    from controllers import SolverStatus
+
+    assert SolverStatus.SOLVED == "solved" and str(SolverStatus.TIME_LIMIT) == "time_limit"
+    assert json.dumps({"s": SolverStatus.MAX_ITERATIONS}) == '{"s": "max_iterations"}'
+    assert SolverStatus("infeasible_start") is SolverStatus.INFEASIBLE_START

@@ -195,7 +195,7 @@ def rows_of_plans(settings: EvalSettings, plans: dict[str, dict[str, PlanResult]
                 continue
             res = r.mpc
             rows[f"{name}/{src}"] = RowRecord(
-                r.optimized_lidar, heading_ego=r.optimized_poses_ego[:, 2], status=res.status,
+                r.optimized_lidar, heading_ego=r.optimized_poses_ego[:, 2], status=str(res.status),
                 solve_time=finite_or_none(res.solve_time),
                 slack_max=finite_or_none(res.slack_max), fallback=res.fallback,
                 iterations=int(res.iterations), limit_hit=_limit_hit(res),
