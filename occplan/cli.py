@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     eval_cli.register(sub)
     eval_cli.register_ablate(sub)
+    eval_cli.register_plans(sub)
     render.register(sub)
     demo.register(sub)
     return parser

@@ -149,14 +149,16 @@ class PlannerConfig:
 class PlanResult:
     """Everything one ``plan()`` call produced. Trajectories: current lidar frame [m]."""
 
-    learned_modes_lidar: np.ndarray
-    """(3, 6, 2) the world model's plan of each command mode [right, left, straight]."""
-    selected_mode: int
-    """Index of the mode used as the learned plan and the MPC reference."""
+    learned_modes_lidar: np.ndarray | None
+    """(3, 6, 2) the world model's plan of each command mode [right, left, straight]
+    (None where the world model did not run: a given reference on ``gt`` / ``copy``)."""
+    selected_mode: int | None
+    """Index of the mode used as the learned plan and the MPC reference (None: given)."""
     mode_selection: str
-    """'command' (given) or 'cost' (scored on the cost maps, module docstring)."""
+    """'command' (given), 'cost' (scored on the cost maps, module docstring) or 'given'
+    (``reference_lidar``: a plan from elsewhere)."""
     learned_lidar: np.ndarray
-    """(6, 2) the selected learned plan."""
+    """(6, 2) the selected learned plan (or the given reference)."""
     optimized_lidar: np.ndarray | None
     """(6, 2) the MPC plan (None without a controller)."""
     optimized_poses_ego: np.ndarray | None
@@ -240,6 +242,15 @@ def _as_array(value, name: str, dtype) -> np.ndarray:
     except (TypeError, ValueError) as err:
         raise DataError(f"{name}: expected a numeric array, got {type(value).__name__} "
                         f"({err})") from None
+
+
+def check_plan(traj_lidar: np.ndarray, what: str = "plan") -> np.ndarray:
+    """A (6, 2) finite lidar-origin plan [m] as float64, or a DataError naming ``what``."""
+    traj = np.asarray(traj_lidar, dtype=np.float64)
+    if traj.shape != (NUM_FUTURE, 2) or not np.all(np.isfinite(traj)):
+        raise DataError(f"{what}: expected finite ({NUM_FUTURE}, 2) waypoints [m], got "
+                        f"shape {traj.shape}")  # fmt: skip
+    return traj
 
 
 def _check_history(history_occ, history_disp, command, history_command, yaw_change=None,
@@ -410,7 +421,7 @@ class Planner:
                      sources: tuple[str, ...] = ("forecast",),
                      future_occ: np.ndarray | None = None,
                      future_poses: np.ndarray | None = None, yaw_change: float | None = None,
-                     controllers: tuple | None = None
+                     controllers: tuple | None = None, reference_lidar: np.ndarray | None = None
                      ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
         """One forecast, planned on several occupancy sources with several controllers.
 
@@ -422,6 +433,10 @@ class Planner:
         the forecast are shared by every source); each source's cost maps are built once
         and shared by its controllers. This is the planning path of :meth:`plan`, the
         evaluation and the ablations.
+
+        reference_lidar: (6, 2) [m] a plan from elsewhere (another planner, a file) to
+        refine instead of the world model's; the world model then runs only where the
+        ``forecast`` source needs its occupancy (its own plan places the forecast frames).
         """
         t0 = time.perf_counter()
         occ_hist, disp, cmd_hist, flags = _check_history(
@@ -434,26 +449,32 @@ class Planner:
                             f"{OCCUPANCY_SOURCES}")  # fmt: skip
         if controllers is None:
             controllers = () if self.controller is None else (self.controller,)
-        forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
+        reference = None if reference_lidar is None else check_plan(reference_lidar,
+                                                                     "reference_lidar")
+        forecast_occ = modes = None
+        if reference is None or "forecast" in sources:
+            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
         t_forecast = time.perf_counter() - t0
 
         # The mode the cost maps are warped with (forecast): the command's, else the default.
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
+        warp_plan = None if modes is None else modes[default_mode]
         previous = self.previous_frame(occ_hist, disp, yaw_change)
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
             t1 = time.perf_counter()
-            costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ,
-                                         modes[default_mode], future_occ, future_poses,
-                                         previous=previous)  # fmt: skip
+            costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ, warp_plan,
+                                         future_occ, future_poses, previous=previous)
             t2 = time.perf_counter()
-            if command is not None:
+            if reference is not None:
+                mode, selection = None, "given"
+            elif command is not None:
                 mode, selection = default_mode, "command"
             else:
                 mode, selection = self.select_mode(modes, costmaps), "cost"
             t3 = time.perf_counter()
             timings = {"forecast": t_forecast, "costmaps": t2 - t1, "mode_selection": t3 - t2}
-            learned = modes[mode]
+            learned = reference if reference is not None else modes[mode]
             common = dict(learned_modes_lidar=modes, selected_mode=mode,
                           mode_selection=selection, learned_lidar=learned,
                           forecast_occ=forecast_occ, costmaps=costmaps, occupancy=source,
@@ -482,7 +503,8 @@ class Planner:
         return self.plan_sample_sources(sample, (occupancy,), use_command)[occupancy][name]
 
     def plan_sample_sources(self, sample, sources: tuple[str, ...] = OCCUPANCY_SOURCES,
-                            use_command: bool = True, controllers: tuple | None = None
+                            use_command: bool = True, controllers: tuple | None = None,
+                            reference_lidar: np.ndarray | None = None
                             ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
         """:meth:`plan_sources` for a :class:`occplan.data.dataset.PlanningSample`."""
         return self.plan_sources(
@@ -491,6 +513,7 @@ class Planner:
             history_command=sample.history_command if use_command else None,
             sources=sources, future_occ=sample.future_occ, future_poses=sample.future_poses,
             yaw_change=history_yaw_change(sample), controllers=controllers,
+            reference_lidar=reference_lidar,
         )  # fmt: skip
 
     # --- parts ------------------------------------------------------------------------
@@ -516,7 +539,7 @@ class Planner:
         return optimized, mpc.waypoints, mpc
 
     def costmaps_for(self, occupancy: str, current_occ: np.ndarray,
-                     forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray,
+                     forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray | None,
                      future_occ: np.ndarray | None, future_poses: np.ndarray | None,
                      previous: tuple[np.ndarray, np.ndarray] | None = None
                      ) -> CostMaps:  # fmt: skip

@@ -19,7 +19,8 @@ def _csv(choices: tuple[str, ...]):
 
 def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", required=True, help="directory holding gts/<scene>/<token>/")
-    p.add_argument("--infos", required=True, help="info pickle (nuscenes_infos_*_scene.pkl)")
+    p.add_argument("--infos", default=None, help="info pickle (default: the one "
+                   "nuscenes_infos_*.pkl in the data root)")
     p.add_argument("--checkpoint", default="occworld-tiny-synth",
                    help="world-model checkpoint: a shipped name or a path "
                         "(default: %(default)s)")  # fmt: skip
@@ -90,6 +91,89 @@ def register(sub) -> None:
     c.set_defaults(func=cmd_eval_compare)
 
 
+def infos_path(args) -> str:
+    """``--infos``, or the one ``nuscenes_infos_*.pkl`` in ``--data-root``."""
+    from occplan.errors import DataError
+
+    if args.infos:
+        return str(args.infos)
+    found = sorted(Path(args.data_root).glob("nuscenes_infos_*.pkl"))
+    if len(found) != 1:
+        what = "no" if not found else f"{len(found)}"
+        raise DataError(f"{args.data_root}: {what} nuscenes_infos_*.pkl found; pass --infos")
+    return str(found[0])
+
+
+def register_plans(sub) -> None:
+    from occplan.eval.runner import MPC_BACKENDS
+    from occplan.planner import OCCUPANCY_SOURCES
+
+    def data(p):
+        p.add_argument("--plans", required=True, help="plans file: JSON lines keyed by sample "
+                       "token (README: Your own planner), or an eval's per_sample.jsonl")
+        p.add_argument("--data-root", required=True, help="directory holding gts/<scene>/")
+        p.add_argument("--infos", default=None, help="info pickle (default: the one "
+                       "nuscenes_infos_*.pkl in the data root)")
+        p.add_argument("--protocol", choices=("clean", "occworld"), default="clean",
+                       help="windowing protocol the plans were made with (default: "
+                            "%(default)s)")  # fmt: skip
+        p.add_argument("--out", default=None, help="write metrics.json, table.md, "
+                       "per_sample.jsonl here")
+
+    p = sub.add_parser("score", help="score a file of plans from any planner with the "
+                                     "evaluation's metrics")  # fmt: skip
+    data(p)
+    p.add_argument("--row", default="learned", help="row name of a one-plan-a-line file "
+                   "(default: %(default)s)")
+    p.set_defaults(func=cmd_score)
+
+    r = sub.add_parser("refine", help="refine a file of plans with the MPC on GT / forecast "
+                                      "occupancy and score both")  # fmt: skip
+    data(r)
+    r.add_argument("--row", default=None, help="which planner of a file holding several")
+    r.add_argument("--controllers", type=_csv(MPC_BACKENDS), default=("osqp",),
+                   help=f"MPC back ends, comma-separated from {','.join(MPC_BACKENDS)} "
+                        "(default: osqp)")  # fmt: skip
+    r.add_argument("--occupancy", type=_csv(OCCUPANCY_SOURCES), default=("gt", "forecast"),
+                   help=f"cost-map sources, comma-separated from {','.join(OCCUPANCY_SOURCES)} "
+                        "(default: gt,forecast)")  # fmt: skip
+    r.add_argument("--checkpoint", default="occworld-tiny-synth",
+                   help="world model of the forecast source (default: %(default)s)")
+    r.add_argument("--no-command", action="store_true",
+                   help="withhold the driving command from the world model")
+    r.add_argument("--mpc-config", default=None, help="YAML file of MPCConfig overrides")
+    r.set_defaults(func=cmd_refine)
+
+
+def cmd_score(args) -> int:
+    from occplan.eval.external import score_plans
+
+    results = score_plans(args.plans, args.data_root, infos_path(args), args.protocol,
+                          args.out, row=args.row)  # fmt: skip
+    print_summary(results)
+    if args.out:
+        print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, per_sample.jsonl")
+    return 0
+
+
+def cmd_refine(args) -> int:
+    from occplan.config import load_yaml
+    from occplan.eval.external import refine_plans
+    from occplan.eval.runner import EvalSettings
+
+    settings = EvalSettings(
+        data_root=str(args.data_root), infos=infos_path(args), checkpoint=args.checkpoint,
+        protocol=args.protocol, controllers=("learned", *args.controllers),
+        occupancy=tuple(args.occupancy), use_command=not args.no_command,
+        mpc_overrides=load_yaml(args.mpc_config) if args.mpc_config else {},
+    )  # fmt: skip
+    results = refine_plans(args.plans, settings, args.out, row=args.row)
+    print_summary(results)
+    if args.out:
+        print(f"wrote {Path(args.out) / 'metrics.json'}, table.md, per_sample.jsonl")
+    return 0
+
+
 def register_ablate(sub) -> None:
     p = sub.add_parser("ablate", help="run an ablation grid through the evaluation")
     p.add_argument("--grid", required=True, help="grid YAML (configs/ablations/*.yaml)")
@@ -108,7 +192,7 @@ def cmd_ablate(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    combined = run_ablation(args.grid, args.data_root, args.infos, args.out, args.workers,
+    combined = run_ablation(args.grid, args.data_root, infos_path(args), args.out, args.workers,
                             checkpoint=args.checkpoint, protocol=args.protocol,
                             max_samples=args.max_samples)  # fmt: skip
     rows = [r for r in scatter_rows(combined) if not r["variant"].endswith(("cv", "gt"))]
@@ -126,7 +210,7 @@ def settings_from_args(args):
     overrides = load_yaml(args.mpc_config) if getattr(args, "mpc_config", None) else {}
     planner = load_yaml(args.planner_config) if getattr(args, "planner_config", None) else {}
     return EvalSettings(
-        data_root=str(args.data_root), infos=str(args.infos), checkpoint=str(args.checkpoint),
+        data_root=str(args.data_root), infos=infos_path(args), checkpoint=str(args.checkpoint),
         protocol=args.protocol, controllers=tuple(args.controllers),
         occupancy=tuple(args.occupancy), use_command=not args.no_command,
         max_samples=args.max_samples, mpc_overrides=overrides, planner_overrides=planner,
@@ -161,7 +245,7 @@ def cmd_eval_forecast(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    results = evaluate_forecast(args.data_root, args.infos, args.checkpoint, args.protocol,
+    results = evaluate_forecast(args.data_root, infos_path(args), args.checkpoint, args.protocol,
                                 args.max_samples, args.device, out_dir=args.out)  # fmt: skip
     print(forecast_markdown(results))
     return 0

@@ -163,10 +163,7 @@ class SampleEvaluator:
     def __call__(self, index: int, sample) -> SampleRecord:
         t0 = time.perf_counter()
         plans = self.plan(sample)
-        rows = rows_of_plans(self.settings, plans)
-        rows["cv"] = RowRecord(constant_velocity_lidar(sample.history_disp))
-        rows["gt"] = RowRecord(np.where(np.asarray(sample.gt_traj_mask)[:, None] > 0,
-                                        sample.gt_traj, 0.0))  # fmt: skip
+        rows = rows_of_plans(self.settings, plans) | baseline_rows(sample)
         results = [r for by_name in plans.values() for r in by_name.values()]
         timings = {
             "forecast": results[0].timings["forecast"],
@@ -177,6 +174,14 @@ class SampleEvaluator:
             "total": time.perf_counter() - t0,
         }  # fmt: skip
         return SampleRecord(index, sample.scene, sample.token, rows, timings)
+
+
+def baseline_rows(sample) -> dict[str, RowRecord]:
+    """The ``cv`` and ``gt`` rows of a window: constant velocity (docs/metrics.md) and the
+    logged future (0 where unlogged)."""
+    return {"cv": RowRecord(constant_velocity_lidar(sample.history_disp)),
+            "gt": RowRecord(np.where(np.asarray(sample.gt_traj_mask)[:, None] > 0,
+                                     sample.gt_traj, 0.0))}  # fmt: skip
 
 
 def rows_of_plans(settings: EvalSettings, plans: dict[str, dict[str, PlanResult]]

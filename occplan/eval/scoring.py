@@ -92,15 +92,17 @@ def split_row_name(name: str) -> tuple[str, str]:
     return controller, source or "-"
 
 
-def summarize(scorers, settings) -> EvalResults:
-    """EvalResults of merged scorers, rows in the settings' order, with metadata."""
+def summarize(scorers, settings=None, metadata: dict | None = None) -> EvalResults:
+    """EvalResults of merged scorers, rows in the scorers' order, with metadata: the
+    evaluation ``settings`` (an ``EvalSettings``) or, for plans scored from a file, any
+    ``metadata``."""
     import dataclasses
 
-    results = EvalResults(metadata={
-        "settings": dataclasses.asdict(settings), "samples": scorers.samples,
-        "command": "given" if settings.use_command else "withheld (mode chosen by cost)",
-        "machine": describe_machine(),
-    })  # fmt: skip
+    meta = {} if settings is None else {"settings": dataclasses.asdict(settings)}
+    meta |= (metadata or {}) | {"samples": scorers.samples}
+    if settings is not None:
+        meta["command"] = "given" if settings.use_command else "withheld (mode chosen by cost)"
+    results = EvalResults(metadata=meta | {"machine": describe_machine()})
     for name, scorer in scorers.rows.items():
         controller, source = split_row_name(name)
         results.add_row(controller, source, scorer.summary(), scorer.counts())
