@@ -1,8 +1,10 @@
 """``occplan`` command line.
 
-Each sub-command lives next to the code it drives and exposes
-``register(subparsers)``, which adds its parser and sets ``func`` (called with
-the parsed namespace, returning an exit code). Errors occplan raises on purpose
+Each sub-command lives next to the code it drives and exposes a ``register``
+function, which adds its parser and sets ``func`` (called with the parsed
+namespace, returning an exit code). :data:`COMMANDS` names them all, so that
+``occplan --help`` lists every command without importing any (torch, the solvers)
+and ``occplan CMD`` imports only the module of CMD. Errors occplan raises on purpose
 (:class:`occplan.errors.OccplanError`) are printed as one line, exit status 2; any
 other failure (disk full, permission denied, a bug) as one line, exit status 1.
 
@@ -14,38 +16,71 @@ sets torch's threads (:mod:`occplan.threads`; a command's ``--threads`` override
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 
 from occplan import threads
 from occplan.errors import OccplanError
 
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "data": ("occplan.data.cli", "register", "generate and validate datasets"),
+    "train": ("worldmodel.train.cli", "register",
+              "train the world model (stage 1 tokenizer, stage 2 transformer)"),
+    "convert-checkpoint": ("worldmodel.cli", "register", "convert a public OccWorld "
+                           "checkpoint (.pth) into an occplan checkpoint"),
+    "eval": ("occplan.eval.cli", "register", "planning evaluation: learned vs MPC plans "
+             "(published protocol + occplan metrics)"),
+    "eval-forecast": ("occplan.eval.cli", "register",
+                      "forecast mIoU / IoU at 1/2/3 s beside Copy & Paste"),
+    "eval-merge": ("occplan.eval.cli", "register",
+                   "pool finished evaluations of several splits into one table"),
+    "eval-compare": ("occplan.eval.cli", "register", "compare two sets of finished "
+                     "evaluations window by window (e.g. a candidate checkpoint vs the "
+                     "shipped one)"),
+    "ablate": ("occplan.eval.cli", "register_ablate",
+               "run an ablation grid through the evaluation"),
+    "score": ("occplan.eval.cli", "register_plans",
+              "score a file of plans from any planner with the evaluation's metrics"),
+    "refine": ("occplan.eval.cli", "register_plans", "refine a file of plans with the MPC "
+               "on GT / forecast occupancy and score both"),
+    "viz": ("occplan.viz.render", "register",
+            "render an evaluated sample: BEV figure, GIF, forecast strip"),
+    "demo": ("occplan.demo", "register",
+             "the whole stack on a synthetic split (the README's first command)"),
+}  # fmt: skip
+"""command -> (module, register function, help): what ``occplan --help`` lists."""
 
-def build_parser() -> argparse.ArgumentParser:
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("occplan")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
+
+
+def build_parser(command: str | None = None, lazy: bool = False) -> argparse.ArgumentParser:
+    """The parser of every command (``lazy``: only ``command``'s is imported and built, the
+    others are listed by name and help)."""
     parser = argparse.ArgumentParser(
         prog="occplan",
         description="Model-predictive planning on an OccWorld occupancy world model.",
     )
+    parser.add_argument("--version", action="version", version=f"occplan {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    # Imported here so that `occplan --help` lists every command in one place.
-    from occplan.data import cli as data_cli
-
-    data_cli.register(sub)
-    from worldmodel.train import cli as train_cli
-
-    train_cli.register(sub)
-    from worldmodel import cli as worldmodel_cli
-
-    worldmodel_cli.register(sub)
-    from occplan import demo
-    from occplan.eval import cli as eval_cli
-    from occplan.viz import render
-
-    eval_cli.register(sub)
-    eval_cli.register_ablate(sub)
-    eval_cli.register_plans(sub)
-    render.register(sub)
-    demo.register(sub)
+    done: set[tuple[str, str]] = set()
+    for name, (module, func, help_) in COMMANDS.items():
+        if name in sub.choices:
+            continue
+        if lazy and name != command:
+            sub.add_parser(name, help=help_, add_help=False)
+            continue
+        if (module, func) not in done:
+            getattr(importlib.import_module(module), func)(sub)
+            done.add((module, func))
     return parser
 
 
@@ -66,10 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     ``EXIT_BAD_INPUT`` (2) for occplan's own errors about the input, ``EXIT_INTERNAL`` (1)
     for an OSError (disk full, permission denied) or an unexpected exception (its
     traceback with ``OCCPLAN_TRACEBACK=1``), 130 on Ctrl-C."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    name = next((a for a in argv if not a.startswith("-")), None)
     command = "occplan"
     try:
         threads.prepare_environment()  # before build_parser's imports load torch
-        parser = build_parser()
+        parser = build_parser(name, lazy=True)
         args = parser.parse_args(argv)
         command = f"occplan {args.command}"
         threads.set_threads()
