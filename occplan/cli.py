@@ -71,16 +71,16 @@ def build_parser(command: str | None = None, lazy: bool = False) -> argparse.Arg
     )
     parser.add_argument("--version", action="version", version=f"occplan {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    done: set[tuple[str, str]] = set()
+    if lazy and command in COMMANDS:  # its module may register more commands than this
+        module, func, _ = COMMANDS[command]
+        getattr(importlib.import_module(module), func)(sub)
     for name, (module, func, help_) in COMMANDS.items():
         if name in sub.choices:
             continue
-        if lazy and name != command:
+        if lazy:
             sub.add_parser(name, help=help_, add_help=False)
-            continue
-        if (module, func) not in done:
+        else:
             getattr(importlib.import_module(module), func)(sub)
-            done.add((module, func))
     return parser
 
 

@@ -69,7 +69,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     results = evaluate(eval_settings, results_dir, workers=settings.workers, progress=progress)
     from occplan.eval.cli import SUMMARY_FAMILIES
 
-    print(results.to_markdown(families=SUMMARY_FAMILIES))
+    print(results.to_markdown(families=SUMMARY_FAMILIES, horizons=("avg",)))
     plots = write_eval_plots(results, results_dir / "plots")
     print(f"[4/4] pictures of the {settings.pictures} samples the MPC changed most")
     pictures = []

@@ -34,3 +34,9 @@ def test_version(capsys):
     except SystemExit as e:
         assert e.code == 0
     assert capsys.readouterr().out.startswith("occplan ")
+
+
+def test_each_command_builds_alone():
+    """`occplan CMD` builds CMD's parser (and its module's others) beside placeholders."""
+    for name in COMMANDS:
+        assert name in _subcommands(build_parser(name, lazy=True))

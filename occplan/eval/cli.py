@@ -188,7 +188,7 @@ def cmd_ablate(args) -> int:
 
     from occplan.eval.ablate import run_ablation
     from occplan.viz import plot_l2_vs_collision
-    from occplan.viz.plots import COL_KEY, L2_KEY, scatter_rows
+    from occplan.viz.plots import COL_KEY, COL_LABEL, L2_KEY, L2_LABEL, scatter_rows
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -197,8 +197,9 @@ def cmd_ablate(args) -> int:
                             max_samples=args.max_samples)  # fmt: skip
     rows = [r for r in scatter_rows(combined) if not r["variant"].endswith(("cv", "gt"))]
     if rows:
-        plot_l2_vs_collision(rows, Path(args.out) / "l2_vs_collision.png", L2_KEY, COL_KEY)
-    print(combined.to_markdown(families=SUMMARY_FAMILIES))
+        plot_l2_vs_collision(rows, Path(args.out) / "l2_vs_collision.png", L2_KEY, COL_KEY,
+                             xlabel=L2_LABEL, ylabel=COL_LABEL)  # fmt: skip
+    print(combined.to_markdown(families=SUMMARY_FAMILIES, horizons=("avg",)))
     print(f"wrote {Path(args.out) / 'ablation.md'}, ablation.json, l2_vs_collision.png")
     return 0
 
@@ -275,13 +276,23 @@ def cmd_eval_compare(args) -> int:
 
 
 def print_summary(results) -> None:
-    """The summary columns, then the paired changes against the learned plan."""
-    from occplan.eval.scoring import table_markdown
+    """The compact summary (the mean over 1/2/3 s of each column), its legend, then the
+    paired changes against the learned plan; table.md has every column."""
+    from occplan.metrics.paired import paired_markdown
 
-    print(table_markdown(results, SUMMARY_FAMILIES).rstrip("\n"))
+    print(results.to_markdown(SUMMARY_FAMILIES, horizons=("avg",)))
+    print(SUMMARY_LEGEND)
+    paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
+    if paired:
+        print("\n" + paired)
 
 
 SUMMARY_FAMILIES = (
-    "plan.l2_at_t", "plan.col_box_at_t", "plan.col_box_avg_up_to_t",
-    "quality.col_footprint_at_t", "quality.feasible_rate", "solve.time_median_ms",
+    "plan.l2_at_t", "plan.col_box_at_t", "quality.col_footprint_at_t",
+    "quality.feasible_rate", "solve.fallback_rate", "solve.time_median_ms",
 )
+SUMMARY_LEGEND = (
+    "avg: mean of the values at 1, 2 and 3 s. Rows: learned = the world model's plan; "
+    "<controller>/<source> = the MPC on that occupancy; cv = constant velocity (the "
+    "displacement into the current frame repeated, in the current frame: it lags on "
+    "curves); gt = the logged trajectory. Every column: table.md.")

@@ -30,6 +30,8 @@ from occplan.errors import DataError
 from occplan.metrics.results import markdown_table
 
 REFERENCE_ROW = "learned"
+MIN_SCENES = 5
+"""Fewer resampled scenes than this and the intervals are flagged as unreliable."""
 """The row every other row is compared with."""
 BOOTSTRAP_DRAWS = 2000
 BOOTSTRAP_SEED = 0
@@ -146,7 +148,11 @@ def paired_markdown(paired: dict[str, dict], against: str = f"the {REFERENCE_ROW
              _with_interval(p["col_change_pct"], p["col_change_pct_ci95"], 0),
              _with_interval(p["col_diff_points"], p["col_diff_points_ci95"], 2)]
             for name, p in paired.items()]  # fmt: skip
-    return caption + "\n\n" + markdown_table(header, body)
+    table = caption + "\n\n" + markdown_table(header, body)
+    if first["scenes"] < MIN_SCENES:
+        table += (f"\n\nWarning: these intervals rest on {first['scenes']} scene(s), fewer "
+                  f"than {MIN_SCENES}: too few to say how sure a change is.")
+    return table
 
 
 __all__ = ["REFERENCE_ROW", "SampleScore", "paired_change", "paired_markdown",

@@ -292,11 +292,13 @@ class EvalResults:
         return out
 
     # --- Markdown ---------------------------------------------------------------------
-    def to_markdown(self, families: Sequence[str] | None = None, digits: int = 2) -> str:
+    def to_markdown(self, families: Sequence[str] | None = None, digits: int = 2,
+                    horizons: Sequence[str] = HORIZON_KEYS) -> str:  # fmt: skip
         """A Markdown table: one row per (controller, source), columns named by convention.
 
         ``families`` picks metric families (default: every registered family that
-        any row has). A horizon family gives columns ``<label> 1s`` .. ``<label> avg``.
+        any row has). A horizon family gives columns ``<label> 1s`` .. ``<label> avg``
+        (``horizons`` picks among them, e.g. ``("avg",)`` for a summary).
         """
         if families is None:
             present = {k for r in self.rows for k in r.metrics}
@@ -310,7 +312,7 @@ class EvalResults:
                 raise DataError(f"to_markdown: unknown metric family {f!r}")
             fam = METRIC_FAMILIES[f]
             if fam.horizon:
-                columns += [(f"{fam.label} {h}", horizon_key(f, h)) for h in HORIZON_KEYS]
+                columns += [(f"{fam.label} {h}", horizon_key(f, h)) for h in horizons]
             else:
                 columns.append((fam.label, f))
         header = ["Controller", "Occupancy"] + [c for c, _ in columns]

@@ -236,8 +236,23 @@ def render_forecast_strip(forecast_occ: np.ndarray, gt_occ: np.ndarray,
     return save_figure(fig, out_path)
 
 
+def _label_offsets(x: list[float], y: list[float], step: float = 9.0) -> list[float]:
+    """[points] vertical offset of each point's label: a point near an earlier one (within
+    3 % of the axes' spans) moves its label one line up per such neighbour, so that the
+    labels of near-coincident rows do not print over each other."""
+    xs, ys = np.asarray(x, float), np.asarray(y, float)
+    sx = max(float(np.ptp(xs)), 1e-9)
+    sy = max(float(np.ptp(ys)), 1e-9)
+    out = []
+    for i in range(len(xs)):
+        near = (np.abs(xs[:i] - xs[i]) < 0.03 * sx) & (np.abs(ys[:i] - ys[i]) < 0.03 * sy)
+        out.append(step * int(near.sum()))
+    return out
+
+
 def plot_l2_vs_collision(rows: list[dict], out_path: str | os.PathLike, l2_key: str,
-                         col_key: str, label_key: str = "variant") -> Path:
+                         col_key: str, label_key: str = "variant", xlabel: str | None = None,
+                         ylabel: str | None = None) -> Path:  # fmt: skip
     """Scatter of L2 [m] (x) against collision rate [%] (y), one labelled point per row.
 
     Args:
@@ -246,6 +261,7 @@ def plot_l2_vs_collision(rows: list[dict], out_path: str | os.PathLike, l2_key: 
         out_path: .png / .pdf / .svg, written atomically.
         l2_key / col_key: the keys plotted (also the axis labels).
         label_key: key of each point's text label.
+        xlabel / ylabel: the axes' titles in words (default: the keys).
     """
     if not isinstance(rows, (list, tuple)) or not rows:
         raise DataError("plot_l2_vs_collision: expected a non-empty list of row dicts")
@@ -272,11 +288,12 @@ def plot_l2_vs_collision(rows: list[dict], out_path: str | os.PathLike, l2_key: 
     ax = fig.add_subplot(1, 1, 1)
     colors = [f"C{i % 10}" for i in range(len(rows))]
     ax.scatter(l2, col, c=colors, s=42, zorder=3, edgecolors="black", linewidths=0.5)
-    for x, y, text, c in zip(l2, col, labels, colors, strict=True):
-        ax.annotate(text, (x, y), xytext=(5, 4), textcoords="offset points", fontsize=8,
+    for (x, y, text, c), dy in zip(zip(l2, col, labels, colors, strict=True),
+                                   _label_offsets(l2, col), strict=True):
+        ax.annotate(text, (x, y), xytext=(5, 4 + dy), textcoords="offset points", fontsize=8,
                     color=c)
-    ax.set_xlabel(f"{l2_key} [m]")
-    ax.set_ylabel(f"{col_key} [%]")
+    ax.set_xlabel(xlabel or f"{l2_key} [m]")
+    ax.set_ylabel(ylabel or f"{col_key} [%]")
     ax.grid(True, alpha=0.3, zorder=0)
     ax.set_title("L2 vs collision per variant (lower left is better)", fontsize=10)
     ax.margins(0.15)

@@ -9,6 +9,8 @@ from occplan.metrics.results import EvalResults
 
 L2_KEY = "plan.l2_at_t.avg"
 COL_KEY = "plan.col_box_at_t.avg"
+L2_LABEL = "L2 to the logged trajectory, mean at 1 / 2 / 3 s [m]"
+COL_LABEL = "box collision rate, mean at 1 / 2 / 3 s [%]"
 
 
 def scatter_rows(results: EvalResults, label_prefix: str = "") -> list[dict]:
@@ -30,4 +32,5 @@ def write_eval_plots(results: EvalResults, out_dir: str | Path) -> list[Path]:
     rows = scatter_rows(results)
     if not rows:
         return []
-    return [plot_l2_vs_collision(rows, Path(out_dir) / "l2_vs_collision.png", L2_KEY, COL_KEY)]
+    return [plot_l2_vs_collision(rows, Path(out_dir) / "l2_vs_collision.png", L2_KEY, COL_KEY,
+                                 xlabel=L2_LABEL, ylabel=COL_LABEL)]
