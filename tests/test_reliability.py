@@ -346,13 +346,11 @@ def test_plan_rejects_strings():
     planner = Planner(None)
     occ = np.full((5, 200, 200, 16), 17, np.uint8)
     with pytest.raises(DataError, match="history_disp"):
-        planner.plan(occ, "fast", occupancy="copy", learned_modes_lidar=np.zeros((3, 6, 2)))
+        planner.plan(occ, "fast", occupancy="copy")
     with pytest.raises(DataError, match="command"):
-        planner.plan(occ, np.zeros((5, 2)), command="left", occupancy="copy",
-                     learned_modes_lidar=np.zeros((3, 6, 2)))
+        planner.plan(occ, np.zeros((5, 2)), command="left", occupancy="copy")
     with pytest.raises(DataError, match="yaw_change"):
-        planner.plan(occ, np.zeros((5, 2)), yaw_change="0.1", occupancy="copy",
-                     learned_modes_lidar=np.zeros((3, 6, 2)))
+        planner.plan(occ, np.zeros((5, 2)), yaw_change="0.1", occupancy="copy")
 
 
 def test_yaml_off_is_the_word_off(tmp_path):
@@ -401,7 +399,8 @@ def test_plan_flags_unrepresentable_histories(disp_last, yaw, flag):
     occ = np.full((5, 200, 200, 16), 17, np.uint8)
     disp = np.tile(np.asarray(disp_last, float), (5, 1))
     modes = np.tile(np.cumsum(np.full((6, 2), [0.0, 5.0]), 0)[None], (3, 1, 1))
-    r = planner.plan(occ, disp, occupancy="copy", yaw_change=yaw, learned_modes_lidar=modes)
+    r = planner.plan_sources(occ, disp, sources=("copy",), yaw_change=yaw,
+                             reference_lidar=modes[2])["copy"]["none"]
     if flag is None:
         assert r.status == STATUS_OK and r.warnings == ()
     else:
