@@ -9,7 +9,7 @@ import pytest
 import shapely
 
 from occplan.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
-from occplan.eval.at_fault import (
+from occplan.metrics.at_fault import (
     BoxState,
     CollisionType,
     collision_type,
