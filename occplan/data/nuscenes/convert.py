@@ -41,7 +41,7 @@ import numpy as np
 from occplan.constants import EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, NUM_FUTURE
 from occplan.data.formats import agent_goal, command_from_traj, infos_path, labels_path, save_infos
 from occplan.data.nuscenes.splits import PICKLE_SPLIT, VERSION_SPLITS, version_scenes
-from occplan.data.nuscenes.tables import iter_records, read_table, version_dir
+from occplan.data.nuscenes.tables import LIDARSEG_ORDER, iter_records, read_table, version_dir
 from occplan.data.safe_pickle import safe_load
 from occplan.errors import DataError
 from occplan.geometry import invert_se3, pose_matrix, quat_to_matrix, wrap_angle
@@ -66,19 +66,6 @@ NAME_MAPPING: dict[str, str] = {
     "vehicle.trailer": "trailer",
     "vehicle.truck": "truck",
 }
-# the nuScenes-lidarseg category order, for category tables written before the 'index' field
-LIDARSEG_ORDER: tuple[str, ...] = (
-    "noise", "animal", "human.pedestrian.adult", "human.pedestrian.child",
-    "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
-    "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
-    "movable_object.pushable_pullable", "movable_object.trafficcone",
-    "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid",
-    "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance",
-    "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
-    "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
-    "static.other", "static.vegetation", "vehicle.ego",
-)  # fmt: skip
 CAN_BUS_SIZE = (
     18  # VAD's can_bus vector: pos 3, orientation 4, accel 3, rotation_rate 3, vel 3, 0, 0
 )

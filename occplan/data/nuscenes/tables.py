@@ -32,6 +32,20 @@ TABLE_NAMES: tuple[str, ...] = (
     "sensor",
     "visibility",
 )
+# the nuScenes-lidarseg category list (index = position: category.json's 'index' field, and the
+# order of tables written before that field existed)
+LIDARSEG_ORDER: tuple[str, ...] = (
+    "noise", "animal", "human.pedestrian.adult", "human.pedestrian.child",
+    "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer", "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
+    "movable_object.pushable_pullable", "movable_object.trafficcone",
+    "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid",
+    "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance",
+    "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
+    "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
+    "static.other", "static.vegetation", "vehicle.ego",
+)  # fmt: skip
 # table -> the fields the converter reads (a record lacking one is from another schema)
 REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
     "attribute": ("token", "name"),
@@ -191,4 +205,6 @@ def read_table(
     return out
 
 
-__all__ = ["REQUIRED_FIELDS", "TABLE_NAMES", "iter_records", "read_table", "version_dir"]
+__all__ = [
+    "LIDARSEG_ORDER", "REQUIRED_FIELDS", "TABLE_NAMES", "iter_records", "read_table", "version_dir",
+]

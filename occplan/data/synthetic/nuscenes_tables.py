@@ -32,39 +32,12 @@ import numpy as np
 
 from occplan.atomic import atomic_dir
 from occplan.constants import KEYFRAME_DT
+from occplan.data.nuscenes.tables import LIDARSEG_ORDER, TABLE_NAMES
 from occplan.data.synthetic.generate import GeneratedScene
 from occplan.errors import DataError
 from occplan.geometry import quat_yaw, wrap_angle, yaw_to_quat
 
 SYNTHETIC_VERSION = "v1.0-synthetic"
-TABLE_NAMES: tuple[str, ...] = (
-    "attribute",
-    "calibrated_sensor",
-    "category",
-    "ego_pose",
-    "instance",
-    "log",
-    "map",
-    "sample",
-    "sample_annotation",
-    "sample_data",
-    "scene",
-    "sensor",
-    "visibility",
-)
-# the nuScenes-lidarseg category list (index = position), as category.json's 'index' field
-LIDARSEG_CATEGORIES: tuple[str, ...] = (
-    "noise", "animal", "human.pedestrian.adult", "human.pedestrian.child",
-    "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
-    "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
-    "movable_object.pushable_pullable", "movable_object.trafficcone",
-    "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid",
-    "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance",
-    "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
-    "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
-    "static.other", "static.vegetation", "vehicle.ego",
-)  # fmt: skip
 # synthetic agent name (mmdet3d detection name) -> the nuScenes category it is written as
 AGENT_CATEGORY: dict[str, str] = {
     "pedestrian": "human.pedestrian.adult",
@@ -195,7 +168,7 @@ def write_tables(
 
 
 def _write_static(w: dict[str, _TableWriter]) -> None:
-    for i, name in enumerate(LIDARSEG_CATEGORIES):
+    for i, name in enumerate(LIDARSEG_ORDER):
         w["category"].write(
             {"token": token("category", name), "name": name, "description": name, "index": i}
         )
@@ -441,4 +414,4 @@ def write_can_bus(out_dir: str | os.PathLike, scenes: Iterable[GeneratedScene]) 
     return out
 
 
-__all__ = ["SYNTHETIC_VERSION", "TABLE_NAMES", "write_can_bus", "write_tables"]
+__all__ = ["SYNTHETIC_VERSION", "write_can_bus", "write_tables"]
