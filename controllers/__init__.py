@@ -19,7 +19,6 @@ from controllers.problem import (
     OSQPOptions,
     SolverStatus,
     evaluate_cost,
-    without_time_limits,
 )
 from controllers.reference import (
     estimate_initial_state,
@@ -62,5 +61,5 @@ __all__ = [
     "OSQPOptions", "SolverStatus", "VehicleLimits", "VehicleState", "build_controller",
     "estimate_initial_state",
     "evaluate_cost", "footprint_discs", "lidar_waypoints_to_rear_axle", "limit_violation",
-    "rear_axle_to_lidar_waypoints", "saturate_controls", "simulate", "without_time_limits",
+    "rear_axle_to_lidar_waypoints", "saturate_controls", "simulate",
 ]  # fmt: skip

@@ -29,7 +29,6 @@ returned plan with the bilinear cost-map lookup, so their numbers compare.
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -138,15 +137,6 @@ def _check_time_limit(value: float | None, owner: str) -> None:
     if value is not None and not value > 0:
         raise ConfigError(f"{owner}.time_limit: expected > 0 s or null (iterations only), "
                           f"got {value}")
-
-
-def without_time_limits(config: MPCConfig) -> MPCConfig:
-    """``config`` with both back ends bounded by iterations only (``time_limit=None``): a
-    solve's result then depends on its inputs alone, not on how loaded the machine is
-    (what evaluations and ablations need; a real-time caller keeps a wall-clock limit)."""
-    return dataclasses.replace(
-        config, osqp=dataclasses.replace(config.osqp, time_limit=None),
-        casadi=dataclasses.replace(config.casadi, time_limit=None))
 
 
 @dataclass(frozen=True)

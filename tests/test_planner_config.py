@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from controllers import MPCConfig, VehicleLimits, without_time_limits
+from controllers import MPCConfig, VehicleLimits
 from occplan.errors import ConfigError
 from occplan.eval.runner import EvalSettings, configs_of
 from occplan.metrics.quality import FeasibilityLimits
@@ -29,11 +29,11 @@ def test_the_repository_file_is_the_shipped_one():
 
 @pytest.mark.parametrize("use_command", [True, False])
 def test_loading_the_yaml_gives_the_planner_eval_runs(use_command):
-    """The evaluation runs the file's planner, its MPC bounded by iterations only (the file
-    keeps the wall-clock limits of a real-time caller; its comments say eval drops them)."""
+    """The evaluation runs exactly the file's planner and MPC (bounded by iterations only)."""
     settings = EvalSettings(data_root="d", infos="i", use_command=use_command)
     pcfg, mcfg = load_planner_config(REPO / "configs" / "planner.yaml")
-    assert (pcfg, without_time_limits(mcfg)) == configs_of(settings)
+    assert (pcfg, mcfg) == configs_of(settings)
+    assert mcfg.osqp.time_limit is None and mcfg.casadi.time_limit is None
     assert (default_planner_config(), default_mpc_config()) == (pcfg, mcfg)
     assert Planner(None, None).config == pcfg
 

@@ -71,11 +71,12 @@ mpc:                      # controllers.MPCConfig
     qp_eps: 0.001         # OSQP eps_abs = eps_rel
     qp_rho: 0.1           # OSQP initial ADMM step (adaptive)
     qp_scaling: 2         # OSQP Ruiz equilibration passes
-    time_limit: 0.2       # [s] wall time per solve, checked between QPs (null: iterations
-                          # only; occplan eval / ablate use null: tables do not depend on load)
+    time_limit: null      # [s] wall time per solve, checked between QPs; null: iterations
+                          # only, so a plan does not depend on the machine's load (a
+                          # real-time caller sets one, e.g. 0.2)
   casadi:                 # IPOPT on per-step cubic B-spline windows of the SDF / off-road distance
     max_iterations: 100   # IPOPT max_iter
-    time_limit: 0.5       # [s] IPOPT max_wall_time (null: iterations only; eval uses null)
+    time_limit: null      # [s] IPOPT max_wall_time; null: iterations only (real time: e.g. 0.5)
     tolerance: 0.0001     # IPOPT tol (acceptable_tol is 10x)
     spline_cells: [16, 16]  # nodes (x, y) of each step's window
     spline_resolution: 0.8  # [m] node spacing

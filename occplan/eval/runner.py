@@ -128,15 +128,15 @@ def settings_from_dict(data: dict, where: str) -> EvalSettings:
 
 def configs_of(settings: EvalSettings):
     """(PlannerConfig, MPCConfig) of an evaluation: the planner's defaults
-    (``configs/planner.yaml``), the protocol's trajectory rule, the MPC bounded by
-    iterations only (no wall-clock limit, so a table does not change with the machine's
-    load), then the settings' overrides (ConfigError naming the bad key)."""
-    from controllers import MPCConfig, without_time_limits
+    (``configs/planner.yaml``, whose MPC is bounded by iterations only, so a table does not
+    change with the machine's load), the protocol's trajectory rule, then the settings'
+    overrides (ConfigError naming the bad key)."""
+    from controllers import MPCConfig
     from occplan.config import from_dict
 
     rule = {"trajectory_rule": protocol_trajectory_rule(settings.protocol)}  # overridable
     pcfg = _merge(to_dict(default_planner_config()) | rule, settings.planner_overrides)
-    mcfg = _merge(to_dict(without_time_limits(default_mpc_config())), settings.mpc_overrides)
+    mcfg = _merge(to_dict(default_mpc_config()), settings.mpc_overrides)
     return from_dict(PlannerConfig, pcfg, "planner"), from_dict(MPCConfig, mcfg, "mpc")
 
 
