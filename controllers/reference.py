@@ -24,17 +24,16 @@ from controllers.vehicle import VehicleLimits, VehicleState
 from occplan.constants import KEYFRAME_DT, NUM_FUTURE
 from occplan.errors import DataError
 from occplan.geometry import invert_se3, lidar2ego_matrix, transform_points
+from occplan.validate import float_array
 
 # Path segments shorter than this carry no usable heading: the previous heading is kept.
 MIN_HEADING_DISPLACEMENT = 0.1  # [m]
 
 
 def _check_xy(name: str, arr: np.ndarray, cols: int) -> np.ndarray:
-    arr = np.asarray(arr, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != cols or arr.shape[0] < 1:
-        raise DataError(f"{name}: expected shape (T, {cols}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"{name}: contains non-finite values")
+    arr = float_array(name, arr, (None, cols))
+    if arr.shape[0] < 1:
+        raise DataError(f"{name}: expected at least one row of shape (N, {cols}), got none")
     return arr
 
 

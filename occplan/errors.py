@@ -24,5 +24,10 @@ class CheckpointError(OccplanError, ValueError):
     """A checkpoint is missing, incomplete or does not match the model."""
 
 
+class UsageError(OccplanError, TypeError):
+    """The API was called in a way it cannot serve: a forecast asked of a Planner without a
+    world model, a refinement of one without a controller, a required argument left out."""
+
+
 class SolverError(OccplanError, RuntimeError):
     """A solver could not be set up (never raised for a failed solve: that is a status)."""

@@ -53,15 +53,15 @@ from occplan.constants import (
     CMD_STRAIGHT,
     GRID_SHAPE,
     KEYFRAME_DT,
-    NUM_CLASSES,
     NUM_FUTURE,
     NUM_HISTORY,
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
-from occplan.errors import ConfigError, DataError
+from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.static_world import StaticWorldConfig, carry_static_world
+from occplan.validate import class_ids, float_array
 from worldmodel import Forecaster, load_checkpoint
 from worldmodel.checkpoint import resolve_checkpoint
 
@@ -236,43 +236,22 @@ plan is still made (speed clamped, the turn clipped) and ``PlanResult.warnings``
 what was wrong."""
 
 
-def _as_array(value, name: str, dtype) -> np.ndarray:
-    try:
-        return np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{name}: expected a numeric array, got {type(value).__name__} "
-                        f"({err})") from None
-
-
 def check_plan(traj_lidar: np.ndarray, what: str = "plan") -> np.ndarray:
     """A (6, 2) finite lidar-origin plan [m] as float64, or a DataError naming ``what``."""
-    traj = np.asarray(traj_lidar, dtype=np.float64)
-    if traj.shape != (NUM_FUTURE, 2) or not np.all(np.isfinite(traj)):
-        raise DataError(f"{what}: expected finite ({NUM_FUTURE}, 2) waypoints [m], got "
-                        f"shape {traj.shape}")  # fmt: skip
-    return traj
+    return float_array(what, traj_lidar, (NUM_FUTURE, 2))
 
 
 def _check_history(history_occ, history_disp, command, history_command, yaw_change=None,
                    limits: VehicleLimits | None = None):
     """Validate plan()'s inputs; returns (occ uint8, disp float64, commands, warnings) where
     ``warnings`` names what of the history the vehicle model cannot represent."""
-    occ = np.asarray(history_occ)
-    if occ.shape != (NUM_HISTORY, *GRID_SHAPE):
-        raise DataError(f"history_occ: expected shape {(NUM_HISTORY, *GRID_SHAPE)}, "
-                        f"got {occ.shape}")
-    if not np.issubdtype(occ.dtype, np.integer):
-        raise DataError(f"history_occ: expected integer class ids, got dtype {occ.dtype}")
-    if occ.min() < 0 or occ.max() >= NUM_CLASSES:
-        raise DataError(f"history_occ: class ids must be in 0..{NUM_CLASSES - 1}, "
-                        f"got {occ.min()}..{occ.max()}")  # fmt: skip
-    disp = _as_array(history_disp, "history_disp", np.float64)
-    if disp.shape != (NUM_HISTORY, 2) or not np.all(np.isfinite(disp)):
-        raise DataError(f"history_disp: expected finite (5, 2) [m], got shape {disp.shape}")
+    occ = class_ids("history_occ", history_occ, (NUM_HISTORY, *GRID_SHAPE))
+    disp = float_array("history_disp", history_disp, (NUM_HISTORY, 2))  # [m]
     if command is not None:
-        command = _as_array(command, "command", np.float32)
+        command = float_array("command", command, finite=False, dtype=np.float32)
     if history_command is not None:
-        history_command = _as_array(history_command, "history_command", np.float32)
+        history_command = float_array("history_command", history_command, finite=False,
+                                      dtype=np.float32)  # fmt: skip
     if yaw_change is not None:
         if isinstance(yaw_change, (str, bytes)) or np.ndim(yaw_change) != 0:
             raise DataError(f"yaw_change: expected a number [rad], got {yaw_change!r}")
@@ -297,7 +276,7 @@ def _check_history(history_occ, history_disp, command, history_command, yaw_chan
             warnings.append(f"yaw_change: {yaw_change:.2f} rad over a {arc:.2f} m step needs "
                             f"more than the {limits.max_steer:g} rad steering range (at most "
                             f"{most:.2f} rad)")
-    return occ.astype(np.uint8), disp, history_commands(command, history_command), warnings
+    return occ, disp, history_commands(command, history_command), warnings
 
 
 def history_commands(command: np.ndarray | None,
@@ -371,7 +350,7 @@ class Planner:
         """The world model's own forecast: decoded occupancy (6, X, Y, Z) uint8, mode plans
         (3, 6, 2) [m] and the mode its rollout fed back (the last history command's)."""
         if self.forecaster is None:
-            raise DataError("occupancy='forecast' needs a world model: this Planner has none")
+            raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
         dev = self.forecaster.device
         occ_t = torch.from_numpy(np.ascontiguousarray(history_occ))[None].to(dev)
         disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
@@ -530,7 +509,7 @@ class Planner:
         """
         controller = self.controller if controller is None else controller
         if controller is None:
-            raise DataError("refine: this Planner has no controller")
+            raise UsageError("refine: this Planner has no controller")
         state = estimate_initial_state(history_disp, controller.config.limits,
                                        yaw_change=yaw_change, lidar2ego=self.lidar2ego)
         reference = lidar_waypoints_to_rear_axle(learned_lidar, self.lidar2ego)
@@ -595,7 +574,7 @@ class Planner:
         (:func:`occplan.costmap.gating.reachable_mask` on the observed current and previous
         frames' obstacle masks, planning frame)."""
         if previous is None:
-            raise DataError("costmaps_for('forecast'): the forecast gate needs the previous "
+            raise UsageError("costmaps_for('forecast'): the forecast gate needs the previous "
                             "history frame: pass previous=(occ (X, Y, Z), T_now_prev (4, 4)), "
                             "or disable PlannerConfig.forecast_gate")  # fmt: skip
         prev_occ, prev_pose = previous

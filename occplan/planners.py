@@ -195,13 +195,7 @@ def read_plans(path: str | os.PathLike, default_row: str = "learned") -> dict[st
         for name, row in rows.items():
             if not isinstance(row, dict) or "traj_lidar" not in row:
                 raise DataError(f"{where}: row {name!r} has no 'traj_lidar'")
-            try:
-                check_plan(row["traj_lidar"], f"{where}: row {name!r}")
-            except DataError:
-                raise
-            except (TypeError, ValueError):
-                raise DataError(f"{where}: row {name!r}: traj_lidar is not a list of "
-                                "[x, y] numbers") from None  # fmt: skip
+            check_plan(row["traj_lidar"], f"{where}: row {name!r}: traj_lidar")
         if d["token"] in plans:
             raise DataError(f"{where}: sample {d['token']} appears twice")
         plans[d["token"]] = rows

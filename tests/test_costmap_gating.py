@@ -9,7 +9,7 @@ import pytest
 
 from occplan.constants import CAR, FREE, GRID_SHAPE
 from occplan.costmap.gating import ForecastGateConfig, motion_evidence, reachable_mask
-from occplan.errors import ConfigError, DataError
+from occplan.errors import ConfigError, DataError, UsageError
 
 RES = 0.4
 CFG = ForecastGateConfig()
@@ -155,7 +155,7 @@ def test_forecast_cost_maps_need_the_previous_frame_while_gated():
     planner = _planner()
     current = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
     forecast = np.broadcast_to(current, (6, *GRID_SHAPE)).copy()
-    with pytest.raises(DataError, match="needs the previous history frame"):
+    with pytest.raises(UsageError, match="needs the previous history frame"):
         planner.costmaps_for("forecast", current, forecast, np.zeros((6, 2)), None, None)
     with pytest.raises(DataError, match="previous occupancy"):
         planner.costmaps_for("forecast", current, forecast, np.zeros((6, 2)), None, None,

@@ -58,6 +58,7 @@ from occplan.constants import (
 )
 from occplan.errors import DataError
 from occplan.metrics.results import at_t, avg_up_to_t, expand
+from occplan.validate import float_array
 
 FIXED_SHIFT = 16  # OpenCV's XY_SHIFT: bits of the fixed-point x in the scan-line fill
 NUM_LIDARSEG_CATEGORIES = 32  # nuScenes lidarseg list ('noise', 'animal', ...)
@@ -110,22 +111,9 @@ class PublishedPlanningConfig:
 # --------------------------------------------------------------------------------------
 
 
-def _float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{name}: not a numeric array ({err})") from None
-    if arr.ndim != len(shape) or any(
-        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
-    ):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise DataError(f"{name}: expected shape {want}, got {arr.shape}")
-    return arr
-
-
 def validate_trajectory(name: str, traj: Any, num_steps: int = NUM_FUTURE) -> np.ndarray:
     """(T, 2) float64 lidar-frame waypoints [m]; NaN / inf or a wrong shape is a DataError."""
-    arr = _float_array(name, traj, (num_steps, 2))
+    arr = float_array(name, traj, (num_steps, 2), finite=False)
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise DataError(f"{name}: non-finite waypoint at step {bad[0]} (value {arr[tuple(bad)]})")
@@ -164,7 +152,7 @@ class AgentsLidar:
             valid = empty(valid, (0,), bool)
             fut_trajs = empty(fut_trajs, (0, t, 2))
             fut_masks, fut_yaw = empty(fut_masks, (0, t)), empty(fut_yaw, (0, t))
-        boxes = _float_array("agents.boxes", boxes, (None, 7))
+        boxes = float_array("agents.boxes", boxes, (None, 7), finite=False)
         n = boxes.shape[0]
         types = np.asarray(lidarseg_type)
         if types.shape != (n,):
@@ -190,9 +178,9 @@ class AgentsLidar:
         fut_trajs = np.asarray(fut_trajs, dtype=np.float64)
         if fut_trajs.shape == (n, 2 * t):  # the info pickle's flat (N, 12) layout
             fut_trajs = fut_trajs.reshape(n, t, 2)
-        fut_trajs = _float_array("agents.fut_trajs", fut_trajs, (n, t, 2))
-        fut_masks = _float_array("agents.fut_masks", fut_masks, (n, t))
-        fut_yaw = _float_array("agents.fut_yaw", fut_yaw, (n, t))
+        fut_trajs = float_array("agents.fut_trajs", fut_trajs, (n, t, 2), finite=False)
+        fut_masks = float_array("agents.fut_masks", fut_masks, (n, t), finite=False)
+        fut_yaw = float_array("agents.fut_yaw", fut_yaw, (n, t), finite=False)
         if n and not np.all((fut_masks == 0) | (fut_masks == 1)):
             raise DataError("agents.fut_masks: expected values 0 or 1")
         used = valid_arr & _OBSTACLE_LUT[types]
@@ -579,7 +567,7 @@ class PlanningMetricAccumulator:
         t = self.config.num_steps
         pred = validate_trajectory("pred_traj", pred_traj, t)
         gt = validate_trajectory("gt_traj", gt_traj, t)
-        mask = _float_array("gt_traj_mask", gt_traj_mask, (t,))
+        mask = float_array("gt_traj_mask", gt_traj_mask, (t,), finite=False)
         if not np.all((mask == 0) | (mask == 1)):
             raise DataError("gt_traj_mask: expected values 0 or 1")
         agents = AgentsLidar.from_arrays(

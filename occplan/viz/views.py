@@ -20,21 +20,12 @@ import numpy as np
 from occplan.constants import NUM_CLASSES, NUM_FUTURE
 from occplan.errors import DataError
 from occplan.geometry import lidar2ego_matrix
+from occplan.validate import float_array
 
 
 def _float_array(value: Any, shape: tuple[int | None, ...], what: str) -> np.ndarray:
-    """``value`` as a read-only float64 array of ``shape`` (None = any length), finite."""
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{what}: expected a numeric array of shape {shape}") from err
-    if arr.ndim != len(shape) or any(
-        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
-    ):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise DataError(f"{what}: expected shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"{what}: holds NaN or inf")
+    """``value`` as a read-only float64 copy of ``shape`` (None = any length), finite."""
+    arr = np.array(float_array(what, value, shape))
     arr.setflags(write=False)
     return arr
 
