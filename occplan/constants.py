@@ -1,7 +1,7 @@
 """Named constants shared by every occplan component.
 
-Facts from ``shared/spec/data-format.md`` (Occ3D-nuScenes, nuScenes, VAD info
-pickles) and ``shared/spec/metrics.md``. Nothing here is configuration: these
+Facts from ``docs/data.md`` (Occ3D-nuScenes, nuScenes, VAD info
+pickles) and ``docs/metrics.md``. Nothing here is configuration: these
 are properties of the data format and of the nuScenes ego vehicle.
 """
 

@@ -1,6 +1,6 @@
 """Frames and rigid transforms: small pure functions, batch-first, SI units.
 
-Conventions (``shared/spec/data-format.md``):
+Conventions (``docs/data.md``):
 * ego frame: x forward, y left, z up; origin at the rear axle.
 * lidar frame (LIDAR_TOP): x right, y forward, z up; with the nuScenes -90 deg
   yaw, ego_x = lidar_y + t_x, ego_y = -lidar_x + t_y.

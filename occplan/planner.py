@@ -4,7 +4,7 @@
 >>> result = planner.plan(history_occ, history_disp, command=None)
 >>> result.optimized_lidar      # (6, 2) the refined plan, lidar-origin waypoints
 
-Frames (``shared/spec/data-format.md``): occupancy is in each frame's own EGO
+Frames (``docs/data.md``): occupancy is in each frame's own EGO
 frame (x forward, y left); trajectories in and out of the planner are
 lidar-origin waypoints in the current LIDAR frame (x right, y forward), 6 steps
 at 0.5 s, cumulative, as the info pickle and the published metrics use them.

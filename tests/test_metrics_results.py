@@ -21,7 +21,7 @@ def test_conventions_from_per_step_values():
         R.at_t(np.zeros(5))
 
 
-# Published numbers of shared/spec/metrics.md: (1 s, 2 s, 3 s, avg) as printed, rounded to 0.01.
+# Published numbers (the papers' tables): (1 s, 2 s, 3 s, avg) as printed, rounded to 0.01.
 # Each printed value is rounded (error <= 0.005), so the recomputed mean of three rounded
 # values differs from the printed avg by at most 0.005 + 0.005.
 PUBLISHED = {

@@ -1,6 +1,6 @@
 """Windowed planning samples: 5 history frames + 6 future frames (2 s -> 3 s at 2 Hz).
 
-Two protocols (``shared/spec/data-format.md`` sections 3 and 4); with ``t`` the
+Two protocols (``docs/data.md``); with ``t`` the
 current frame (the last history frame) and ``F`` the scene length:
 
 ``clean`` (default): a window per t in [4, F - 7]; ``index`` entries are

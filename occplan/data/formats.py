@@ -1,6 +1,6 @@
 """Read and write the on-disk formats: Occ3D ``labels.npz`` and the VAD/OccWorld info pickle.
 
-Layout (``shared/spec/data-format.md``)::
+Layout (``docs/data.md``)::
 
     <data_root>/gts/<scene_name>/<sample_token>/labels.npz   semantics, mask_lidar, mask_camera
     <data_root>/nuscenes_infos_{split}_temporal_v3_scene.pkl  {'infos': {scene: [sample, ...]}}

@@ -1,6 +1,6 @@
 """Typed, validated containers for what flows between occplan components, and frame helpers.
 
-Frames (``shared/spec/data-format.md``):
+Frames (``docs/data.md``):
 * ``"ego"``: a sample's ego frame (rear axle; x forward, y left, z up) - Occ3D grids;
 * ``"lidar"``: its LIDAR_TOP frame (x right, y forward, z up) - boxes, trajectories;
 * ``"global"``: the nuScenes map frame.

@@ -1,6 +1,6 @@
 """Published occupancy-forecasting metric (OccWorld): per-time mIoU and binary IoU.
 
-``shared/spec/metrics.md`` section 2, reproducing ``utils/metric_util.py::
+``docs/metrics.md``, reproducing ``utils/metric_util.py::
 multi_step_MeanIou`` of the public OccWorld code: for each future time
 (0.5 .. 3.0 s) TP, FP, FN per class are summed over the whole split, then
 IoU_c = TP / (TP + FP + FN). mIoU is the mean over classes 0..16 (free = 17

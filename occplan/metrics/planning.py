@@ -2,7 +2,7 @@
 
 Reproduces, number for number, ``utils/metric_stp3.py::PlanningMetric`` and
 ``compute_planner_metric_stp3`` of the public OccWorld code (VAD's code), as
-described in ``shared/spec/metrics.md`` section 1. Written from that
+described in ``docs/metrics.md``. Written from that
 description; its rasterisation rules are reproduced here without OpenCV or
 scikit-image:
 

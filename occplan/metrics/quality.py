@@ -1,6 +1,6 @@
 """occplan's planning-quality metrics: what the published collision metric does not see.
 
-``shared/spec/metrics.md`` section 3. Per plan (six waypoints at 0.5 s in the
+``docs/metrics.md``. Per plan (six waypoints at 0.5 s in the
 current LIDAR frame, x right, y forward [m], tracking the LIDAR_TOP origin):
 
 * **Footprint collision** (per step): the heading-aware ego rectangle

@@ -7,7 +7,7 @@ reported over the planning horizon has one value per horizon ``1s``, ``2s``,
 (``plan.l2_at_t.2s``). Scalar families (``quality.feasible_rate``) have one key,
 the family name itself.
 
-Time conventions (``shared/spec/metrics.md`` section 1), for per-step values
+Time conventions (``docs/metrics.md``), for per-step values
 ``v[s]``, s = 1..6 at 0.5 s:
 
 * ``at t`` ("single" in OccWorld's code): the value at step 2k for horizon k s.

@@ -1,7 +1,7 @@
 """What a picture shows: validated, read-only views of one sample.
 
 The planner / evaluation fill these; the renderers in :mod:`occplan.viz`
-only read them. Frames follow ``shared/spec/data-format.md``:
+only read them. Frames follow ``docs/data.md``:
 
 * occupancy grids are (X, Y, Z) class ids in the EGO frame of their own
   time (axis 0 = x forward, axis 1 = y left, axis 2 = z up), centred on the

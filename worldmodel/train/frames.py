@@ -1,6 +1,6 @@
 """Single occupancy frames of a split, for the tokenizer stage and the token cache.
 
-A split is an info pickle plus its ``gts/`` tree (``shared/spec/data-format.md``).
+A split is an info pickle plus its ``gts/`` tree (``docs/data.md``).
 :func:`list_frames` enumerates every keyframe once, in scene / time order;
 :class:`FrameDataset` loads one ``labels.npz`` per item as an int64
 (X, Y, Z) tensor of class ids (ego frame of that sample).

@@ -5,7 +5,7 @@ scene (5 + 6 = 11 by default). Teacher forcing feeds frames 0 .. T-2 with the
 causal mask; output t is scored against the codes and the ego displacement of
 frame t + 1 (CE + ``disp_weight`` x L2, :func:`~worldmodel.train.losses.worldmodel_loss`).
 
-Ego input of frame i (``shared/spec/data-format.md``):
+Ego input of frame i (``docs/data.md``):
 
 * ``clean`` protocol (default): the displacement INTO frame i from frame i-1,
   from the ego2global poses, in frame i's lidar frame (x right, y forward) [m];
