@@ -428,3 +428,13 @@ def test_eval_compare_pairs_two_runs_window_by_window(settings, reference_run, s
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "different splits" in err[0], err
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("n, shards", [(0, 2), (1, 3), (7, 2), (120, 2), (10, 4)])
+def test_shards_are_contiguous_blocks_covering_every_window_once(n, shards):
+    from occplan.eval.runner import shard_indices
+
+    indices = list(range(n))
+    parts = [shard_indices(indices, k, shards) for k in range(shards)]
+    assert sum(parts, []) == indices  # in order, each window once
+    assert max(map(len, parts)) - min(map(len, parts)) <= 1

@@ -235,17 +235,25 @@ def selected_indices(settings: EvalSettings, dataset_len: int) -> list[int]:
     return list(range(n))
 
 
+def shard_indices(indices: list[int], shard: int, num_shards: int) -> list[int]:
+    """Shard ``shard`` of ``num_shards``: a contiguous block of ``indices``, so each worker
+    walks its windows in scene order and the Forecaster's frame-code cache encodes one new
+    frame per window (every n-th window would share only 5 - n frames with the previous)."""
+    n = len(indices)
+    return indices[shard * n // num_shards:(shard + 1) * n // num_shards]
+
+
 def run_shard(settings: EvalSettings, results_dir: str, shard: int, num_shards: int,
               device: str = "cpu", progress: bool = True, threads: int | None = None
               ) -> RowScorerSet:  # fmt: skip
-    """Evaluate samples ``shard::num_shards``: compute missing records, score all of them."""
+    """Evaluate the samples of :func:`shard_indices`: compute missing records, score all."""
     import torch
 
     if threads:
         torch.set_num_threads(threads)
     results_dir = Path(results_dir)
     dataset = open_dataset(settings)
-    indices = selected_indices(settings, len(dataset))[shard::num_shards]
+    indices = shard_indices(selected_indices(settings, len(dataset)), shard, num_shards)
     scorers = RowScorerSet(settings.row_names())
     evaluator = None
     bar = _progress(len(indices), f"eval shard {shard}/{num_shards}" if num_shards > 1 else "eval",
