@@ -30,9 +30,10 @@ FINGERPRINT_VERSION = 1
 _CHUNK = 1 << 20
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes (DataError naming the file when it cannot be read)."""
-    h = hashlib.sha256()
+def sha256_file(path: str | os.PathLike, digest: hashlib._Hash | None = None) -> str:
+    """Hex SHA-256 of a file's bytes, or feed them into ``digest`` and return its hex
+    (DataError naming the file when it cannot be read)."""
+    h = digest if digest is not None else hashlib.sha256()
     try:
         with open(path, "rb") as f:
             while chunk := f.read(_CHUNK):

@@ -35,20 +35,11 @@ from torch.utils.data import DataLoader, Dataset
 
 from occplan.atomic import atomic_path
 from occplan.errors import CheckpointError, DataError
+from occplan.fingerprint import sha256_file
 from worldmodel.train.distributed import DistContext
 
 CACHE_FORMAT = "occplan-token-cache"
 CACHE_VERSION = "1"
-_CHUNK = 1 << 20
-
-
-def sha256_file(path: str | os.PathLike, digest: hashlib._Hash | None = None) -> str:
-    """Hex SHA-256 of a file's bytes (or feed them into ``digest`` and return its hex)."""
-    h = digest if digest is not None else hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def data_fingerprint(infos_path: str | os.PathLike, label_paths: list[Path],
