@@ -28,7 +28,7 @@ import numpy as np
 
 from occplan.atomic import atomic_write_text
 from occplan.constants import NUM_FUTURE
-from occplan.data.types import Trajectory
+from occplan.data.types import TrackedObjects, Trajectory
 from occplan.errors import DataError
 from occplan.planner import Planner, check_plan, constant_velocity_lidar, history_yaw_change
 
@@ -43,6 +43,12 @@ class EgoObservation:
     history_command: (5, 3) commands of the history frames, or None.
     yaw_change: [rad] heading change over the last history step.
     token: sample token of the current frame (how plans are keyed in files).
+    objects: the road users perceived now (:class:`TrackedObjects`, current lidar frame,
+      no futures), or None; object-based planners read it, the world model does not.
+    route: (M, 2) [m] the route's centreline ahead of the ego in the current lidar frame,
+      ordered along the direction of travel, or None where no map is known (open-loop
+      logs); rule-based planners build their proposals on it.
+    speed_limit: [m/s] the speed limit of the ego's road, or None.
     """
 
     token: str
@@ -51,6 +57,21 @@ class EgoObservation:
     command: np.ndarray | None = None
     history_command: np.ndarray | None = None
     yaw_change: float = 0.0
+    objects: TrackedObjects | None = None
+    route: np.ndarray | None = None
+    speed_limit: float | None = None
+
+    def __post_init__(self):
+        w = f"EgoObservation({self.token})"
+        if self.objects is not None and not isinstance(self.objects, TrackedObjects):
+            raise DataError(f"{w}: objects must be TrackedObjects, got {type(self.objects)}")
+        if self.route is not None:
+            r = np.asarray(self.route)
+            if r.ndim != 2 or r.shape[1] != 2 or len(r) < 2 or not np.all(np.isfinite(r)):
+                raise DataError(f"{w}: route must be a finite (M >= 2, 2) array, got {r.shape}")
+        if self.speed_limit is not None and not (np.isfinite(self.speed_limit)
+                                                 and self.speed_limit > 0):  # fmt: skip
+            raise DataError(f"{w}: speed_limit must be a positive number, got {self.speed_limit}")
 
     @classmethod
     def from_sample(cls, sample, use_command: bool = True) -> EgoObservation:
@@ -59,7 +80,7 @@ class EgoObservation:
                    np.asarray(sample.history_disp, dtype=np.float64),
                    sample.command if use_command else None,
                    sample.history_command if use_command else None,
-                   history_yaw_change(sample))  # fmt: skip
+                   history_yaw_change(sample), objects=sample.agents.tracked())  # fmt: skip
 
 
 @dataclass(frozen=True)

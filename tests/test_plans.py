@@ -120,3 +120,25 @@ def test_plans_of_another_split_are_refused(synthetic_data, tmp_path, capsys):
     assert main(["score", "--plans", str(path), "--data-root",
                  str(synthetic_data.data_root)]) == 2  # fmt: skip
     assert "not windows of this split" in capsys.readouterr().err
+
+
+def test_an_observation_carries_the_current_objects_and_never_their_future(samples):
+    s = samples[0]
+    obs = EgoObservation.from_sample(s)
+    assert len(obs.objects) == len(s.agents)
+    np.testing.assert_array_equal(obs.objects.boxes, s.agents.boxes)
+    assert obs.objects.velocity.shape == (len(s.agents), 2)
+    assert not hasattr(obs.objects, "fut_trajs")
+    assert obs.route is None and obs.speed_limit is None
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("route", np.zeros((1, 2)), "route must be"),
+    ("route", np.full((3, 2), np.nan), "route must be"),
+    ("speed_limit", -3.0, "speed_limit must be"),
+    ("objects", "cars", "objects must be"),
+])  # fmt: skip
+def test_a_bad_observation_field_is_one_error(samples, field, value, match):
+    obs = EgoObservation.from_sample(samples[0])
+    with pytest.raises(DataError, match=match):
+        EgoObservation(obs.token, obs.history_occ, obs.history_disp, **{field: value})

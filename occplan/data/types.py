@@ -245,6 +245,7 @@ class AgentSet:
     names: (N,) str mmdet3d names. valid: bool (N,) (lidar+radar points > 0).
     fut_trajs: float64 (N, 6, 2) per-step displacements [m]; fut_masks: float32 (N, 6);
     fut_yaw: float64 (N, 6) per-step yaw changes [rad] (lidar yaw convention).
+    velocity: float64 (N, 2) [m/s] lidar frame (``gt_agent_lcf_feat[:, 3:5]``), or None.
     """
 
     boxes: np.ndarray
@@ -254,6 +255,7 @@ class AgentSet:
     fut_trajs: np.ndarray
     fut_masks: np.ndarray
     fut_yaw: np.ndarray
+    velocity: np.ndarray | None = None  # float64 (N, 2) [m/s] lidar frame, or None
 
     def __post_init__(self) -> None:
         w = "AgentSet"
@@ -265,6 +267,8 @@ class AgentSet:
         _check(self.fut_trajs, "fut_trajs", (n, NUM_FUTURE, 2), np.float64, w)
         _check(self.fut_masks, "fut_masks", (n, NUM_FUTURE), np.float32, w)
         _check(self.fut_yaw, "fut_yaw", (n, NUM_FUTURE), np.float64, w)
+        if self.velocity is not None:
+            _check(self.velocity, "velocity", (n, 2), np.float64, w)
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
@@ -284,6 +288,7 @@ class AgentSet:
             fut_trajs=fut,
             fut_masks=np.asarray(sample["gt_agent_fut_masks"], dtype=np.float32).reshape(n, -1),
             fut_yaw=np.asarray(sample["gt_agent_fut_yaw"], dtype=np.float64).reshape(n, -1),
+            velocity=np.ascontiguousarray(feat[:, 3:5]),
         )
 
     @property
@@ -301,7 +306,52 @@ class AgentSet:
 
     def obstacle_mask(self) -> np.ndarray:
         """bool (N,): vehicle (lidarseg 14..23) or human (2..8) agents, as the metric counts."""
-        t = self.lidarseg_type
-        human = (t >= LIDARSEG_HUMAN.start) & (t < LIDARSEG_HUMAN.stop)
-        vehicle = (t >= LIDARSEG_VEHICLE.start) & (t < LIDARSEG_VEHICLE.stop)
-        return human | vehicle
+        return _obstacle_types(self.lidarseg_type)
+
+    def tracked(self) -> TrackedObjects:
+        """The current state only (what a perception stack reports; no futures). Agents
+        without a velocity (``velocity`` None) are reported at rest."""
+        vel = np.zeros((len(self), 2)) if self.velocity is None else self.velocity
+        return TrackedObjects(self.boxes.copy(), np.asarray(vel, dtype=np.float64).copy(),
+                              self.lidarseg_type.copy())  # fmt: skip
+
+
+def _obstacle_types(t: np.ndarray) -> np.ndarray:
+    human = (t >= LIDARSEG_HUMAN.start) & (t < LIDARSEG_HUMAN.stop)
+    vehicle = (t >= LIDARSEG_VEHICLE.start) & (t < LIDARSEG_VEHICLE.stop)
+    return human | vehicle
+
+
+@dataclass(frozen=True)
+class TrackedObjects:
+    """The road users a perception stack reports at the current frame, in its LIDAR frame:
+    the state now, never the future (the input of object-based planners, e.g. a
+    PDM-style rule planner).
+
+    boxes: float64 (N, 7) x, y, z (centre), w, l, h [m], yaw_s [rad] (AgentSet's convention).
+    velocity: float64 (N, 2) [m/s] lidar frame.
+    lidarseg_type: int64 (N,) nuScenes lidarseg category index.
+    """
+
+    boxes: np.ndarray
+    velocity: np.ndarray
+    lidarseg_type: np.ndarray
+
+    def __post_init__(self) -> None:
+        w = "TrackedObjects"
+        _check(self.boxes, "boxes", (None, 7), np.float64, w)
+        n = len(self.boxes)
+        _check(self.velocity, "velocity", (n, 2), np.float64, w)
+        _check(self.lidarseg_type, "lidarseg_type", (n,), np.int64, w)
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    @property
+    def yaw_lidar(self) -> np.ndarray:
+        """Heading [rad] of each box in the lidar frame: -yaw_s - pi/2."""
+        return -self.boxes[:, 6] - np.pi / 2
+
+    def obstacle_mask(self) -> np.ndarray:
+        """bool (N,): vehicle or human objects (the metric's obstacles)."""
+        return _obstacle_types(self.lidarseg_type)
