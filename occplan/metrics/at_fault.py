@@ -19,7 +19,14 @@ this order:
 
 nuPlan never blames an ``ACTIVE_REAR`` collision, so an ego cutting in just in
 front of a faster car goes unblamed there; here it is at fault. ``in_multiple_lanes``
-gives nuPlan's "changing lanes" test from lane polygons.
+gives nuPlan's "changing lanes" test from lane polygons; where no lane polygons exist
+(logs, open-loop plans) :func:`off_corridor` stands in for it: the ego counts as
+changing lanes while its centre is more than ``(LANE_WIDTH - ego width) / 2`` from a
+reference path (the route, or the logged ego path), i.e. while its box reaches into the
+next lane of a ``LANE_WIDTH`` lane centred on that path.
+
+:func:`box_corners` and :func:`boxes_overlap` are the batched (numpy) forms of
+:meth:`BoxState.corners` and the overlap test, for screening many box pairs at once.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from occplan.geometry import wrap_angle
 
 STOPPED_SPEED = 0.05  # [m/s] nuPlan's threshold below which a vehicle counts as standing
 SPEED_TOLERANCE = 0.1  # [m/s] margin of the "ego not faster than the agent behind" test
+LANE_WIDTH = 3.5  # [m] the lane assumed by :func:`off_corridor` where no lane polygons exist
 
 
 class CollisionType(IntEnum):
@@ -118,6 +126,43 @@ def is_at_fault(
     return changing_lanes or not on_drivable  # ACTIVE_LATERAL
 
 
+def box_corners(x, y, yaw, length, width) -> np.ndarray:
+    """(..., 4, 2) corners [m] of boxes given by broadcastable centre x, y [m], heading
+    yaw [rad], length and width [m]; order as :meth:`BoxState.corners`."""
+    x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
+                                                     for v in (x, y, yaw, length, width)))
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    fwd = np.array([0.5, -0.5, -0.5, 0.5]) * length[..., None]  # (..., 4) along the heading
+    left = np.array([0.5, 0.5, -0.5, -0.5]) * width[..., None]
+    return np.stack([x[..., None] + c * fwd - s * left, y[..., None] + s * fwd + c * left], -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether oriented boxes overlap or touch (separating-axis test): corners a, b
+    (..., 4, 2) [m] as :func:`box_corners` gives them, broadcast against each other."""
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    out = np.ones(a.shape[:-2], dtype=bool)
+    for box in (a, b):
+        for e in (0, 1):  # the two edge directions of a rectangle
+            axis = box[..., e + 1, :] - box[..., e, :]  # (..., 2)
+            pa = np.einsum("...kc,...c->...k", a, axis)  # (..., 4) projections
+            pb = np.einsum("...kc,...c->...k", b, axis)
+            out &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
+    return out
+
+
+def off_corridor(xy: np.ndarray, path: np.ndarray, ego_width: float,
+                 lane_width: float = LANE_WIDTH) -> np.ndarray:
+    """(T,) bool: the centres xy (T, 2) [m] lie more than ``(lane_width - ego_width) / 2``
+    from the polyline ``path`` (M, 2) [m], i.e. the ego box reaches into a neighbouring lane
+    of a ``lane_width`` lane centred on the path (the lane-change test where no lane
+    polygons exist; module docstring)."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    line = shapely.LineString(np.asarray(path, dtype=np.float64))
+    dist = shapely.distance(line, shapely.points(pts))
+    return np.asarray(dist > 0.5 * (lane_width - ego_width))
+
+
 def in_multiple_lanes(ego: BoxState, lanes: list[shapely.Polygon]) -> bool:
     """Whether the ego footprint overlaps more than one lane polygon (nuPlan's lane-change test)."""
     poly = ego.polygon()
@@ -125,10 +170,14 @@ def in_multiple_lanes(ego: BoxState, lanes: list[shapely.Polygon]) -> bool:
 
 
 __all__ = [
+    "LANE_WIDTH",
     "STOPPED_SPEED",
     "BoxState",
     "CollisionType",
+    "box_corners",
+    "boxes_overlap",
     "collision_type",
     "in_multiple_lanes",
     "is_at_fault",
+    "off_corridor",
 ]

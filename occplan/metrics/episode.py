@@ -81,7 +81,9 @@ class EpisodeTrace:
     expert: (T, 4) the expert's (or the log's) ego over the same steps, or None.
     plans: (R, 6, 2) [m] world-frame waypoints of each replan, made at steps
     ``plan_steps`` (R,), for plots and debugging; fallback: (R,) bool, the planner
-    reported a fallback plan at that replan.
+    reported a fallback plan at that replan. scene: the scene the episode was cut from
+    (episodes of one scene share it, so the closed-loop bootstrap resamples them
+    together); empty: the episode is its own scene.
     """
 
     episode: str  # episode id (scene name and seed)
@@ -101,6 +103,7 @@ class EpisodeTrace:
     plans: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 2)))
     plan_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     fallback: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    scene: str = ""
 
     def __post_init__(self) -> None:
         w = f"EpisodeTrace({self.episode}, {self.planner})"

@@ -55,15 +55,36 @@ class SampleScore:
             raise DataError(f"SampleScore {self.scene}/{self.token}: non-finite score")
 
 
-def _scene_sums(scores: list[SampleScore]) -> tuple[list[str], np.ndarray]:
-    """Scenes (sorted) and per-scene sums (S, 3) of [l2, col, windows]."""
-    ordered = sorted(scores, key=lambda s: (s.scene, s.token, s.l2, s.col))  # any input order
+@dataclasses.dataclass(frozen=True)
+class PairedValues:
+    """One scored unit (a window, an episode) of one row: any number of metric values.
+
+    The generic form of :class:`SampleScore` for :func:`paired_values_change` and
+    :func:`scene_bootstrap_mean`; units are paired across rows by ``(scene, token)``."""
+
+    scene: str
+    token: str
+    values: tuple[float, ...]
+
+    def __post_init__(self):
+        if not all(math.isfinite(v) for v in self.values):
+            raise DataError(f"PairedValues {self.scene}/{self.token}: non-finite value")
+
+
+def _scene_sums(scores: list[PairedValues]) -> tuple[list[str], np.ndarray]:
+    """Scenes (sorted) and per-scene sums (S, V + 1) of [values..., units]."""
+    ordered = sorted(scores, key=lambda s: (s.scene, s.token, s.values))  # any input order
     scenes = sorted({s.scene for s in ordered})
     where = {name: i for i, name in enumerate(scenes)}
-    sums = np.zeros((len(scenes), 3))
+    width = len(ordered[0].values) if ordered else 0
+    sums = np.zeros((len(scenes), width + 1))
     for s in ordered:
-        sums[where[s.scene]] += (s.l2, s.col, 1.0)
+        sums[where[s.scene]] += (*s.values, 1.0)
     return scenes, sums
+
+
+def _as_values(scores: list[SampleScore]) -> list[PairedValues]:
+    return [PairedValues(s.scene, s.token, (s.l2, s.col)) for s in scores]
 
 
 def _ratio_change(num: np.ndarray, den: np.ndarray) -> np.ndarray:
@@ -80,6 +101,23 @@ def _interval(draws: np.ndarray) -> list[float]:
     return [float(lo), float(hi)]
 
 
+def _paired_draws(reference: list[PairedValues], row: list[PairedValues], draws: int,
+                  seed: int, what: str, unit: str = "units") -> tuple:
+    """Scene count, point sums (V + 1,) of reference and row, and their sums over the
+    resampled scenes (draws, V + 1): the one scene bootstrap of this module."""
+    if sorted((s.scene, s.token) for s in reference) != sorted((s.scene, s.token) for s in row):
+        raise DataError(f"{what}: the row and the reference must score the same "
+                        f"{unit} ({len(row)} vs {len(reference)} scores)")
+    if not reference:
+        raise DataError(f"{what}: no scored {unit.rstrip('s')}")
+    scenes, ref = _scene_sums(reference)
+    _, cur = _scene_sums(row)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(scenes), size=(draws, len(scenes)))  # (draws, S) scenes
+    return len(scenes), ref.sum(axis=0), cur.sum(axis=0), ref[pick].sum(axis=1), \
+        cur[pick].sum(axis=1)
+
+
 def paired_change(reference: list[SampleScore], row: list[SampleScore],
                   draws: int = BOOTSTRAP_DRAWS, seed: int = BOOTSTRAP_SEED) -> dict:
     """Change of ``row`` against ``reference`` over the same windows (module doc).
@@ -88,21 +126,12 @@ def paired_change(reference: list[SampleScore], row: list[SampleScore],
     "col_change_pct", "col_change_pct_ci95", "col_diff_points", "col_diff_points_ci95"}``;
     a ratio is NaN where the reference sum is 0 (no collision to cut).
     """
-    if sorted((s.scene, s.token) for s in reference) != sorted((s.scene, s.token) for s in row):
-        raise DataError("paired_change: the row and the reference must score the same "
-                        f"windows ({len(row)} vs {len(reference)} scores)")
-    if not reference:
-        raise DataError("paired_change: no scored window")
-    scenes, ref = _scene_sums(reference)
-    _, cur = _scene_sums(row)
-    rng = np.random.default_rng(seed)
-    pick = rng.integers(0, len(scenes), size=(draws, len(scenes)))  # (draws, S) scenes
-    ref_d, cur_d = ref[pick].sum(axis=1), cur[pick].sum(axis=1)  # (draws, 3)
-    ref_t, cur_t = ref.sum(axis=0), cur.sum(axis=0)
+    n_scenes, ref_t, cur_t, ref_d, cur_d = _paired_draws(
+        _as_values(reference), _as_values(row), draws, seed, "paired_change", "windows")
     n = ref_t[2]
     return {
         "windows": int(n),
-        "scenes": len(scenes),
+        "scenes": n_scenes,
         "l2_change_pct": float(_ratio_change(cur_t[0], ref_t[0])),
         "l2_change_pct_ci95": _interval(_ratio_change(cur_d[:, 0], ref_d[:, 0])),
         "col_change_pct": float(_ratio_change(cur_t[1], ref_t[1])),
@@ -110,6 +139,43 @@ def paired_change(reference: list[SampleScore], row: list[SampleScore],
         "col_diff_points": float((cur_t[1] - ref_t[1]) / n),
         "col_diff_points_ci95": _interval((cur_d[:, 1] - ref_d[:, 1]) / ref_d[:, 2]),
     }
+
+
+def paired_values_change(reference: list[PairedValues], row: list[PairedValues],
+                         names: tuple[str, ...], draws: int = BOOTSTRAP_DRAWS,
+                         seed: int = BOOTSTRAP_SEED) -> dict:
+    """:func:`paired_change` for any values: per value ``name`` (in ``values`` order) the
+    row's mean, the difference of the means ``<name>_diff`` and the ratio change
+    ``<name>_change_pct`` (100 (sum row / sum reference - 1), NaN where the reference
+    sums to 0), each with its scene-bootstrap interval ``..._ci95``; plus ``units`` and
+    ``scenes``."""
+    n_scenes, ref_t, cur_t, ref_d, cur_d = _paired_draws(
+        reference, row, draws, seed, "paired_values_change")
+    if len(names) != len(ref_t) - 1:
+        raise DataError(f"paired_values_change: {len(names)} names for {len(ref_t) - 1} values")
+    n = ref_t[-1]
+    out: dict = {"units": int(n), "scenes": n_scenes}
+    for i, name in enumerate(names):
+        out[f"{name}_mean"] = float(cur_t[i] / n)
+        out[f"{name}_diff"] = float((cur_t[i] - ref_t[i]) / n)
+        out[f"{name}_diff_ci95"] = _interval((cur_d[:, i] - ref_d[:, i]) / ref_d[:, -1])
+        out[f"{name}_change_pct"] = float(_ratio_change(cur_t[i], ref_t[i]))
+        out[f"{name}_change_pct_ci95"] = _interval(_ratio_change(cur_d[:, i], ref_d[:, i]))
+    return out
+
+
+def scene_bootstrap_mean(scores: list[PairedValues], names: tuple[str, ...],
+                         draws: int = BOOTSTRAP_DRAWS, seed: int = BOOTSTRAP_SEED) -> dict:
+    """One row's means with their scene-bootstrap intervals: ``{<name>: mean,
+    <name>_ci95: [lo, hi]}`` (the same scene resampling as the paired changes)."""
+    _, _, cur_t, _, cur_d = _paired_draws(scores, scores, draws, seed, "scene_bootstrap_mean")
+    if len(names) != len(cur_t) - 1:
+        raise DataError(f"scene_bootstrap_mean: {len(names)} names for {len(cur_t) - 1} values")
+    out: dict = {}
+    for i, name in enumerate(names):
+        out[name] = float(cur_t[i] / cur_t[-1])
+        out[f"{name}_ci95"] = _interval(cur_d[:, i] / cur_d[:, -1])
+    return out
 
 
 def paired_vs_reference(scores: dict[str, list[SampleScore]]) -> dict[str, dict]:
@@ -155,5 +221,5 @@ def paired_markdown(paired: dict[str, dict], against: str = f"the {REFERENCE_ROW
     return table
 
 
-__all__ = ["REFERENCE_ROW", "SampleScore", "paired_change", "paired_markdown",
-           "paired_vs_reference"]
+__all__ = ["REFERENCE_ROW", "PairedValues", "SampleScore", "paired_change", "paired_markdown",
+           "paired_values_change", "paired_vs_reference", "scene_bootstrap_mean"]
