@@ -15,6 +15,7 @@ import numpy as np
 from occplan.costmap import CostMapConfig, build_costmaps
 from occplan.eval.records import RowRecord
 from occplan.machine import describe_machine
+from occplan.metrics.collision_detail import CollisionDetailAccumulator
 from occplan.metrics.paired import SampleScore, paired_markdown, paired_vs_reference
 from occplan.metrics.planning import PlanningMetricAccumulator
 from occplan.metrics.quality import QualityAccumulator
@@ -29,6 +30,7 @@ class RowScorer:
         self.name = name
         self.planning = PlanningMetricAccumulator()
         self.quality = QualityAccumulator()
+        self.detail = CollisionDetailAccumulator()  # at-fault collision, raster-edge share
         self.scores: list[SampleScore] = []  # per scored window, for occplan.metrics.paired
         self.solve_times: list[float] = []
         self.limit_hits = 0
@@ -51,7 +53,11 @@ class RowScorer:
             self.scores.append(SampleScore(
                 sample.scene, sample.token, at_t(published.l2)[AVG],
                 at_t(100.0 * published.collision.astype(float))[AVG]))
-        self.quality.add_sample(row.traj_lidar, sample, gt_maps, heading_ego=row.heading_ego)
+        quality = self.quality.add_sample(row.traj_lidar, sample, gt_maps,
+                                          heading_ego=row.heading_ego)
+        offroad = None if gt_maps is None else \
+            np.nan_to_num(quality.offroad_share) > self.quality.config.offroad_threshold
+        self.detail.add_sample(row.traj_lidar, sample, published, offroad)
         if row.solve_time is not None:
             self.solves += 1
             self.solve_times.append(row.solve_time)
@@ -60,7 +66,7 @@ class RowScorer:
             self.fallbacks += int(row.fallback is not None)
 
     def summary(self) -> dict[str, float]:
-        out = self.planning.summary() | self.quality.summary()
+        out = self.planning.summary() | self.quality.summary() | self.detail.summary()
         if self.solves:
             times = 1000.0 * np.asarray(self.solve_times)
             out["solve.time_median_ms"] = float(np.median(times))
@@ -71,12 +77,14 @@ class RowScorer:
         return out
 
     def counts(self) -> dict[str, int]:
-        return self.planning.counts() | self.quality.counts() | {"solve.count": self.solves}
+        return (self.planning.counts() | self.quality.counts() | self.detail.counts()
+                | {"solve.count": self.solves})
 
 
 def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
     a.planning.merge(b.planning)
     a.quality.merge(b.quality)
+    a.detail.merge(b.detail)
     a.scores += b.scores
     a.solve_times += b.solve_times
     a.limit_hits += b.limit_hits

@@ -490,6 +490,18 @@ def ego_cells_px(
     return v, u
 
 
+def ego_box_clipped(
+    traj: np.ndarray, cells: np.ndarray, config: PublishedPlanningConfig = PublishedPlanningConfig()
+) -> np.ndarray:
+    """(T,) bool: some cell of the ego box at a waypoint (T, 2) [m] lies beyond the grid, so
+    :func:`ego_cells_px` tests it on the edge row / column instead (the reference's clipping:
+    a box beyond the edge "collides" with whatever is rasterised on the edge)."""
+    s, r = config.bev_size, config._res
+    v = np.trunc(s - (traj[:, 1:2] / r + cells[None, :, 0]))  # (T, M) before clipping
+    u = np.trunc(traj[:, 0:1] / r + cells[None, :, 1])
+    return ((v < 0) | (v > s - 1) | (u < 0) | (u > s - 1)).any(axis=1)
+
+
 def box_collisions(
     trajs: list[np.ndarray],
     agents: AgentsLidar,

@@ -73,6 +73,15 @@ METRIC_FAMILIES: dict[str, MetricFamily] = _families(
         "plan.gt_col_box_at_t", "GT col. box at t (%)", True,
         "share of samples whose GT trajectory itself collides at step 2k (excluded steps)",
     ),
+    MetricFamily(
+        "plan.col_box_edge_share_at_t", "Col. box at grid edge at t (% of col.)", True,
+        "published collisions at step 2k whose ego box was clipped onto the +-50 m grid edge "
+        "(avg: pooled over the three steps)",
+    ),
+    MetricFamily(
+        "plan.col_box_edge_share_avg_up_to_t", "Col. box at grid edge avg<=t (% of col.)", True,
+        "the same over the published collisions of steps 1..2k (avg: pooled)",
+    ),
     # --- published occupancy forecasting protocol (OccWorld) ---
     MetricFamily(
         "occ.miou_parity", "mIoU parity (%)", True,
@@ -95,6 +104,15 @@ METRIC_FAMILIES: dict[str, MetricFamily] = _families(
     MetricFamily(
         "quality.col_footprint_avg_up_to_t", "Col. footprint avg<=t (%)", True,
         "footprint collision, mean over steps 1..2k",
+    ),
+    MetricFamily(
+        "quality.col_at_fault_at_t", "Col. at-fault at t (%)", True,
+        "oriented ego box in an at-fault contact with a GT agent box at step 2k (closed-loop "
+        "rule; GT-colliding steps add 0)",
+    ),
+    MetricFamily(
+        "quality.col_at_fault_avg_up_to_t", "Col. at-fault avg<=t (%)", True,
+        "at-fault box collision, mean over steps 1..2k",
     ),
     MetricFamily(
         "quality.offroad_share_at_t", "Off-road share at t (%)", True,
