@@ -79,6 +79,9 @@ def test_rows_and_files(reference_run):
     lines = (out / "per_sample.jsonl").read_text().splitlines()
     assert len(lines) == N and {"learned", "osqp/gt"} <= json.loads(lines[0])["rows"].keys()
     assert "L2 at t (m) 1s" in (out / "table.md").read_text()
+    for metrics in _metrics(results).values():  # the collision details are in every row
+        assert {"quality.col_at_fault_at_t.avg", "plan.col_box_edge_share_at_t.avg"} <= set(metrics)
+    assert "Col. at-fault at t (%) 1s" in (out / "table.md").read_text()
     assert results.metadata["machine"]["cpu"]  # latencies name their machine
     # every other row paired with the learned plan over the same windows (test_metrics_paired)
     paired = results.metadata["paired_vs_learned"]

@@ -414,20 +414,28 @@ def _time_to_collision(trace, ego, events, changing, on_drivable, config) -> np.
     times = np.arange(config.ttc_step_s, config.ttc_horizon_s - 1e-9, config.ttc_step_s)  # (K,)
     ttc = np.full(t_steps, np.inf)
     size = np.asarray(trace.agent_size, dtype=np.float64)
-    rows = np.flatnonzero(relevant.any(axis=1))
-    if rows.size:
-        e, a = ego[rows], agents[rows]  # (R, 4), (R, N, 4)
-        tk = times[None, :, None]  # (1, K, 1)
-        ex = e[:, None, None, 0] + tk * e[:, None, None, 3] * np.cos(e[:, None, None, 2])
-        ey = e[:, None, None, 1] + tk * e[:, None, None, 3] * np.sin(e[:, None, None, 2])
-        ec = box_corners(ex, ey, e[:, None, None, 2], trace.ego_length, trace.ego_width)
-        ax = a[:, None, :, 0] + tk * a[:, None, :, 3] * np.cos(a[:, None, :, 2])
-        ay = a[:, None, :, 1] + tk * a[:, None, :, 3] * np.sin(a[:, None, :, 2])
-        ac = box_corners(ax, ay, a[:, None, :, 2], size[:, 0], size[:, 1])  # (R, K, N, 4, 2)
-        hit = boxes_overlap(ec, ac) & relevant[rows][:, None, :]  # (R, K, N)
-        first = hit.any(axis=2)  # (R, K)
-        found = first.any(axis=1)
-        ttc[rows[found]] = times[np.argmax(first[found], axis=1)]
+    # Only pairs that can meet within the horizon: centre distance within what the relative
+    # velocity covers plus half of both diagonals.
+    def velocity(s: np.ndarray) -> np.ndarray:
+        return s[..., 3:4] * np.stack([np.cos(s[..., 2]), np.sin(s[..., 2])], axis=-1)
+
+    v_rel = np.linalg.norm(velocity(ego)[:, None] - velocity(agents), axis=-1)  # (T, N)
+    reach = v_rel * config.ttc_horizon_s
+    reach += 0.5 * (np.hypot(trace.ego_length, trace.ego_width) + np.hypot(*size.T))[None]
+    near = np.linalg.norm(agents[..., :2] - ego[:, None, :2], axis=-1) <= reach
+    ti, ni = np.nonzero(relevant & near)  # (P,) pairs of step and agent
+    if ti.size:
+        e, a = ego[ti][:, None], agents[ti, ni][:, None]  # (P, 1, 4)
+        tk = times[None, :]  # (1, K)
+        ec = box_corners(e[..., 0] + tk * e[..., 3] * np.cos(e[..., 2]),
+                         e[..., 1] + tk * e[..., 3] * np.sin(e[..., 2]), e[..., 2],
+                         trace.ego_length, trace.ego_width)  # (P, K, 4, 2)
+        ac = box_corners(a[..., 0] + tk * a[..., 3] * np.cos(a[..., 2]),
+                         a[..., 1] + tk * a[..., 3] * np.sin(a[..., 2]), a[..., 2],
+                         size[ni, 0][:, None], size[ni, 1][:, None])
+        hit = boxes_overlap(ec, ac)  # (P, K)
+        found = hit.any(axis=1)
+        np.minimum.at(ttc, ti[found], times[np.argmax(hit[found], axis=1)])
     for c in events:
         if c.at_fault:
             ttc[c.step] = 0.0
