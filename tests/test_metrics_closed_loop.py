@@ -260,7 +260,7 @@ def _episodes():
 
 def test_summary_pools_rows_and_kinds_and_pairs_against_learned(tmp_path):
     scores = _episodes()
-    summary = write_results(tmp_path, scores, metadata={"world": "reactive synthetic"})
+    summary = write_results(tmp_path, scores, metadata={"agents": "reactive (IDM)"})
     learned, mpc = summary["rows"]["learned"], summary["rows"]["mpc"]
     assert learned["all"]["episodes"] == 4 and learned["all"]["scenes"] == 3
     assert learned["all"]["at_fault_rate"] == pytest.approx(50.0)
@@ -278,6 +278,7 @@ def test_summary_pools_rows_and_kinds_and_pairs_against_learned(tmp_path):
     table = (tmp_path / "table.md").read_text()
     assert table == format_table(summary)
     assert "| mpc | highway | 2 |" in table and "Warning" in table  # 3 scenes < 5
+    assert table.startswith("Other road users: reactive (IDM).")
 
 
 def test_summary_rejects_an_episode_given_twice():

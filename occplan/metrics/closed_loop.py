@@ -509,7 +509,7 @@ def _speed(trace, ego, lane_of, config) -> tuple[float, float]:
 
 ROW_METRICS: tuple[tuple[str, str, str], ...] = (
     # (key, column label, how it is pooled over the row's episodes)
-    ("score", "Score", "mean episode score x 100 (nuPlan closed-loop score)"),
+    ("score", "Score (x100)", "mean episode score x 100 (nuPlan closed-loop score)"),
     ("at_fault_rate", "At-fault col. (%)", "episodes with an at-fault collision"),
     ("collision_rate", "Any col. (%)", "episodes with any collision"),
     ("drivable_compliance", "Drivable (%)", "episodes never off the drivable area"),
@@ -644,7 +644,8 @@ def _signed_ci(value, ci, digits: int = 1) -> str:
 def format_table(summary: Mapping[str, Any]) -> str:
     """table.md: every row over all kinds (score, at-fault rate and progress with their 95 %
     scene-bootstrap intervals), the main columns per scenario kind, and the paired change
-    of every row against the reference row."""
+    of every row against the reference row; headed by ``metadata["agents"]`` where given
+    (which other road users the table used: reactive or replayed)."""
     rows = summary["rows"]
     ci_keys = set(INTERVAL_METRICS)
     header = ["Planner", "Episodes"] + [label for _, label, _ in ROW_METRICS]
@@ -653,6 +654,9 @@ def format_table(summary: Mapping[str, Any]) -> str:
                for k, _, _ in ROW_METRICS] for name, r in rows.items()]  # fmt: skip
     out = ["All scenario kinds (95 % intervals from resampling scenes):", "",
            markdown_table(header, body)]  # fmt: skip
+    agents = (summary.get("metadata") or {}).get("agents")
+    if agents:  # reactive or replayed agents change what a score means (docs/metrics.md)
+        out = [f"Other road users: {agents}.", ""] + out
     main = ("score", "at_fault_rate", "collision_rate", "drivable_compliance",
             "progress_ratio", "ttc_within_bound")
     labels = dict((k, label) for k, label, _ in ROW_METRICS)
