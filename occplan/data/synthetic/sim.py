@@ -16,6 +16,8 @@ generator then re-draws the scene from the next deterministic seed).
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,106 +161,64 @@ def _all_poses(agents: list[Agent]) -> np.ndarray:
     return out
 
 
-def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
-    """Run ``num_frames`` keyframes (0.5 s apart); raise ExpertCheckError on a fault."""
-    dt = cfg.sim_dt
-    sub = int(round(KEYFRAME_DT / dt))
-    n_steps = (num_frames - 1) * sub
-    path = sc.ego_path
-    shapely.prepare(sc.drivable)
-    # curve speed limit along the ego path, with a braking-distance look-ahead
-    kappa = np.abs(path.curvature)
-    v_curve = np.sqrt(cfg.max_lat_accel / np.maximum(kappa, 1e-4))
-    v_lim = v_curve.copy()
-    ds = np.diff(path.s)
-    for i in range(len(v_lim) - 2, -1, -1):
-        v_lim[i] = min(v_lim[i], np.sqrt(v_lim[i + 1] ** 2 + 2 * 1.5 * ds[i]))
+@dataclass(frozen=True)
+class EgoOnPath:
+    """Where the ego is in the coordinates of the scene's ego path: what the traffic sees.
 
-    agents = sc.agents
-    for a in agents:
-        if a.behaviour == "walk":
-            a.params["dir"] = 1.0 if a.v >= 0 else -1.0
-            a.v = abs(a.v)
-    visible = [a for a in agents if a.visible]
-    vis_idx = np.array([i for i, a in enumerate(agents) if a.visible], dtype=np.int64)
-    lengths = np.array([a.l for a in visible])
-    widths = np.array([a.w for a in visible])
-    crossers_idx = [i for i, a in enumerate(agents) if a.behaviour == "crossing"]
-    lim: ExpertLimits = sc.limits
-    ego_group = 0 if sc.turn == "none" else 10
-    ego_s, ego_v = sc.ego_s0, sc.ego_v0
-    ego_d = sc.ego_d0
-    lc = None  # (s_start, ds, d0, d1)
-    lc_done = False
-    lane_changes = 0
-    s0_static = STATIC_STOP_GAP if sc.ego_lanes else IDM_MIN_GAP + 1.0
+    s: arc length [m] of the rear axle on ``SceneLayout.ego_path``; v: speed [m/s];
+    d_lo, d_hi: the lateral offsets [m] of its centre line's band (equal outside a lane
+    change; both lane offsets during one), so that followers in either lane see it.
+    """
 
-    def ego_d_at(s: np.ndarray | float) -> np.ndarray:
-        if lc is None:
-            return np.full(np.shape(s), ego_d)
-        s_start, dss, d0, d1 = lc
-        return d0 + (d1 - d0) * blend((np.asarray(s) - s_start) / dss)
+    s: float
+    v: float
+    d_lo: float
+    d_hi: float
 
-    def ego_pose() -> tuple[float, float, float]:
-        d = float(ego_d_at(ego_s))
-        slope = 0.0
-        if lc is not None:
-            s_start, dss, d0, d1 = lc
-            slope = (d1 - d0) * blend_slope((ego_s - s_start) / dss) / dss
-        x, y, yaw = path.pose(ego_s, d)
-        return float(x), float(y), float(yaw) + float(np.arctan(slope))
+    @property
+    def front_s(self) -> float:
+        """[m] arc length of the front bumper."""
+        return self.s + EGO_FRONT
 
-    ego_rec = np.zeros((num_frames, 4))
-    pose_rec = np.zeros((num_frames, len(visible), 3))
-    vel_rec = np.zeros((num_frames, len(visible), 2))
-    max_decel = 0.0
-    max_lat = 0.0
-    min_clear = np.inf
-    prev_yaw = None
-    for step in range(n_steps + 1):
-        t = step * dt
-        ex, ey, eyaw = ego_pose()
-        all_pose = _all_poses(agents)
-        vis_pose = all_pose[vis_idx]
-        if step % sub == 0:
-            k = step // sub
-            ego_rec[k] = (ex, ey, eyaw, ego_v)
-            pose_rec[k] = vis_pose[:, :3]
-            vel_rec[k] = vis_pose[:, 3:5]
-        # --- checks on the current state
-        ego_poly = shapely.Polygon(
-            box_corners(
-                ex + EGO_REAR_AXLE_TO_CENTER * np.cos(eyaw),
-                ey + EGO_REAR_AXLE_TO_CENTER * np.sin(eyaw),
-                eyaw,
-                EGO_LENGTH,
-                EGO_WIDTH,
-            )
-        )
-        poses = vis_pose
-        if len(visible):
-            near = np.hypot(poses[:, 0] - ex, poses[:, 1] - ey) < 30.0
-            if near.any():
-                corners = box_corners(
-                    poses[near, 0], poses[near, 1], poses[near, 2], lengths[near], widths[near]
-                )
-                polys = shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
-                dist = shapely.distance(ego_poly, polys)
-                min_clear = min(min_clear, float(dist.min()))
-                if np.any(dist <= 0.0):
-                    hit = [visible[i].name for i in np.flatnonzero(near)[dist <= 0.0]]
-                    raise ExpertCheckError(f"t={t:.1f}s: ego footprint overlaps {hit}")
-        if not sc.drivable.contains(ego_poly):
-            raise ExpertCheckError(f"t={t:.1f}s: ego footprint leaves the drivable area")
-        if prev_yaw is not None and ego_v > 0.5:
-            yaw_rate = float(np.angle(np.exp(1j * (eyaw - prev_yaw)))) / dt
-            max_lat = max(max_lat, abs(yaw_rate * ego_v))
-        prev_yaw = eyaw
-        if step == n_steps:
-            break
 
+class Traffic:
+    """The scene's road users, stepped against an ego whose state comes from outside.
+
+    Vehicles on a path follow it with IDM against the nearest member of their group
+    ahead (the ego counts as a member of its own path's group, so followers brake for
+    it), brake for pedestrians crossing in front, and play their scenario behaviour
+    (varying speed, stop-then-go, cut-in in front of the ego once the gap is reached,
+    stop-and-go waves, waiting for the ego to pass); pedestrians walk on the sidewalks
+    or cross once the ego comes within their trigger distance. The expert
+    (:func:`simulate`) and the closed-loop simulator (``occplan.sim``) share this code,
+    so the dataset's traffic is exactly the traffic the simulator replays against the
+    expert. Mutates the agents of ``sc`` (take a fresh layout per run).
+    """
+
+    def __init__(self, sc: SceneLayout) -> None:
+        self.sc = sc
+        self.agents = sc.agents
+        for a in self.agents:
+            if a.behaviour == "walk":
+                a.params["dir"] = 1.0 if a.v >= 0 else -1.0
+                a.v = abs(a.v)
+        self.visible = [a for a in self.agents if a.visible]
+        self.vis_idx = np.array([i for i, a in enumerate(self.agents) if a.visible],
+                                dtype=np.int64)  # fmt: skip
+        self.crossers_idx = [i for i, a in enumerate(self.agents) if a.behaviour == "crossing"]
+        self.ego_group = 0 if sc.turn == "none" else 10
+
+    def poses(self) -> np.ndarray:
+        """(A, 5) world x, y, yaw, vx, vy of every agent's box centre (all agents)."""
+        return _all_poses(self.agents)
+
+    def accelerations(self, t: float, ego: EgoOnPath, all_pose: np.ndarray) -> dict[int, float]:
+        """Play the scenario behaviours at time t [s] and return the path vehicles' IDM
+        accelerations [m/s^2] by agent index; ``all_pose`` is :meth:`poses` now."""
+        agents = self.agents
+        ego_s, ego_v = ego.s, ego.v
+        ego_front_s = ego.front_s
         # --- scenario behaviours
-        ego_front_s = ego_s + EGO_FRONT
         for a in agents:
             if a.behaviour == "varying":
                 base, amp, per = a.params["base"], a.params["amp"], a.params["period"]
@@ -297,16 +257,16 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                 groups.setdefault(a.group, []).append(
                     (a.s, d_lo - across, d_hi + across, along, a.v, i)
                 )
+        ego_group = self.ego_group
         if ego_group in groups or ego_group == 0:
-            d_now = float(ego_d_at(ego_s))
-            d_lo, d_hi = (min(lc[2], lc[3]), max(lc[2], lc[3])) if lc else (d_now, d_now)
             s_c = ego_s + EGO_REAR_AXLE_TO_CENTER
             groups.setdefault(ego_group, []).append(
-                (s_c, d_lo - EGO_WIDTH / 2, d_hi + EGO_WIDTH / 2, EGO_LENGTH / 2, ego_v, -1)
-            )
+                (s_c, ego.d_lo - EGO_WIDTH / 2, ego.d_hi + EGO_WIDTH / 2, EGO_LENGTH / 2, ego_v,
+                 -1)
+            )  # fmt: skip
         walking = [
             ci
-            for ci in crossers_idx
+            for ci in self.crossers_idx
             if agents[ci].params.get("go") is not None
             and t >= agents[ci].params["go"]
             and agents[ci].v > 0
@@ -347,6 +307,147 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
                 if a.behaviour == "wave" and a.params["state"] == "brake":
                     a_idm = min(a_idm, -a.params["decel"])
                 acc[i] = float(np.clip(a_idm, -AGENT_MAX_DECEL, a.a_max))
+        return acc
+
+    def advance(self, acc: dict[int, float], t: float, dt: float) -> None:
+        """Integrate every agent over one step dt [s] from time t [s] with ``acc``."""
+        for i, a in enumerate(self.agents):
+            if i in acc:
+                v_new = max(0.0, a.v + acc[i] * dt)
+                a.s += 0.5 * (a.v + v_new) * dt
+                a.v = v_new
+            elif a.behaviour == "walk":
+                a.s += a.params["dir"] * a.v * dt
+                if a.s > a.params["hi"] or a.s < a.params["lo"]:
+                    a.params["dir"] *= -1.0
+            elif a.behaviour == "crossing":
+                go = a.params.get("go")
+                if go is not None and t >= go and a.s < a.path.length - 0.3:
+                    a.v = a.v_des
+                    a.s += a.v * dt
+                else:
+                    a.v = 0.0
+
+    def step(self, t: float, dt: float, ego: EgoOnPath) -> None:
+        """One step dt [s] from time t [s] against the ego at ``ego``."""
+        self.advance(self.accelerations(t, ego, self.poses()), t, dt)
+
+    def copy(self) -> Traffic:
+        """An independent copy of the traffic's state (paths and layout shared), for
+        looking ahead (the simulator's own prediction) without touching this one."""
+        out = Traffic.__new__(Traffic)
+        out.__dict__.update(self.__dict__)
+        out.agents = [dataclasses.replace(a, params=copy.deepcopy(a.params))
+                      for a in self.agents]  # fmt: skip
+        out.visible = [a for a in out.agents if a.visible]
+        return out
+
+
+def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int,
+             trace: list | None = None) -> SimResult:  # fmt: skip
+    """Run ``num_frames`` keyframes (0.5 s apart); raise ExpertCheckError on a fault.
+
+    trace: if given, receives the expert's :class:`EgoOnPath` and rear-axle world pose
+    (x, y, yaw) of every sim step (``cfg.sim_dt``), so that another run can replay it.
+    """
+    dt = cfg.sim_dt
+    sub = int(round(KEYFRAME_DT / dt))
+    n_steps = (num_frames - 1) * sub
+    path = sc.ego_path
+    shapely.prepare(sc.drivable)
+    # curve speed limit along the ego path, with a braking-distance look-ahead
+    kappa = np.abs(path.curvature)
+    v_curve = np.sqrt(cfg.max_lat_accel / np.maximum(kappa, 1e-4))
+    v_lim = v_curve.copy()
+    ds = np.diff(path.s)
+    for i in range(len(v_lim) - 2, -1, -1):
+        v_lim[i] = min(v_lim[i], np.sqrt(v_lim[i + 1] ** 2 + 2 * 1.5 * ds[i]))
+
+    agents = sc.agents
+    traffic = Traffic(sc)
+    visible = traffic.visible
+    vis_idx = traffic.vis_idx
+    lengths = np.array([a.l for a in visible])
+    widths = np.array([a.w for a in visible])
+    lim: ExpertLimits = sc.limits
+    ego_s, ego_v = sc.ego_s0, sc.ego_v0
+    ego_d = sc.ego_d0
+    lc = None  # (s_start, ds, d0, d1)
+    lc_done = False
+    lane_changes = 0
+    s0_static = STATIC_STOP_GAP if sc.ego_lanes else IDM_MIN_GAP + 1.0
+
+    def ego_d_at(s: np.ndarray | float) -> np.ndarray:
+        if lc is None:
+            return np.full(np.shape(s), ego_d)
+        s_start, dss, d0, d1 = lc
+        return d0 + (d1 - d0) * blend((np.asarray(s) - s_start) / dss)
+
+    def ego_pose() -> tuple[float, float, float]:
+        d = float(ego_d_at(ego_s))
+        slope = 0.0
+        if lc is not None:
+            s_start, dss, d0, d1 = lc
+            slope = (d1 - d0) * blend_slope((ego_s - s_start) / dss) / dss
+        x, y, yaw = path.pose(ego_s, d)
+        return float(x), float(y), float(yaw) + float(np.arctan(slope))
+
+    ego_rec = np.zeros((num_frames, 4))
+    pose_rec = np.zeros((num_frames, len(visible), 3))
+    vel_rec = np.zeros((num_frames, len(visible), 2))
+    max_decel = 0.0
+    max_lat = 0.0
+    min_clear = np.inf
+    prev_yaw = None
+    for step in range(n_steps + 1):
+        t = step * dt
+        ex, ey, eyaw = ego_pose()
+        all_pose = traffic.poses()
+        vis_pose = all_pose[vis_idx]
+        d_now = float(ego_d_at(ego_s))
+        d_lo, d_hi = (min(lc[2], lc[3]), max(lc[2], lc[3])) if lc else (d_now, d_now)
+        ego_here = EgoOnPath(ego_s, ego_v, d_lo, d_hi)
+        if trace is not None:
+            trace.append((ego_here, (ex, ey, eyaw)))
+        if step % sub == 0:
+            k = step // sub
+            ego_rec[k] = (ex, ey, eyaw, ego_v)
+            pose_rec[k] = vis_pose[:, :3]
+            vel_rec[k] = vis_pose[:, 3:5]
+        # --- checks on the current state
+        ego_poly = shapely.Polygon(
+            box_corners(
+                ex + EGO_REAR_AXLE_TO_CENTER * np.cos(eyaw),
+                ey + EGO_REAR_AXLE_TO_CENTER * np.sin(eyaw),
+                eyaw,
+                EGO_LENGTH,
+                EGO_WIDTH,
+            )
+        )
+        poses = vis_pose
+        if len(visible):
+            near = np.hypot(poses[:, 0] - ex, poses[:, 1] - ey) < 30.0
+            if near.any():
+                corners = box_corners(
+                    poses[near, 0], poses[near, 1], poses[near, 2], lengths[near], widths[near]
+                )
+                polys = shapely.polygons(np.concatenate([corners, corners[:, :1]], axis=1))
+                dist = shapely.distance(ego_poly, polys)
+                min_clear = min(min_clear, float(dist.min()))
+                if np.any(dist <= 0.0):
+                    hit = [visible[i].name for i in np.flatnonzero(near)[dist <= 0.0]]
+                    raise ExpertCheckError(f"t={t:.1f}s: ego footprint overlaps {hit}")
+        if not sc.drivable.contains(ego_poly):
+            raise ExpertCheckError(f"t={t:.1f}s: ego footprint leaves the drivable area")
+        if prev_yaw is not None and ego_v > 0.5:
+            yaw_rate = float(np.angle(np.exp(1j * (eyaw - prev_yaw)))) / dt
+            max_lat = max(max_lat, abs(yaw_rate * ego_v))
+        prev_yaw = eyaw
+        if step == n_steps:
+            break
+
+        # --- the traffic: scenario behaviours and IDM against the ego where it is now
+        acc = traffic.accelerations(t, ego_here, all_pose)
 
         # --- expert ego
         obstacles = _ego_obstacles(sc, agents, all_pose, ego_s, ego_x=ex, ego_y=ey, ego_v=ego_v)
@@ -377,22 +478,7 @@ def simulate(sc: SceneLayout, cfg: SynthConfig, num_frames: int) -> SimResult:
         ego_v = ego_v_new
         if lc is not None and ego_s >= lc[0] + lc[1]:
             ego_d, lc, lc_done = lc[3], None, True
-        for i, a in enumerate(agents):
-            if i in acc:
-                v_new = max(0.0, a.v + acc[i] * dt)
-                a.s += 0.5 * (a.v + v_new) * dt
-                a.v = v_new
-            elif a.behaviour == "walk":
-                a.s += a.params["dir"] * a.v * dt
-                if a.s > a.params["hi"] or a.s < a.params["lo"]:
-                    a.params["dir"] *= -1.0
-            elif a.behaviour == "crossing":
-                go = a.params.get("go")
-                if go is not None and t >= go and a.s < a.path.length - 0.3:
-                    a.v = a.v_des
-                    a.s += a.v * dt
-                else:
-                    a.v = 0.0
+        traffic.advance(acc, t, dt)
         if ego_v > lim.max_speed:
             raise ExpertCheckError(f"t={t:.1f}s: ego speed {ego_v:.1f} m/s above {lim.max_speed}")
     if max_decel > cfg.max_decel + 1e-6:
