@@ -46,6 +46,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
                "on GT / forecast occupancy and score both"),
     "viz": ("occplan.viz.render", "register",
             "render an evaluated sample: BEV figure, GIF, forecast strip"),
+    "sim": ("occplan.sim.cli", "register", "closed-loop simulation: the planner drives the "
+            "ego in reactive synthetic scenes (records, resume, shards)"),
     "demo": ("occplan.demo", "register",
              "the whole stack on a synthetic split (the README's first command)"),
 }  # fmt: skip

@@ -23,6 +23,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("controllers", ("controllers",)),
     ("planner", ("occplan.planner", "occplan.planners")),
     ("eval", ("occplan.eval",)),
+    ("sim", ("occplan.sim",)),
     ("viz", ("occplan.viz",)),
     ("cli", ("occplan.cli", "occplan.demo")),
 )  # fmt: skip

@@ -75,10 +75,20 @@ class StaticMap:
     obj_top: np.ndarray  # uint8 (Mx, My) highest occupied layer
 
 
-def build_static_map(sc: SceneLayout, ego_xy: np.ndarray) -> StaticMap:
-    """Rasterise ``sc``'s ground areas and static objects around the ego path ``ego_xy`` (F, 2)."""
+def build_static_map(sc: SceneLayout, ego_xy: np.ndarray,
+                     cover: np.ndarray | None = None) -> StaticMap:  # fmt: skip
+    """Rasterise ``sc``'s ground areas and static objects around the ego path ``ego_xy`` (F, 2).
+
+    cover: (P, 2) [m] more world points the map must reach (MAP_MARGIN around them too),
+    e.g. wherever a simulated ego may drive; the map then grows by whole cells, so the
+    cells of the ``ego_xy`` map stay where they are (the same frames render the same).
+    """
     lo = ego_xy.min(axis=0) - MAP_MARGIN
     hi = ego_xy.max(axis=0) + MAP_MARGIN
+    if cover is not None and len(cover):
+        grow_lo = np.ceil(np.maximum(0.0, lo - (cover.min(axis=0) - MAP_MARGIN)) / MAP_RES)
+        lo = lo - grow_lo * MAP_RES
+        hi = np.maximum(hi, cover.max(axis=0) + MAP_MARGIN)
     shape = tuple(np.ceil((hi - lo) / MAP_RES).astype(int))
     xs = lo[0] + MAP_RES * (np.arange(shape[0]) + 0.5)
     ys = lo[1] + MAP_RES * (np.arange(shape[1]) + 0.5)

@@ -1,0 +1,142 @@
+"""A closed-loop run over many episodes and rows: records, resume, shards, the summary.
+
+Episodes are the reactive synthetic scenes ``0 .. scenes-1`` of (``seed``, ``split``,
+``kinds`` round robin), generated on the fly exactly as ``occplan data synth`` would
+draw them for the episode's length. Each (episode, row) is one record
+(:mod:`occplan.sim.records`); a rerun with the same settings resumes (skips the finished
+records), other settings are refused (``fingerprint.json``) unless ``force``. With
+``workers`` K > 1, episode i goes to worker i mod K; every record depends only on its
+episode and row, so the records, and what is assembled from them, equal a single
+process's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+
+from occplan.atomic import atomic_write_text
+from occplan.data.synthetic.config import SCENARIO_KINDS
+from occplan.errors import ConfigError
+from occplan.fingerprint import fingerprint, guard_output_dir
+from occplan.sim.loop import SimConfig, run_episode
+from occplan.sim.records import facts_table, read_facts, write_record
+from occplan.sim.rows import DEFAULT_ROWS, ROWS, build_rows
+from occplan.sim.synthetic import ReactiveSynthWorld
+
+OWNED = ("records", "per_episode.jsonl", "table.md", "metrics.json")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """What a closed-loop run is made of (all of it goes into the fingerprint)."""
+
+    seed: int = 1234  # scene seed (use seeds never used in training)
+    scenes: int = 6  # episodes 0 .. scenes-1
+    split: str = "val"
+    kinds: tuple[str, ...] = SCENARIO_KINDS  # scenario kinds, round robin over the episodes
+    duration: float = 8.0  # [s] closed loop per episode
+    rows: tuple[str, ...] = DEFAULT_ROWS
+    checkpoint: str = "occworld-tiny-synth"
+
+    def __post_init__(self):
+        if self.scenes < 1:
+            raise ConfigError(f"--scenes must be >= 1, got {self.scenes}")
+        bad = [k for k in self.kinds if k not in SCENARIO_KINDS]
+        if bad or not self.kinds:
+            raise ConfigError(f"unknown scenario kind(s) {bad or '(none)'}; expected names "
+                              f"from {list(SCENARIO_KINDS)}")  # fmt: skip
+        bad = [r for r in self.rows if r not in ROWS]
+        if bad or not self.rows:
+            raise ConfigError(f"unknown sim row(s) {bad or '(none)'}; expected names from "
+                              f"{list(ROWS)}")  # fmt: skip
+        SimConfig(duration=self.duration)  # validates the duration
+
+
+def _world(settings: SimSettings, index: int) -> ReactiveSynthWorld:
+    return ReactiveSynthWorld(index, settings.seed, settings.split, settings.kinds,
+                              settings.duration)  # fmt: skip
+
+
+def _episode_name(settings: SimSettings, index: int) -> str:
+    """The episode id without building the world (ReactiveSynthWorld.name's rule)."""
+    from occplan.data.synthetic.generate import scene_name
+
+    kind = settings.kinds[index % len(settings.kinds)]
+    return f"{scene_name(settings.split, settings.seed, index)}-{kind}"
+
+
+def run_shard(settings: SimSettings, out: Path, indices: list[int], planners=None,
+              progress=None) -> None:  # fmt: skip
+    """Run the missing records of episodes ``indices`` (every row)."""
+    config = SimConfig(duration=settings.duration)
+    for index in indices:
+        name = _episode_name(settings, index)
+        todo = [r for r in settings.rows if read_facts(out, name, r) is None]
+        if todo:
+            if planners is None:
+                planners = build_rows(settings.rows, settings.checkpoint)
+            world = _world(settings, index)
+            for row in todo:
+                write_record(out, run_episode(world, planners[row], config))
+        if progress is not None:
+            progress(len(settings.rows))
+
+
+def _worker(args) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    settings, out, indices = args
+    run_shard(settings, out, indices)
+
+
+def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: bool = False,
+            progress: bool = True) -> list[dict]:  # fmt: skip
+    """Run (or resume) every record and assemble ``per_episode.jsonl`` and ``table.md``;
+    returns the records' facts in episode, row order."""
+    out = Path(out)
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"})
+    guard_output_dir(out, current, "sim results folder", OWNED, force=force)
+    indices = list(range(settings.scenes))
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(indices) * len(settings.rows), desc="sim", unit="episode",
+               disable=not progress, dynamic_ncols=True)  # fmt: skip
+    try:
+        if workers == 1:
+            run_shard(settings, out, indices, progress=bar.update)
+        else:
+            shards = [(settings, out, indices[k::workers]) for k in range(workers)]
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for _ in pool.imap_unordered(_worker, shards):
+                    pass
+            bar.update(bar.total - bar.n)
+    finally:
+        bar.close()
+    return assemble(settings, out)
+
+
+def assemble(settings: SimSettings, out: Path) -> list[dict]:
+    """``per_episode.jsonl`` and ``table.md`` from the records (episode, then row order)."""
+    records = []
+    for index in range(settings.scenes):
+        name = _episode_name(settings, index)
+        for row in settings.rows:
+            d = read_facts(out, name, row)
+            if d is None:
+                raise ConfigError(f"{out}: record of episode {name}, row {row} is missing")
+            records.append(d)
+    atomic_write_text(out / "per_episode.jsonl",
+                      "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    table = facts_table(records, settings.rows)
+    kinds = sorted({r["kind"] for r in records})
+    per_kind = "".join(f"\n### {k}\n\n" + facts_table([r for r in records if r["kind"] == k],
+                                                      settings.rows) for k in kinds)  # fmt: skip
+    atomic_write_text(out / "table.md", f"## all kinds\n\n{table}{per_kind}")
+    return records
