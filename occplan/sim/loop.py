@@ -66,7 +66,7 @@ class PlannerFailure(OccplanError, RuntimeError):
 class SimConfig:
     """How an episode is driven."""
 
-    duration: float = 8.0  # [s] closed loop after the takeover (the world is built for it)
+    duration: float = 8.0  # [s] closed loop after the takeover (at most the world's length)
     limits: VehicleLimits = field(default_factory=VehicleLimits)  # the simulated vehicle
     tracker: TrackerConfig = field(default_factory=TrackerConfig)  # plans without controls
 
@@ -147,7 +147,8 @@ def _plan_world(ego: np.ndarray, traj_lidar: np.ndarray) -> tuple[np.ndarray, np
 
 def run_episode(world: World, planner: AbstractPlanner | None,
                 config: SimConfig | None = None) -> EpisodeTrace:  # fmt: skip
-    """Drive one episode; ``planner=None`` replays the expert (the ``expert`` row)."""
+    """Drive one episode of ``config.duration`` seconds after the takeover (at most what
+    the world was built for); ``planner=None`` replays the expert (the ``expert`` row)."""
     config = config or SimConfig()
     name = EXPERT if planner is None else planner.name
     world.reset()
@@ -157,11 +158,12 @@ def run_episode(world: World, planner: AbstractPlanner | None,
     kf_pose, kf_occ, kf_cmd = [], [], []
     ego_rec, agent_rec, valid_rec, expert_rec = [], [], [], []
     plans, plan_steps, fallback = [], [], []
+    last = min(world.num_steps, world.takeover_step + int(round(config.duration / dt)))
     ego = world.expert_state(0)
     controls = control_dt = None
     ref = None
     t_plan = travelled = 0.0
-    for step in range(world.num_steps + 1):
+    for step in range(last + 1):
         replay = planner is None or step < world.takeover_step
         if replay:
             ego = world.expert_state(step)
@@ -176,7 +178,7 @@ def run_episode(world: World, planner: AbstractPlanner | None,
             valid_rec.append(valid)
             expert_rec.append(box_centre(world.expert_state(step)))
             if planner is not None and (step - world.takeover_step) % sub == 0 \
-                    and step < world.num_steps:  # fmt: skip
+                    and step < last:  # fmt: skip
                 out = _plan(world, planner, ego, route, kf_pose, kf_occ, kf_cmd, step)
                 lidar_world, rear_world = _plan_world(ego, out.trajectory.xy)
                 plans.append(lidar_world)
@@ -186,7 +188,7 @@ def run_episode(world: World, planner: AbstractPlanner | None,
                 controls = None if control_dt is None else out.controls
                 ref = plan_reference(ego, rear_world)
                 t_plan = travelled = 0.0
-        if step == world.num_steps:
+        if step == last:
             break
         if replay:
             world.step(ego, replay_expert=True)
@@ -248,7 +250,10 @@ def _plan(world, planner, ego, route, kf_pose, kf_occ, kf_cmd, step) -> PlannerO
         raise PlannerFailure(f"{where}: raised {type(err).__name__}: {msg}") from None
     if not isinstance(out, PlannerOutput):
         raise PlannerFailure(f"{where}: returned {type(out).__name__}, not a PlannerOutput")
-    xy = np.asarray(out.trajectory.xy)
+    try:
+        xy = np.asarray(out.trajectory.xy, dtype=np.float64)
+    except (AttributeError, TypeError, ValueError):
+        xy = np.full(0, np.nan)
     if xy.shape != (NUM_FUTURE, 2) or not np.all(np.isfinite(xy)):
         raise PlannerFailure(f"{where}: returned a non-finite or mis-shaped plan {xy.shape}")
     return out

@@ -1,0 +1,228 @@
+"""The closed-loop simulator: reactive world, episode loop, rows, records, resume, shards."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from occplan.data.synthetic.generate import generate_scene
+from occplan.data.types import Trajectory
+from occplan.errors import ConfigError
+from occplan.planners import AbstractPlanner, ConstantVelocityPlanner, PlannerOutput
+from occplan.sim import PlannerFailure, ReactiveSynthWorld, SimConfig, run_episode
+from occplan.sim.records import facts, load_trace, read_facts, record_paths
+from occplan.sim.runner import SimSettings, assemble, run_shard, run_sim
+
+from .planner_fixtures import write_micro_checkpoint
+
+DURATION = 2.0  # [s] of closed loop: 4 replans
+RAM_DURATION = 5.0  # [s] the stopped car is 28 m ahead of the ego at the takeover
+
+
+@pytest.fixture(scope="module")
+def stopped_world():
+    return ReactiveSynthWorld(0, 3, "val", kinds=("stopped_vehicle",), duration=RAM_DURATION)
+
+
+class RamPlanner(AbstractPlanner):
+    """Drives straight at the nearest stopped vehicle ahead at 8 m/s (a planner at fault)."""
+
+    name = "ram"
+
+    def compute_plan(self, observation):
+        o = observation.objects
+        ahead = (o.boxes[:, 1] > 0) & (np.hypot(*o.velocity.T) < 0.2) & o.obstacle_mask()
+        ahead &= (o.lidarseg_type >= 14)  # vehicles
+        i = np.flatnonzero(ahead)[np.argmin(np.hypot(o.boxes[ahead, 0], o.boxes[ahead, 1]))]
+        goal = o.boxes[i, :2]
+        step = 8.0 * 0.5 * goal / np.linalg.norm(goal)
+        return PlannerOutput(Trajectory(step[None] * np.arange(1, 7)[:, None]))
+
+
+class NaNPlanner(AbstractPlanner):
+    name = "nan"
+
+    def compute_plan(self, observation):
+        out = PlannerOutput(Trajectory(np.zeros((6, 2))))
+        bad = Trajectory.__new__(Trajectory)  # past the validation, as a buggy plug-in might
+        object.__setattr__(bad, "xy", np.full((6, 2), np.nan))
+        object.__setattr__(out, "trajectory", bad)
+        return out
+
+
+def test_expert_replay_reproduces_the_generated_scene():
+    world = ReactiveSynthWorld(1, 0, "val", duration=1.0)
+    scene = generate_scene(1, 0, "val", len(world.expert.ego))
+    trace = run_episode(world, None, SimConfig(duration=1.0))
+    np.testing.assert_array_equal(trace.ego, trace.expert)
+    world.reset()
+    for step in range(world.num_steps + 1):
+        ego = world.expert_state(step)
+        if step % 5 == 0:
+            k = step // 5
+            labels = world.render_labels(ego)
+            assert np.array_equal(labels.semantics, scene.labels[k].semantics)
+            assert np.array_equal(labels.mask_lidar, scene.labels[k].mask_lidar)
+            np.testing.assert_allclose(world.agent_states()[0][:, :3], scene.sim.agent_pose[k])
+        if step < world.num_steps:
+            world.step(ego, replay_expert=True)
+
+
+def test_same_seed_same_episode(stopped_world):
+    other = ReactiveSynthWorld(0, 3, "val", kinds=("stopped_vehicle",), duration=RAM_DURATION)
+    a = run_episode(stopped_world, ConstantVelocityPlanner(), SimConfig(DURATION))
+    b = run_episode(other, ConstantVelocityPlanner(), SimConfig(DURATION))
+    for f in ("ego", "agents", "plans", "expert"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert a.ego.shape == (int(DURATION / 0.1) + 1, 4) and len(a.plans) == 4
+
+
+def test_ramming_a_stopped_car_overlaps_it(stopped_world):
+    trace = run_episode(stopped_world, RamPlanner(), SimConfig(RAM_DURATION))
+    f = facts(trace)
+    assert f["any_collision"], f
+    hit = f["collision_agent"]
+    t = int(round(f["collision_time"] / trace.dt))
+    assert trace.agents[t, hit, 3] < 0.2 and trace.agent_type[hit] >= 14  # a stopped vehicle
+    expert = facts(run_episode(stopped_world, None, SimConfig(RAM_DURATION)))
+    assert not expert["any_collision"]
+
+
+def test_followers_react_to_the_ego():
+    """An ego that brakes to a stop makes the follower in its lane brake behind it (the
+    traffic is stepped against the simulated ego, not replayed)."""
+
+    class Stop(AbstractPlanner):
+        name = "stop"
+
+        def compute_plan(self, observation):
+            return PlannerOutput(Trajectory(np.zeros((6, 2))))
+
+    world = ReactiveSynthWorld(0, 0, "val", kinds=("dense",), duration=3.0)
+    stopped = run_episode(world, Stop(), SimConfig(3.0))
+    expert = run_episode(world, None, SimConfig(3.0))
+    e = stopped.ego[0]
+    c, s = np.cos(e[2]), np.sin(e[2])
+    rel = stopped.agents[0, :, :2] - e[:2]
+    behind = np.flatnonzero((rel @ [c, s] < -3.0) & (rel @ [c, s] > -40.0)
+                            & (np.abs(rel @ [-s, c]) < 1.5))  # fmt: skip
+    assert len(behind) and stopped.ego[-1, 3] < 0.1
+    assert np.all(stopped.agents[-1, behind, 3] < 0.6 * expert.agents[-1, behind, 3])
+    assert not facts(stopped)["any_collision"]
+
+
+def test_planner_failure_is_one_line_and_writes_nothing(stopped_world, tmp_path):
+    with pytest.raises(PlannerFailure, match=r"planner 'nan' in episode synth-val-s3-0000"):
+        run_episode(stopped_world, NaNPlanner(), SimConfig(DURATION))
+
+    class Raises(AbstractPlanner):
+        name = "boom"
+
+        def compute_plan(self, observation):
+            raise ZeroDivisionError("division by zero")
+
+    settings = SimSettings(seed=3, scenes=1, kinds=("stopped_vehicle",), duration=RAM_DURATION,
+                           rows=("expert", "cv"))  # fmt: skip
+    with pytest.raises(PlannerFailure, match="planner 'boom' .* ZeroDivisionError") as err:
+        run_shard(settings, tmp_path, [0], planners={"expert": None, "cv": Raises()})
+    assert "\n" not in str(err.value)
+    name = stopped_world.name
+    assert read_facts(tmp_path, name, "expert") is not None
+    assert not any(p.exists() for p in record_paths(tmp_path, name, "cv"))
+    assert not [p for p in (tmp_path / "records").iterdir() if p.name.startswith(".")]
+
+
+def test_bad_settings_are_one_line():
+    with pytest.raises(ConfigError, match="unknown scenario kind"):
+        SimSettings(kinds=("flying",))
+    with pytest.raises(ConfigError, match="scenario kinds"):
+        ReactiveSynthWorld(0, 0, "val", kinds=("flying",))
+    with pytest.raises(ConfigError, match="unknown sim row"):
+        SimSettings(rows=("expert", "teleport"))
+    with pytest.raises(ConfigError, match="duration"):
+        SimSettings(duration=0.0)
+
+
+def _files(path):
+    out = {"per_episode.jsonl": (path / "per_episode.jsonl").read_text(),
+           "table.md": (path / "table.md").read_text()}
+    for p in sorted((path / "records").glob("*.npz")):
+        with np.load(p) as z:
+            out[p.name] = {k: z[k].tobytes() for k in z.files}
+    return out
+
+
+SETTINGS = SimSettings(seed=5, scenes=2, kinds=("cut_in", "turn"),
+                       duration=1.0, rows=("expert", "cv"))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim_full")
+    run_sim(SETTINGS, out, progress=False)
+    return out
+
+
+def test_resume_equals_uninterrupted(full_run, tmp_path, monkeypatch):
+    import occplan.sim.runner as runner
+
+    calls = {"n": 0}
+    real = runner.write_record
+
+    def interrupted(out, trace):
+        if calls["n"] == 3:  # the last of the 4 records
+            raise KeyboardInterrupt
+        calls["n"] += 1
+        return real(out, trace)
+
+    monkeypatch.setattr(runner, "write_record", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sim(SETTINGS, tmp_path, progress=False)
+    assert len(list((tmp_path / "records").glob("*.json"))) == 3
+    monkeypatch.setattr(runner, "write_record", real)
+    run_sim(SETTINGS, tmp_path, progress=False)
+    assert _files(tmp_path) == _files(full_run)
+    lines = (tmp_path / "per_episode.jsonl").read_text().splitlines()
+    assert [json.loads(x)["planner"] for x in lines] == ["expert", "cv"] * 2
+
+
+def test_sharded_equals_single(full_run, tmp_path):
+    """What ``--workers 2`` does: episode i to worker i mod 2, then one assembly."""
+    run_shard(SETTINGS, tmp_path, [1])  # the shards of two workers, in either order
+    run_shard(SETTINGS, tmp_path, [0])
+    assemble(SETTINGS, tmp_path)
+    assert _files(tmp_path) == _files(full_run)
+
+
+def test_other_settings_are_refused(full_run):
+    from occplan.errors import DataError
+
+    with pytest.raises(DataError, match="other settings"):
+        run_sim(SimSettings(seed=6, scenes=1, rows=("expert",), duration=1.0), full_run,
+                progress=False)  # fmt: skip
+
+
+def test_record_round_trip(full_run):
+    name = json.loads((full_run / "per_episode.jsonl").read_text().splitlines()[1])["episode"]
+    trace = load_trace(full_run, name, "cv")
+    assert trace.planner == "cv" and trace.map.drivable is not None
+    assert facts(trace) == {k: v for k, v in read_facts(full_run, name, "cv").items()
+                            if k in facts(trace)}  # fmt: skip
+
+
+def test_learned_rows_drive(tmp_path):
+    """A world-model row (micro checkpoint): the oracle MPC plans on the world's own
+    prediction and its controls drive the ego."""
+    from occplan.sim.rows import build_rows
+
+    ckpt = write_micro_checkpoint(tmp_path / "micro.safetensors")
+    rows = build_rows(("oracle-mpc",), checkpoint=str(ckpt))
+    world = ReactiveSynthWorld(0, 3, "val", kinds=("stopped_vehicle",), duration=0.5)
+    for name, planner in rows.items():
+        trace = run_episode(world, planner, SimConfig(duration=0.5))
+        assert trace.planner == name and len(trace.plans) == 1
+        assert planner.control_dt == pytest.approx(0.1)
+        assert planner.last.occupancy == "gt" and planner.last.mpc is not None
+        assert np.all(np.isfinite(trace.ego))
