@@ -14,6 +14,11 @@ def register(sub) -> None:
                        "reactive synthetic scenes", description=__doc__)  # fmt: skip
     p.add_argument("--out", required=True, help="results folder (resumed when it holds a run "
                    "with the same settings)")  # fmt: skip
+    p.add_argument("--data", default=None, help="a real-format dataset root (Occ3D gts + "
+                   "info pickle): log replay of its scenes instead of reactive synthetic "
+                   "ones")  # fmt: skip
+    p.add_argument("--infos", default=None, help="the info pickle of --data (default: the "
+                   "--split one under it)")  # fmt: skip
     p.add_argument("--seed", type=int, default=1234, help="scene seed (default 1234; use "
                    "seeds never used in training)")  # fmt: skip
     p.add_argument("--scenes", type=int, default=6, help="number of episodes (default 6)")
@@ -48,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     settings = SimSettings(seed=args.seed, scenes=args.scenes, split=args.split, kinds=kinds,
                            duration=args.duration,
                            rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()),
-                           checkpoint=args.checkpoint)  # fmt: skip
+                           checkpoint=args.checkpoint, data=args.data,
+                           infos=args.infos)  # fmt: skip
     run_sim(settings, args.out, workers=args.workers, force=args.force,
             progress=not args.no_progress)
     print((Path(args.out) / "table.md").read_text(), end="")

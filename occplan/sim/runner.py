@@ -2,12 +2,13 @@
 
 Episodes are the reactive synthetic scenes ``0 .. scenes-1`` of (``seed``, ``split``,
 ``kinds`` round robin), generated on the fly exactly as ``occplan data synth`` would
-draw them for the episode's length. Each (episode, row) is one record
-(:mod:`occplan.sim.records`); a rerun with the same settings resumes (skips the finished
-records), other settings are refused (``fingerprint.json``) unless ``force``. With
-``workers`` K > 1, episode i goes to worker i mod K; every record depends only on its
-episode and row, so the records, and what is assembled from them, equal a single
-process's.
+draw them for the episode's length, or, with ``data``, the first ``scenes`` scenes (by
+name) of a real-format dataset in log replay (:mod:`occplan.sim.replay`). Each
+(episode, row) is one record (:mod:`occplan.sim.records`); a rerun with the same
+settings resumes (skips the finished records), other settings are refused
+(``fingerprint.json``) unless ``force``. With ``workers`` K > 1, episode i goes to
+worker i mod K; every record depends only on its episode and row, so the records, and
+what is assembled from them, equal a single process's.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from occplan.atomic import atomic_write_text
 from occplan.data.synthetic.config import SCENARIO_KINDS
-from occplan.errors import ConfigError
+from occplan.errors import ConfigError, DataError
 from occplan.fingerprint import fingerprint, guard_output_dir
 from occplan.sim.loop import SimConfig, run_episode
 from occplan.sim.records import facts_table, read_facts, write_record
@@ -41,6 +42,8 @@ class SimSettings:
     duration: float = 8.0  # [s] closed loop per episode
     rows: tuple[str, ...] = DEFAULT_ROWS
     checkpoint: str = "occworld-tiny-synth"
+    data: str | None = None  # a real-format dataset root: log replay of its scenes instead
+    infos: str | None = None  # its info pickle (default: the one of ``split`` under data)
 
     def __post_init__(self):
         if self.scenes < 1:
@@ -56,15 +59,43 @@ class SimSettings:
         SimConfig(duration=self.duration)  # validates the duration
 
 
-def _world(settings: SimSettings, index: int) -> ReactiveSynthWorld:
+def _infos_path(settings: SimSettings) -> Path:
+    from occplan.data.formats import infos_path
+
+    if settings.infos is not None:
+        return Path(settings.infos)
+    return infos_path(settings.data, settings.split)
+
+
+def _log_scenes(settings: SimSettings) -> list[str]:
+    from occplan.data.formats import load_infos
+
+    path = _infos_path(settings)
+    if not path.is_file():
+        raise DataError(f"{path}: info pickle not found (--data / --infos)")
+    names = sorted(load_infos(path))
+    if settings.scenes > len(names):
+        raise ConfigError(f"{path}: holds {len(names)} scenes, --scenes asks for "
+                          f"{settings.scenes}")  # fmt: skip
+    return names[: settings.scenes]
+
+
+def _world(settings: SimSettings, index: int):
+    if settings.data is not None:
+        from occplan.sim.replay import LogReplayWorld
+
+        return LogReplayWorld(settings.data, _infos_path(settings),
+                              _log_scenes(settings)[index], settings.duration)  # fmt: skip
     return ReactiveSynthWorld(index, settings.seed, settings.split, settings.kinds,
                               settings.duration)  # fmt: skip
 
 
 def _episode_name(settings: SimSettings, index: int) -> str:
-    """The episode id without building the world (ReactiveSynthWorld.name's rule)."""
+    """The episode id without building the world (the worlds' ``name`` rule)."""
     from occplan.data.synthetic.generate import scene_name
 
+    if settings.data is not None:
+        return _log_scenes(settings)[index]
     kind = settings.kinds[index % len(settings.kinds)]
     return f"{scene_name(settings.split, settings.seed, index)}-{kind}"
 
@@ -101,7 +132,10 @@ def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: boo
     out = Path(out)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"})
+    log = settings.data is not None
+    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"},
+                          infos_path=_infos_path(settings) if log else None,
+                          data_root=settings.data if log else None)  # fmt: skip
     guard_output_dir(out, current, "sim results folder", OWNED, force=force)
     indices = list(range(settings.scenes))
     from tqdm import tqdm

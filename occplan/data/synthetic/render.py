@@ -139,6 +139,47 @@ def build_static_map(sc: SceneLayout, ego_xy: np.ndarray,
     return StaticMap(float(lo[0]), float(lo[1]), ground, obj_cls, obj_bottom, obj_top)
 
 
+def paint_boxes(sem: np.ndarray, boxes_ego: np.ndarray, box_cls: np.ndarray, cx: np.ndarray,
+                cy: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Paint agent boxes into semantics ``sem`` (X, Y, Z) in place; instance ids (X, Y).
+
+    boxes_ego: (A, 6) box centre x, y, yaw, length, width, height in the grid's ego frame
+    [m, rad]; box_cls: (A,) class id; cx, cy: (X,), (Y,) [m] column centres. A box fills
+    layers OBJECT_BOTTOM .. its height; a box smaller than a cell keeps its centre cell.
+    """
+    inst = np.full(GRID_SHAPE[:2], -1, dtype=np.int32)
+    x0, y0 = GRID_MIN[0], GRID_MIN[1]
+    for a, (bx, by, byaw, bl, bw, bh) in enumerate(boxes_ego):
+        half = 0.5 * np.hypot(bl, bw)
+        i0 = max(0, int(np.floor((bx - half - x0) / VOXEL_SIZE)))
+        i1 = min(GRID_SHAPE[0], int(np.floor((bx + half - x0) / VOXEL_SIZE)) + 1)
+        j0 = max(0, int(np.floor((by - half - y0) / VOXEL_SIZE)))
+        j1 = min(GRID_SHAPE[1], int(np.floor((by + half - y0) / VOXEL_SIZE)) + 1)
+        if i1 <= i0 or j1 <= j0:
+            continue
+        px = cx[i0:i1, None] - bx
+        py = cy[None, j0:j1] - by
+        c, s = np.cos(byaw), np.sin(byaw)
+        u, v = c * px + s * py, -s * px + c * py
+        inside = (np.abs(u) <= bl / 2) & (np.abs(v) <= bw / 2)
+        if not inside.any():
+            ci = int(np.floor((bx - x0) / VOXEL_SIZE)) - i0
+            cj = int(np.floor((by - y0) / VOXEL_SIZE)) - j0
+            if 0 <= ci < i1 - i0 and 0 <= cj < j1 - j0:
+                inside[ci, cj] = True
+            else:
+                continue
+        k_top = int(
+            np.clip(
+                np.floor((bh - GRID_MIN[2]) / VOXEL_SIZE - 0.5), OBJECT_BOTTOM, NUM_LAYERS - 1
+            )
+        )
+        block = sem[i0:i1, j0:j1, OBJECT_BOTTOM : k_top + 1]
+        block[inside] = box_cls[a]
+        inst[i0:i1, j0:j1][inside] = a
+    return inst
+
+
 class FrameRenderer:
     """Renders ego-frame Occ3D frames of one scene; grids and sensor geometry built once."""
 
@@ -200,36 +241,7 @@ class FrameRenderer:
         has = ocls != NO_OBJECT
         obj = has[..., None] & (k >= obot[..., None]) & (k <= otop[..., None])
         sem = np.where(obj, ocls[..., None], sem)
-        inst = np.full(GRID_SHAPE[:2], -1, dtype=np.int32)
-        x0, y0 = GRID_MIN[0], GRID_MIN[1]
-        for a, (bx, by, byaw, bl, bw, bh) in enumerate(boxes_ego):
-            half = 0.5 * np.hypot(bl, bw)
-            i0 = max(0, int(np.floor((bx - half - x0) / VOXEL_SIZE)))
-            i1 = min(GRID_SHAPE[0], int(np.floor((bx + half - x0) / VOXEL_SIZE)) + 1)
-            j0 = max(0, int(np.floor((by - half - y0) / VOXEL_SIZE)))
-            j1 = min(GRID_SHAPE[1], int(np.floor((by + half - y0) / VOXEL_SIZE)) + 1)
-            if i1 <= i0 or j1 <= j0:
-                continue
-            px = self.cx[i0:i1, None] - bx
-            py = self.cy[None, j0:j1] - by
-            c, s = np.cos(byaw), np.sin(byaw)
-            u, v = c * px + s * py, -s * px + c * py
-            inside = (np.abs(u) <= bl / 2) & (np.abs(v) <= bw / 2)
-            if not inside.any():
-                ci = int(np.floor((bx - x0) / VOXEL_SIZE)) - i0
-                cj = int(np.floor((by - y0) / VOXEL_SIZE)) - j0
-                if 0 <= ci < i1 - i0 and 0 <= cj < j1 - j0:
-                    inside[ci, cj] = True
-                else:
-                    continue
-            k_top = int(
-                np.clip(
-                    np.floor((bh - GRID_MIN[2]) / VOXEL_SIZE - 0.5), OBJECT_BOTTOM, NUM_LAYERS - 1
-                )
-            )
-            block = sem[i0:i1, j0:j1, OBJECT_BOTTOM : k_top + 1]
-            block[inside] = box_cls[a]
-            inst[i0:i1, j0:j1][inside] = a
+        inst = paint_boxes(sem, boxes_ego, box_cls, self.cx, self.cy)
         return sem, inst
 
     def visibility(self, sem: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
