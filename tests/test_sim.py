@@ -10,6 +10,7 @@ import pytest
 from occplan.data.synthetic.generate import generate_scene
 from occplan.data.types import Trajectory
 from occplan.errors import ConfigError
+from occplan.metrics.closed_loop import score_episode
 from occplan.planners import AbstractPlanner, ConstantVelocityPlanner, PlannerOutput
 from occplan.sim import PlannerFailure, ReactiveSynthWorld, SimConfig, run_episode
 from occplan.sim.records import facts, load_trace, read_facts, record_paths
@@ -86,8 +87,9 @@ def test_ramming_a_stopped_car_overlaps_it(stopped_world):
     hit = f["collision_agent"]
     t = int(round(f["collision_time"] / trace.dt))
     assert trace.agents[t, hit, 3] < 0.2 and trace.agent_type[hit] >= 14  # a stopped vehicle
-    expert = facts(run_episode(stopped_world, None, SimConfig(RAM_DURATION)))
-    assert not expert["any_collision"]
+    assert score_episode(trace).num_at_fault >= 1  # the closed-loop metric blames the ego
+    expert = run_episode(stopped_world, None, SimConfig(RAM_DURATION))
+    assert not facts(expert)["any_collision"] and score_episode(expert).num_at_fault == 0
 
 
 def test_followers_react_to_the_ego():
@@ -147,6 +149,7 @@ def test_bad_settings_are_one_line():
 
 def _files(path):
     out = {"per_episode.jsonl": (path / "per_episode.jsonl").read_text(),
+           "metrics.json": (path / "metrics.json").read_text(),
            "table.md": (path / "table.md").read_text()}
     for p in sorted((path / "records").glob("*.npz")):
         with np.load(p) as z:

@@ -2,10 +2,13 @@
 
 Layout under ``OUT``: ``records/<episode>__<row>.npz`` (the trace's arrays and the map's
 route, drivable area as WKB and speed limit) and ``records/<episode>__<row>.json`` (its
-facts), each written atomically, the JSON last: a record exists complete or not at all,
-so an interrupted run resumes by skipping the records already there.
-``per_episode.jsonl`` and ``table.md`` are assembled from the records at the end, in
-episode then row order (so sharded runs equal a single process's).
+facts and its closed-loop scores, :func:`occplan.metrics.closed_loop.score_episode`
+on the full map, lanes included), each written atomically, the JSON last: a record
+exists complete or not at all, so an interrupted run resumes by skipping the records
+already there.
+``per_episode.jsonl``, ``metrics.json`` / ``table.md`` (the closed-loop summary) and
+``facts.md`` are assembled from the records at the end, in episode then row order (so
+sharded runs equal a single process's).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import shapely
 from occplan.atomic import atomic_path, atomic_write_text
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
+from occplan.metrics.closed_loop import score_episode
 from occplan.metrics.episode import EpisodeMap, EpisodeTrace
 from occplan.sim.loop import Route
 
@@ -91,7 +95,8 @@ def write_record(out: Path, trace: EpisodeTrace) -> dict:
         tmp.write_bytes(buf.getvalue())
     record = {"version": RECORD_VERSION, "dt": trace.dt, "ego_length": trace.ego_length,
               "ego_width": trace.ego_width, "ego_rear_axle_offset": trace.ego_rear_axle_offset,
-              "speed_limit": m.speed_limit, **facts(trace)}  # fmt: skip
+              "speed_limit": m.speed_limit, **facts(trace),
+              "scores": score_episode(trace).to_dict()}  # fmt: skip
     atomic_write_text(js, json.dumps(record, sort_keys=True) + "\n")
     return record
 

@@ -23,12 +23,14 @@ from occplan.atomic import atomic_write_text
 from occplan.data.synthetic.config import SCENARIO_KINDS
 from occplan.errors import ConfigError, DataError
 from occplan.fingerprint import fingerprint, guard_output_dir
+from occplan.metrics.closed_loop import EpisodeScores, write_results
+from occplan.metrics.paired import REFERENCE_ROW
 from occplan.sim.loop import SimConfig, run_episode
 from occplan.sim.records import facts_table, read_facts, write_record
 from occplan.sim.rows import DEFAULT_ROWS, ROWS, build_rows
 from occplan.sim.synthetic import ReactiveSynthWorld
 
-OWNED = ("records", "per_episode.jsonl", "table.md", "metrics.json")
+OWNED = ("records", "per_episode.jsonl", "table.md", "metrics.json", "facts.md")
 
 
 @dataclass(frozen=True)
@@ -156,8 +158,15 @@ def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: boo
     return assemble(settings, out)
 
 
+def reference_row(rows: tuple[str, ...]) -> str:
+    """The row the others are paired against: ``learned`` when run, else the first."""
+    return REFERENCE_ROW if REFERENCE_ROW in rows else rows[0]
+
+
 def assemble(settings: SimSettings, out: Path) -> list[dict]:
-    """``per_episode.jsonl`` and ``table.md`` from the records (episode, then row order)."""
+    """``per_episode.jsonl``, ``metrics.json`` / ``table.md`` (the closed-loop summary,
+    :func:`occplan.metrics.closed_loop.write_results`, paired against ``learned``) and
+    ``facts.md`` from the records (episode, then row order)."""
     records = []
     for index in range(settings.scenes):
         name = _episode_name(settings, index)
@@ -168,9 +177,12 @@ def assemble(settings: SimSettings, out: Path) -> list[dict]:
             records.append(d)
     atomic_write_text(out / "per_episode.jsonl",
                       "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    scores = [EpisodeScores.from_dict(r["scores"]) for r in records]
+    metadata = {k: v for k, v in dataclasses.asdict(settings).items()}
+    write_results(out, scores, metadata=metadata, reference=reference_row(settings.rows))
     table = facts_table(records, settings.rows)
     kinds = sorted({r["kind"] for r in records})
     per_kind = "".join(f"\n### {k}\n\n" + facts_table([r for r in records if r["kind"] == k],
                                                       settings.rows) for k in kinds)  # fmt: skip
-    atomic_write_text(out / "table.md", f"## all kinds\n\n{table}{per_kind}")
+    atomic_write_text(out / "facts.md", f"## all kinds\n\n{table}{per_kind}")
     return records
