@@ -47,7 +47,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "viz": ("occplan.viz.render", "register",
             "render an evaluated sample: BEV figure, GIF, forecast strip"),
     "sim": ("occplan.sim.cli", "register", "closed-loop simulation: the planner drives the "
-            "ego in reactive synthetic scenes (records, resume, shards)"),
+            "ego in reactive synthetic scenes or a replayed log (records, resume, shards)"),
+    "sim-viz": ("occplan.viz.sim_gif", "register", "GIF of one closed-loop episode (BEV: "
+                "driven path, plans, agents)"),
     "demo": ("occplan.demo", "register",
              "the whole stack on a synthetic split (the README's first command)"),
 }  # fmt: skip

@@ -78,6 +78,7 @@ def test_same_seed_same_episode(stopped_world):
     for f in ("ego", "agents", "plans", "expert"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     assert a.ego.shape == (int(DURATION / 0.1) + 1, 4) and len(a.plans) == 4
+    np.testing.assert_array_equal(a.ego[0], a.expert[0])  # the planner takes the expert's state
 
 
 def test_ramming_a_stopped_car_overlaps_it(stopped_world):
@@ -229,3 +230,11 @@ def test_learned_rows_drive(tmp_path):
         assert planner.control_dt == pytest.approx(0.1)
         assert planner.last.occupancy == "gt" and planner.last.mpc is not None
         assert np.all(np.isfinite(trace.ego))
+
+
+def test_episode_gif(full_run, tmp_path):
+    from occplan.viz.sim_gif import render_episode_gif
+
+    name = json.loads((full_run / "per_episode.jsonl").read_text().splitlines()[0])["episode"]
+    out = render_episode_gif(load_trace(full_run, name, "cv"), tmp_path / "ep.gif")
+    assert out.read_bytes()[:6] == b"GIF89a"

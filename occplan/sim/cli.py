@@ -1,4 +1,5 @@
-"""``occplan sim``: closed-loop episodes on reactive synthetic scenes (docs/sim.md)."""
+"""``occplan sim``: closed-loop episodes on reactive synthetic scenes or a replayed log
+(docs/sim.md)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from occplan.sim.rows import DEFAULT_ROWS, ROWS
 
 def register(sub) -> None:
     p = sub.add_parser("sim", help="closed-loop simulation: the planner drives the ego in "
-                       "reactive synthetic scenes", description=__doc__)  # fmt: skip
+                       "reactive synthetic scenes or a replayed log (records, resume, shards)",
+                       description=__doc__)  # fmt: skip
     p.add_argument("--out", required=True, help="results folder (resumed when it holds a run "
                    "with the same settings)")  # fmt: skip
     p.add_argument("--data", default=None, help="a real-format dataset root (Occ3D gts + "

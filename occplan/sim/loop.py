@@ -165,8 +165,6 @@ def run_episode(world: World, planner: AbstractPlanner | None,
     t_plan = travelled = 0.0
     for step in range(last + 1):
         replay = planner is None or step < world.takeover_step
-        if replay:
-            ego = world.expert_state(step)
         if step % sub == 0 and planner is not None:
             kf_pose.append(ego[:3].copy())
             kf_occ.append(world.render(ego))
@@ -192,6 +190,7 @@ def run_episode(world: World, planner: AbstractPlanner | None,
             break
         if replay:
             world.step(ego, replay_expert=True)
+            ego = world.expert_state(step + 1)
             continue
         if controls is not None:
             k = min(int(t_plan / control_dt + 1e-9), len(controls) - 1)

@@ -1,0 +1,109 @@
+"""GIF of a closed-loop episode (``occplan sim-viz``): world-frame BEV, one frame per 0.5 s.
+
+Each frame shows the drivable area (where the record has it), the other road users' boxes
+at that step (vehicles blue, people orange), the ego box, the ego's driven path so far,
+the expert's path (dashed), and the plan made at the latest replan (its six waypoints),
+in a window that follows the ego. Written with matplotlib's PillowWriter, atomically.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import shapely
+from matplotlib.animation import PillowWriter
+from matplotlib.patches import Polygon
+
+from occplan.atomic import atomic_path
+from occplan.constants import LIDARSEG_HUMAN
+from occplan.errors import DataError
+from occplan.metrics.at_fault import BoxState
+from occplan.metrics.episode import EpisodeTrace
+from occplan.sim.records import load_trace
+from occplan.viz.figures import new_figure
+
+WINDOW = 40.0  # [m] half side of the window around the ego
+FRAME_EVERY = 0.5  # [s]
+
+
+def _box(ax, state, length, width, color, fill, z=3):
+    corners = BoxState(*state[:3], length, width).corners()
+    ax.add_patch(Polygon(corners, closed=True, fill=fill, facecolor=color, edgecolor=color,
+                         alpha=0.8 if fill else 1.0, linewidth=1.0, zorder=z))
+
+
+def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: int = 2) -> Path:
+    """Write the GIF of ``trace`` to ``out_path`` (.gif); fps 2 = real time."""
+    out_path = Path(out_path)
+    if out_path.suffix != ".gif":
+        raise DataError(f"{out_path}: the episode animation is a .gif")
+    every = max(1, int(round(FRAME_EVERY / trace.dt)))
+    steps = list(range(0, len(trace.ego), every))
+    drivable = trace.map.drivable if isinstance(trace.map.drivable, shapely.Geometry) else None
+    fig = new_figure(5.0, 5.2)
+    writer = PillowWriter(fps=int(fps))
+    with atomic_path(out_path) as tmp:
+        gif_tmp = tmp.with_name(tmp.name + ".gif")  # Pillow picks the format by suffix
+        try:
+            writer.setup(fig, gif_tmp, dpi=80)
+            for t in steps:
+                fig.clear()
+                ax = fig.add_axes((0.08, 0.06, 0.9, 0.86))
+                cx, cy = trace.ego[t, :2]
+                ax.set_xlim(cx - WINDOW, cx + WINDOW)
+                ax.set_ylim(cy - WINDOW, cy + WINDOW)
+                ax.set_aspect("equal")
+                ax.tick_params(labelsize=6)
+                if drivable is not None:
+                    view = shapely.box(cx - WINDOW, cy - WINDOW, cx + WINDOW, cy + WINDOW)
+                    area = drivable.intersection(view)
+                    for poly in getattr(area, "geoms", [area]):
+                        if isinstance(poly, shapely.Polygon) and not poly.is_empty:
+                            ax.add_patch(Polygon(np.asarray(poly.exterior.coords), closed=True,
+                                                 facecolor="#dddddd", edgecolor="none",
+                                                 zorder=0))  # fmt: skip
+                for n in np.flatnonzero(trace.agent_valid[t]):
+                    human = trace.agent_type[n] in LIDARSEG_HUMAN
+                    _box(ax, trace.agents[t, n], *trace.agent_size[n],
+                         "#e08000" if human else "#3060c0", fill=True)  # fmt: skip
+                if trace.expert is not None:
+                    ax.plot(*trace.expert[:, :2].T, "--", color="#777777", lw=0.8, zorder=1,
+                            label="expert")  # fmt: skip
+                ax.plot(*trace.ego[: t + 1, :2].T, color="#202020", lw=1.5, zorder=4,
+                        label="driven")  # fmt: skip
+                made = np.flatnonzero(trace.plan_steps <= t)
+                if len(made):
+                    plan = trace.plans[made[-1]]
+                    ax.plot(*plan.T, "o-", color="#c02020", ms=2.5, lw=1.0, zorder=5,
+                            label="plan")  # fmt: skip
+                _box(ax, trace.ego[t], trace.ego_length, trace.ego_width, "#202020", True, 6)
+                ax.legend(loc="upper left", fontsize=6, frameon=False)
+                ax.set_title(f"{trace.episode} [{trace.planner}]  t = {t * trace.dt:.1f} s  "
+                             f"v = {trace.ego[t, 3]:.1f} m/s", fontsize=7)  # fmt: skip
+                writer.grab_frame()
+            writer.finish()
+            os.replace(gif_tmp, tmp)
+        finally:
+            if gif_tmp.exists():
+                gif_tmp.unlink()
+    return out_path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sim-viz", help="GIF of one closed-loop episode (BEV: driven path, "
+                       "plans, agents)",
+                       description=__doc__)  # fmt: skip
+    p.add_argument("results", help="the `occplan sim --out` folder")
+    p.add_argument("--episode", required=True, help="episode id (per_episode.jsonl)")
+    p.add_argument("--row", required=True, help="planner row, e.g. learned+osqp")
+    p.add_argument("--gif", required=True, help="output .gif path")
+    p.add_argument("--fps", type=int, default=2, help="frames per second (2 = real time)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    trace = load_trace(args.results, args.episode, args.row)
+    print(render_episode_gif(trace, args.gif, fps=args.fps))
+    return 0
