@@ -222,6 +222,9 @@ class KVCache:
     scene: list[list[tuple[Tensor, Tensor]]] = field(default_factory=list)
     ego: list[list[tuple[Tensor, Tensor]]] = field(default_factory=list)
     length: int = 0
+    fill: dict = field(default_factory=dict, repr=False)
+    """Filled length of each time buffer the entries view (:func:`_append`), shared by the
+    caches extended from one another."""
 
     def extend(self, other: KVCache) -> KVCache:
         """Concatenate ``other`` (later frames) along time; returns a new cache."""
@@ -229,10 +232,10 @@ class KVCache:
             return other
 
         def cat(a, b):
-            return [_extend(sa, sb) for sa, sb in zip(a, b, strict=True)]
+            return [_extend(sa, sb, self.fill) for sa, sb in zip(a, b, strict=True)]
 
         return KVCache(cat(self.scene, other.scene), cat(self.ego, other.ego),
-                       self.length + other.length)
+                       self.length + other.length, self.fill)
 
 
 def acceleration_prior(disp: Tensor, prev_disp: Tensor, eps: float = 1e-6) -> Tensor:
@@ -368,10 +371,14 @@ class WorldTransformer(nn.Module):
                         valid: Tensor | None = None) -> Tensor:  # fmt: skip
         """``logits`` (B, T, K, H, W) plus ``weight`` on code ``idx`` (B, T, H, W) of each
         position, where ``valid`` (B, T, 1, H, W) holds (everywhere when None)."""
-        hot = F.one_hot(idx, self.codebook_size).permute(0, 1, 4, 2, 3).to(logits.dtype)
+        # weight * one-hot added at one code per position: the other logits gain an exact
+        # 0, so a scatter of the weight gives the same values without the (B, T, K, H, W)
+        # one-hot tensor
+        b, t, h, w = idx.shape
+        gain = weight.to(logits.dtype).expand(b, t, 1, h, w)
         if valid is not None:
-            hot = hot * valid.to(logits.dtype)
-        return logits + weight * hot
+            gain = gain * valid.to(logits.dtype)
+        return logits.scatter_add(2, idx[:, :, None].long(), gain)
 
     # --- inputs -------------------------------------------------------------------------
     def lookup(self, indices: Tensor) -> Tensor:
@@ -464,7 +471,7 @@ class WorldTransformer(nn.Module):
         if ego is not None:
             eemb = self.ego_time_embed.weight
             e = torch.cat([ego + eemb[t0 + 1:t0 + t + 1], ego + eemb[t0:t0 + t]])  # (2B, T, E)
-        out = KVCache(length=t0 + t)
+        out = KVCache(length=t0 + t, fill=cache.fill)
         old_scene = cache.scene or [None] * (2 * len(self.down_stages))
         old_ego = cache.ego or [None] * (2 * len(self.down_stages))
         skips, ego_skips = [], []
@@ -472,12 +479,12 @@ class WorldTransformer(nn.Module):
         for s, stage in enumerate(self.down_stages):
             if e is not None:
                 kvs = _extend(old_ego[s], [layer.temporal.project_kv(e[b:]) if layer.temporal
-                                           else None for layer in stage.ego])
+                                           else None for layer in stage.ego], out.fill)
                 out.ego.append(kvs)
                 eq = self._ego_layers(stage, e[:b], kvs, t0, x[:nq])
                 e = stage.ego_mlp(torch.cat([eq, e[b:]]))
                 ego_skips.append(e)
-            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b))
+            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b), out.fill)
             out.scene.append(kvs)
             x = torch.cat([self._scene_layers(stage, x[:nq], kvs, t0, b), x[nq:]])
             x = stage.spatial(x)
@@ -490,13 +497,13 @@ class WorldTransformer(nn.Module):
         for i, stage in enumerate(self.up_stages):
             s = n_down + i
             x = up_and_concat(stage, x, skips.pop())
-            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b))
+            kvs = _extend(old_scene[s], self._scene_kv(stage, x[nq:], b), out.fill)
             out.scene.append(kvs)
             xq = self._scene_layers(stage, x[:nq], kvs, t0, b)
             if e is not None:
                 e = torch.cat([stage.ego_up(e), ego_skips.pop()], dim=-1)
                 kvs = _extend(old_ego[s], [layer.temporal.project_kv(e[b:]) if layer.temporal
-                                           else None for layer in stage.ego])
+                                           else None for layer in stage.ego], out.fill)
                 out.ego.append(kvs)
                 eq = self._ego_layers(stage, e[:b], kvs, t0, xq)
                 e = stage.ego_mlp(eq if i == last else torch.cat([eq, e[b:]]))
@@ -568,12 +575,48 @@ class WorldTransformer(nn.Module):
         check_ego_inputs(disp, command, b, t)
 
 
-def _extend(old: list | None, new: list) -> list:
-    """Concatenate per-layer (k, v) lists along time (None entries: ablated attention)."""
+def _extend(old: list | None, new: list, fill: dict) -> list:
+    """Concatenate per-layer (k, v) lists along time (None entries: ablated attention);
+    ``fill``: the caches' buffer lengths (:func:`_append`)."""
     if old is None:
         return new
-    return [None if o is None else (torch.cat([o[0], n[0]], 2), torch.cat([o[1], n[1]], 2))
+    return [None if o is None else (_append(o[0], n[0], fill), _append(o[1], n[1], fill))
             for o, n in zip(old, new, strict=True)]
+
+
+KV_ROOM = 8
+"""Frames of spare room a key/value buffer gets when it is (re)allocated: an
+autoregressive rollout of 5 history and 6 future frames copies its cache once."""
+
+
+def _append(old: Tensor, new: Tensor, fill: dict) -> Tensor:
+    """``old`` (N, h, L, c) then ``new`` (N, h, Ln, c) along time, as ``torch.cat`` gives them.
+
+    An autoregressive step appends one frame to every cached key and value; concatenating
+    copies the whole cache each time. Instead, when ``old`` is the filled part of a time
+    buffer with room left and nothing was appended to that buffer since (``fill`` maps each
+    buffer's address to (buffer, length filled)), ``new`` is written into the room and the longer
+    view returned; otherwise both go into a new buffer with :data:`KV_ROOM` frames of room.
+    A cache that was extended is thus never changed, and attention reads the same values
+    through the view (the strided time axis). With autograd recording, plain ``torch.cat``.
+    """
+    if torch.is_grad_enabled() and (old.requires_grad or new.requires_grad):
+        return torch.cat([old, new], 2)
+    n, h, length, c = old.shape
+    total = length + new.shape[2]
+    entry = fill.get(old.untyped_storage().data_ptr())
+    cap = old.stride(1) // c if c else 0
+    if (entry is not None and entry[1] == length and old.storage_offset() == 0
+            and total <= cap and old.stride() == (h * cap * c, cap * c, c, 1)):
+        buf = entry[0]
+        out = old.as_strided((n, h, total, c), old.stride())
+    else:
+        buf = old.new_empty(n, h, total + KV_ROOM, c)
+        buf[:, :, :length] = old
+        out = buf[:, :, :total]
+    out[:, :, length:] = new
+    fill[buf.untyped_storage().data_ptr()] = (buf, total)  # holds buf: its address stays its
+    return out
 
 
 def default_command(batch_shape: tuple[int, ...], like: Tensor) -> Tensor:
