@@ -57,6 +57,7 @@ from occplan.constants import (
     NUM_HISTORY,
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
+from occplan.costmap.build import height_band
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
@@ -70,6 +71,9 @@ OCCUPANCY_SOURCES: tuple[str, ...] = ("forecast", "gt", "copy")
 CONTROLLERS: tuple[str, ...] = ("none", "osqp", "casadi")
 LEARNED = "none"
 """Key of the learned plan (no MPC) in :meth:`Planner.plan_sources`' results."""
+
+FORECAST_DECODES: tuple[str, ...] = ("band", "full")
+"""``PlannerConfig.forecast_decode`` values."""
 
 PLANNER_YAML = Path(__file__).parent / "configs" / "planner.yaml"
 """The planner's defaults (PlannerConfig and the MPC's), shipped in the package; the
@@ -138,11 +142,19 @@ class PlannerConfig:
     """How the world model's per-step displacements chain into waypoints: "arc" (each
     displacement is the one into its frame, in that frame: the clean protocol) or "sum"
     (the reference's cumulative sum, for the occworld protocol's parity)."""
+    forecast_decode: str
+    """Which voxels of the forecast the tokenizer decodes: "band" (the planning decode:
+    only the height layers of the cost maps' band, :func:`planning_layers`, the others
+    FREE; the cost maps, hence the plans, are those of the full decode) or "full" (every
+    layer, for a caller that shows or scores ``PlanResult.forecast_occ``)."""
 
     def __post_init__(self):
         if self.trajectory_rule not in TRAJECTORY_RULES:
             raise ConfigError(f"PlannerConfig.trajectory_rule: {self.trajectory_rule!r} is not "
                               f"one of {TRAJECTORY_RULES}")
+        if self.forecast_decode not in FORECAST_DECODES:
+            raise ConfigError(f"PlannerConfig.forecast_decode: {self.forecast_decode!r} is not "
+                              f"one of {FORECAST_DECODES}")
 
 
 @dataclass(frozen=True)
@@ -189,6 +201,14 @@ class PlanResult:
     @property
     def fallback(self) -> str | None:
         return None if self.mpc is None else self.mpc.fallback
+
+
+def planning_layers(config: CostMapConfig) -> tuple[int, int]:
+    """[lo, hi) of the height layers the cost maps read (:func:`occplan.costmap.height_band`
+    of the source grid): all the planning decode needs. The forecast's other voxels change
+    neither mask (each column's masks test the band's voxels only) nor the static-world
+    carry, which keeps or replaces each voxel on its own."""
+    return height_band(GRID_SHAPE[2], config)
 
 
 def poses_from_waypoints(traj_lidar: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
@@ -341,21 +361,27 @@ class Planner:
         """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 (the decoded forecast with
         the static world carried in, unless ``config.static_world`` is off) and mode plans
         (3, 6, 2), current lidar frame [m]."""
-        occ, modes, mode = self.decoded_forecast(history_occ, history_disp, history_command)
+        layers = planning_layers(self.config.costmap) if self.config.forecast_decode == "band" \
+            else None  # fmt: skip
+        occ, modes, mode = self.decoded_forecast(history_occ, history_disp, history_command,
+                                                 layers)  # fmt: skip
         return self.carry_static(occ, np.asarray(history_occ)[-1], modes[mode]), modes
 
     def decoded_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                         history_command: np.ndarray | None
+                         history_command: np.ndarray | None,
+                         layers: tuple[int, int] | None = None
                          ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
         """The world model's own forecast: decoded occupancy (6, X, Y, Z) uint8, mode plans
-        (3, 6, 2) [m] and the mode its rollout fed back (the last history command's)."""
+        (3, 6, 2) [m] and the mode its rollout fed back (the last history command's).
+        ``layers`` (lo, hi): decode those height layers only (the others FREE,
+        :meth:`worldmodel.Forecaster.decode_frames`); None: all."""
         if self.forecaster is None:
             raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
         dev = self.forecaster.device
         occ_t = torch.from_numpy(np.ascontiguousarray(history_occ))[None].to(dev)
         disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
         cmd_t = None if history_command is None else torch.from_numpy(history_command)[None]
-        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE)
+        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE, layers=layers)
         occ = out.occ[0].cpu().numpy()
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
         return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])

@@ -335,7 +335,8 @@ class Forecaster:
     def forecast(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None = None, steps: int | None = None,
                  return_logits: bool = False,
-                 sampling: SamplingConfig | None = None) -> Forecast | SampledForecast:
+                 sampling: SamplingConfig | None = None,
+                 layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
         """Forecast ``steps`` (default num_future = 6) frames after the history.
 
         history_occ: (B, 5, X, Y, Z) integer class ids, oldest first, current frame last.
@@ -349,6 +350,9 @@ class Forecaster:
             ``num_samples`` futures per window, a :class:`SampledForecast` (no logits;
             ``batch_size`` still counts windows, so the transformer sees up to
             ``batch_size * num_samples`` rows).
+        layers: None (default): decode every height layer. (lo, hi): the planning decode
+            (:meth:`decode_frames`): layers lo .. hi-1 as the full decode gives them, FREE
+            above and below; codes and displacements are unchanged.
         """
         steps = self.model.config.num_future if steps is None else steps
         self.check_inputs(history_occ, history_disp, command, steps)
@@ -359,6 +363,9 @@ class Forecaster:
             if return_logits:
                 raise ConfigError("return_logits: not available with sampling (the argmax "
                                   "rollout returns them)")
+        if layers is not None and return_logits:
+            raise ConfigError("return_logits: the logits are those of the full decode, not "
+                              "available with layers")
         b = history_occ.shape[0]
         n = b if self.batch_size is None else self.batch_size
         parts = []
@@ -369,18 +376,19 @@ class Forecaster:
             sampler = None if sampling is None else CodeSampler(
                 sampling, i, min(n, b - i), self.device)
             parts.append(self._forecast(history_occ[chunk], disp, cmd, steps, return_logits,
-                                        sampler))
+                                        sampler, layers))
         return parts[0] if len(parts) == 1 else _concat(parts)
 
     def _forecast(self, history_occ: Tensor, history_disp: Tensor | None,
                   command: Tensor | None, steps: int, return_logits: bool,
-                  sampler: CodeSampler | None = None) -> Forecast | SampledForecast:
+                  sampler: CodeSampler | None = None,
+                  layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
         if self.autocast_dtype is None:
             return self._rollout(history_occ, history_disp, command, steps, return_logits,
-                                 sampler)
+                                 sampler, layers)
         with torch.autocast(self.device.type, dtype=self.autocast_dtype):
             fc = self._rollout(history_occ, history_disp, command, steps, return_logits,
-                               sampler)
+                               sampler, layers)
         for name in ("disp", "disp_modes", "logits", "code_logits"):
             value = getattr(fc, name, None)
             if value is not None:
@@ -410,12 +418,24 @@ class Forecaster:
         return torch.stack(out)
 
     @torch.no_grad()
-    def decode_frames(self, code_idx: Tensor, return_logits: bool) -> tuple[Tensor,
-                                                                             Tensor | None]:
+    def decode_frames(self, code_idx: Tensor, return_logits: bool = False,
+                      layers: tuple[int, int] | None = None) -> tuple[Tensor, Tensor | None]:
         """Code indices (N, H, W) -> class ids (N, X, Y, Z) uint8 and, with
         ``return_logits``, the class logits (N, C, X, Y, Z); one tokenizer call per frame.
-        Without logits the argmax is fused into the decode (no float logits are held)."""
+        Without logits the argmax is fused into the decode (no float logits are held).
+
+        ``layers`` = (lo, hi): the planning decode, the one decode of the argmax and the
+        sampled rollouts for a caller that reads a height band only (the planner's cost
+        maps): layers lo .. hi-1 hold the ids of the full decode, the others FREE; the
+        decoder's last conv and the class logits run on those layers only. A crop of the
+        plane would not give the same ids: every GroupNorm of the decoder normalises over
+        the whole plane, so only that last conv and the class dot product are local."""
         tok = self.model.tokenizer
+        if layers is not None:
+            if return_logits:
+                raise ConfigError("decode_frames: return_logits needs the full decode "
+                                  "(layers=None)")
+            return torch.cat([tok.decode_classes(i[None], layers=layers) for i in code_idx]), None
         if not return_logits and self.fused_decode:
             return torch.cat([tok.decode_classes(i[None]) for i in code_idx]), None
         logits = torch.cat([tok.decode(i[None]) for i in code_idx])  # (N, C, X, Y, Z)
@@ -423,7 +443,8 @@ class Forecaster:
 
     def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None, steps: int, return_logits: bool,
-                 sampler: CodeSampler | None = None) -> Forecast | SampledForecast:
+                 sampler: CodeSampler | None = None,
+                 layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
         model = self.model
         dev = self.device
         dtype = next(model.parameters()).dtype
@@ -494,7 +515,7 @@ class Forecaster:
             q_codes, q_ego, q_idx = new_codes, new_ego, idx
 
         code_idx = torch.cat(step_idx, 1)  # (B*K, S, H, W)
-        occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits)
+        occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits, layers)
         occ_out = occ_out.view(b * k, steps, *occ_out.shape[1:])  # (B*K, S, X, Y, Z)
         disp_modes = torch.cat(step_modes, 1) if use_ego else None
         disp_sel = (disp_modes[torch.arange(b * k, device=dev), :, mode_rows] if use_ego

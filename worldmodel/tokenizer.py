@@ -17,6 +17,7 @@ from einops import rearrange
 from scipy.optimize import linprog
 from torch import Tensor, nn
 
+from occplan.constants import FREE
 from occplan.errors import DataError
 from worldmodel.config import TokenizerConfig
 
@@ -186,7 +187,12 @@ class Decoder2d(nn.Module):
             sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
         self.level_sizes: list[tuple[int, int]] = sizes
 
-    def forward(self, z: Tensor) -> Tensor:
+    def trunk(self, z: Tensor) -> Tensor:
+        """Latent (N, D, H, W) -> the input of ``conv_out`` (N, base_channels, X, Y).
+
+        Every GroupNorm up to here normalises over the whole plane, so no part of this
+        output can be computed from a crop of its input; ``conv_out`` (a 3x3 conv) and the
+        class dot product after it are the only local steps."""
         h = self.mid(self.conv_in(z))
         for i in reversed(range(len(self.levels))):
             level = self.levels[i]
@@ -195,7 +201,10 @@ class Decoder2d(nn.Module):
                 h = F.interpolate(h, scale_factor=2.0, mode="nearest")
                 h = pad_to(h, self.level_sizes[i - 1])
                 h = level.resample(h)
-        return self.conv_out(F.silu(self.norm_out(h)))
+        return F.silu(self.norm_out(h))
+
+    def forward(self, z: Tensor) -> Tensor:
+        return self.conv_out(self.trunk(z))
 
 
 def pad_to(x: Tensor, size: tuple[int, int]) -> Tensor:
@@ -304,9 +313,31 @@ class SceneTokenizer(nn.Module):
         return indices, self.quantizer.lookup(indices)
 
     # --- decode (the one decode path) ---------------------------------------------------
-    def decode_features(self, codes_or_indices: Tensor) -> Tensor:
+    def decode_features(self, codes_or_indices: Tensor,
+                        layers: tuple[int, int] | None = None) -> Tensor:
         """Codes (B, D, H, W) float or indices (B, H, W) long -> decoded BEV features
-        (B, Z*E, X, Y), the input of :meth:`class_logits`."""
+        (B, Z*E, X, Y), the input of :meth:`class_logits`; with ``layers`` = (lo, hi) only
+        those of height layers lo .. hi-1, (B, (hi-lo)*E, X, Y): the same values (each
+        output channel of the last conv is computed on its own), less work."""
+        x = self._post_quant(codes_or_indices)
+        if layers is None:
+            return self.decoder(x)
+        lo, hi = self._check_layers(layers)
+        e = self.config.class_dim
+        conv = self.decoder.conv_out
+        return F.conv2d(self.decoder.trunk(x), conv.weight[lo * e:hi * e],
+                        conv.bias[lo * e:hi * e], conv.stride, conv.padding)
+
+    def _check_layers(self, layers) -> tuple[int, int]:
+        nz = self.config.grid_shape[2]
+        lo, hi = (int(v) for v in layers)
+        if not 0 <= lo < hi <= nz:
+            raise DataError(f"layers: expected (lo, hi) with 0 <= lo < hi <= {nz}, "
+                            f"got {tuple(layers)}")
+        return lo, hi
+
+    def _post_quant(self, codes_or_indices: Tensor) -> Tensor:
+        """Codes or indices -> the decoder's input (B, D, H, W) (validated)."""
         x = codes_or_indices
         if not x.dtype.is_floating_point:
             if x.dim() != 3:
@@ -317,7 +348,7 @@ class SceneTokenizer(nn.Module):
         if x.dim() != 4 or x.shape[1] != self.config.latent_dim:
             raise DataError(f"codes: expected (B, {self.config.latent_dim}, H, W), "
                             f"got {tuple(x.shape)}")
-        return self.decoder(self.post_quant_conv(x))
+        return self.post_quant_conv(x)
 
     def class_logits(self, features: Tensor) -> Tensor:
         """Decoded features (B, Z*E, X', Y) (any X' rows) -> class logits (B, X', Y, Z, C):
@@ -330,18 +361,26 @@ class SceneTokenizer(nn.Module):
         logits = self.class_logits(self.decode_features(codes_or_indices))  # (B, X, Y, Z, C)
         return logits.permute(0, 4, 1, 2, 3)  # (B, C, X, Y, Z)
 
-    def decode_classes(self, codes_or_indices: Tensor, rows: int = 8) -> Tensor:
+    def decode_classes(self, codes_or_indices: Tensor, rows: int = 8,
+                       layers: tuple[int, int] | None = None) -> Tensor:
         """Codes or indices as :meth:`decode` -> class ids (B, X, Y, Z) uint8, the argmax of
         :meth:`decode`'s logits, without holding them: the logits of ``rows`` grid rows (X)
         at a time are formed and reduced (the full float logits of a 200 x 200 x 16 frame
-        are 11.5 MB, ``rows=8`` of them 0.5 MB, which stays in cache)."""
-        features = self.decode_features(codes_or_indices)  # (B, Z*E, X, Y)
+        are 11.5 MB, ``rows=8`` of them 0.5 MB, which stays in cache).
+
+        ``layers`` = (lo, hi): decode height layers lo .. hi-1 only (the same ids there)
+        and fill the others with FREE, for a caller that reads only a height band (the
+        planner's cost maps: the planning decode, ``worldmodel.forecast.DecodeView``)."""
+        lo, hi = (0, self.config.grid_shape[2]) if layers is None else self._check_layers(layers)
+        features = self.decode_features(codes_or_indices, layers)  # (B, (hi-lo)*E, X, Y)
         b, _, nx, ny = features.shape
         out = torch.empty(b, nx, ny, self.config.grid_shape[2], dtype=torch.uint8,
                           device=features.device)
+        if layers is not None:
+            out.fill_(FREE)
         for x0 in range(0, nx, rows):
-            logits = self.class_logits(features[:, :, x0:x0 + rows])  # (B, rows, Y, Z, C)
-            out[:, x0:x0 + rows] = logits.argmax(-1).to(torch.uint8)
+            logits = self.class_logits(features[:, :, x0:x0 + rows])  # (B, rows, Y, hi-lo, C)
+            out[:, x0:x0 + rows, :, lo:hi] = logits.argmax(-1).to(torch.uint8)
         return out
 
     def unreachable_classes(self) -> list[int]:

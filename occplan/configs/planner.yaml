@@ -8,6 +8,7 @@ planner:                  # occplan.planner.PlannerConfig
   mode_margin: 1.0        # [m] clearance below which a disc is penalised when modes are scored by cost
   mode_offroad_weight: 1.0  # [1] weight of the discs' off-road distance in the mode score
   trajectory_rule: arc    # world-model displacements -> waypoints: arc (turned) | sum (the reference's)
+  forecast_decode: band   # decode the cost maps' height band only (same plans, less work) | full
   costmap:                # occplan.costmap.CostMapConfig (component defaults: configs/costmap.yaml)
     obstacle_classes: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]  # hard obstacles in the height band
     drivable_classes: [11]  # driveable_surface

@@ -8,6 +8,7 @@ same checkpoint and inputs give the same forecast the evaluation used).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -54,6 +55,8 @@ def render_results_sample(results_dir: str | Path, token: str, out_dir: str | Pa
     sample = dataset[index]
     source = source or settings.occupancy[0]
     planner = SampleEvaluator(settings).planner
+    # the figures show every height layer of the forecast: the full decode
+    planner.config = dataclasses.replace(planner.config, forecast_decode="full")
     plan = planner.plan_sample_sources(sample, (source,), settings.use_command,
                                        controllers=())[source][LEARNED]  # fmt: skip
     maps, forecast_occ = plan.costmaps, plan.forecast_occ
