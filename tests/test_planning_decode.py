@@ -15,8 +15,13 @@ from occplan.costmap import build_costmaps
 from occplan.errors import ConfigError, DataError
 from occplan.planner import default_planner_config, planning_layers, poses_from_waypoints
 from occplan.static_world import carry_static_world
-from worldmodel import Forecaster, OccWorldConfig, TokenizerConfig, TransformerConfig
-from worldmodel import build_occworld
+from worldmodel import (
+    Forecaster,
+    OccWorldConfig,
+    TokenizerConfig,
+    TransformerConfig,
+    build_occworld,
+)
 from worldmodel.forecast import SamplingConfig
 from worldmodel.transformer import _append
 
