@@ -2,7 +2,7 @@
 
     python benchmarks/bench_planner.py [--checkpoint occworld-tiny-synth] [--threads 2]
         [--wait-policy passive] [--controllers osqp,casadi] [--samples 10]
-    python benchmarks/bench_planner.py --sequential [--paths fast,uncached,bf16]
+    python benchmarks/bench_planner.py --sequential [--paths planning,fast,uncached,bf16]
         [--data DIR --infos PKL] [--samples 8]
 
 Default mode: plans on windows of a synthetic val split (generated into --data if
@@ -13,15 +13,20 @@ forecast (encode + cached rollout + decode), cost maps, MPC, total.
 closed-loop replan does, with several forecast paths in the same process on the same
 weights, alternating path order from window to window:
 
-* ``fast``: the default Forecaster (frame-code cache, fused class decode, fp32);
+* ``planning``: the planner's default, ``fast`` with the planning decode
+  (``PlannerConfig.forecast_decode: band``: only the cost maps' height layers decoded);
+* ``fast``: frame-code cache, fused class decode, every layer decoded, fp32;
 * ``uncached``: no frame cache, full float logits then argmax, fp32 (the path before
   the cache);
 * ``bf16``: ``fast`` under bfloat16 autocast.
 
-The first window (every path encodes all five frames) is left out of the medians. The
-class ids of every path are compared with ``uncached``'s (identical for ``fast``; the
-fraction of voxels that differ for ``bf16``). Every report line gives the load average
-and the thread settings, since the machine may be shared.
+Each path has its own controller (the MPC warm-starts from its previous solve). The
+first window (every path encodes all five frames) is left out of the medians. The class
+ids of every path are compared with ``uncached``'s in the layers the path decodes
+(identical for ``fast`` and ``planning``; the fraction of voxels that differ for
+``bf16``), and so are its MPC plans. Wall and process CPU time (all threads) are both
+reported: on a shared machine the CPU time is the steadier figure. Every report line
+gives the load average and the thread settings.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-PATHS = ("fast", "uncached", "bf16")
+PATHS = ("planning", "fast", "uncached", "bf16")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -52,7 +57,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--infos", default=None, help="info pickle of --data (default: generate)")
     ap.add_argument("--sequential", action="store_true",
                     help="consecutive windows of one scene, paths side by side")
-    ap.add_argument("--paths", default="fast,uncached",
+    ap.add_argument("--paths", default="planning,fast,uncached",
                     help=f"forecast paths for --sequential, from {','.join(PATHS)}")
     ap.add_argument("--scene-start", type=int, default=0, help="first window (--sequential)")
     return ap.parse_args(argv)
@@ -104,6 +109,9 @@ def main(argv=None) -> int:
 
 
 def sequential(args, ds, np, torch, Planner) -> int:
+    from dataclasses import replace
+
+    from occplan.planner import make_controller, planning_layers
     from worldmodel import Forecaster
 
     paths = args.paths.split(",")
@@ -114,52 +122,68 @@ def sequential(args, ds, np, torch, Planner) -> int:
     base = Planner.from_pretrained(args.checkpoint, controller=controller)
     model = base.forecaster.model
     forecasters = {
+        "planning": Forecaster(model),
         "fast": Forecaster(model),
         "uncached": Forecaster(model, frame_cache_size=0, fused_decode=False),
         "bf16": Forecaster(model, autocast_dtype=torch.bfloat16),
     }
-    planners = {p: Planner(forecasters[p], base.controller, base.config) for p in paths}
+    full = replace(base.config, forecast_decode="full")
+    planners = {p: Planner(forecasters[p], make_controller(controller),
+                           replace(base.config, forecast_decode="band") if p == "planning"
+                           else full) for p in paths}  # fmt: skip
+    lo, hi = planning_layers(base.config.costmap)
     scene0, _ = ds.index[args.scene_start]
     windows = [i for i in range(args.scene_start, len(ds)) if ds.index[i][0] == scene0]
     windows = windows[:args.samples + 1]
     if len(windows) < 6:
         raise SystemExit(f"scene {scene0}: {len(windows)} windows, need at least 6")
     times = {p: [] for p in paths}
+    cpu_times = {p: [] for p in paths}
     forecast_times = {p: [] for p in paths}
     diff = {p: [] for p in paths}
+    plan_diff = {p: 0 for p in paths}
     loads = []
     for k, i in enumerate(windows):
         s = ds[i]
         order = paths if k % 2 == 0 else paths[::-1]
-        occ = {}
+        occ, plan = {}, {}
         for p in order:
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             r = planners[p].plan_sample(s)
-            wall = time.perf_counter() - t0
-            occ[p] = r.forecast_occ
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            occ[p], plan[p] = r.forecast_occ, r.plan_lidar
             if k > 0:
                 times[p].append(wall)
+                cpu_times[p].append(cpu)
                 forecast_times[p].append(r.timings["forecast"])
-        ref = occ.get("uncached", occ[paths[0]])
+        ref = "uncached" if "uncached" in paths else paths[0]
         for p in paths:
-            diff[p].append(float(np.mean(occ[p] != ref)))
+            band = slice(lo, hi) if "planning" in (p, ref) else slice(None)
+            diff[p].append(float(np.mean(occ[p][..., band] != occ[ref][..., band])))
+            plan_diff[p] += int(not np.array_equal(plan[p], plan[ref]))
         loads.append(os.getloadavg()[0])
     print(f"\nsequential plan() over scene {scene0}, windows {windows[1]}..{windows[-1]} "
           f"({len(windows) - 1} timed, controller {controller}); load average 1-min "
           f"{min(loads):.2f}..{max(loads):.2f}")
-    print(f"  {'path':<9} {'plan med':>9} {'p95':>7} {'forecast med':>13} {'voxels != ':>11}")
+    print(f"  {'path':<9} {'plan med':>9} {'p95':>7} {'cpu med':>9} {'forecast med':>13} "
+          f"{'voxels != ':>11} {'plans != ':>9}")
     for p in paths:
         t, f = 1000 * np.asarray(times[p]), 1000 * np.asarray(forecast_times[p])
-        print(f"  {p:<9} {np.median(t):8.1f}ms {np.percentile(t, 95):6.0f} {np.median(f):12.1f}ms "
-              f"{100 * max(diff[p]):10.3f}%")
-    if "uncached" in paths:
+        c = 1000 * np.asarray(cpu_times[p])
+        print(f"  {p:<9} {np.median(t):8.1f}ms {np.percentile(t, 95):6.0f} {np.median(c):8.1f}ms "
+              f"{np.median(f):12.1f}ms {100 * max(diff[p]):10.3f}% {plan_diff[p]:9d}")
+    for base_path in ("uncached", "fast"):
+        if base_path not in paths:
+            continue
         for p in paths:
-            if p != "uncached":
-                print(f"  speed-up {p} / uncached (median plan): "
-                      f"{np.median(times['uncached']) / np.median(times[p]):.2f}x")
-    fc = forecasters["fast"].frame_cache
-    if "fast" in paths:
-        print(f"  fast frame cache: {fc.hits} hits, {fc.misses} misses")
+            if p != base_path and not (base_path == "fast" and p == "uncached"):
+                print(f"  speed-up {p} / {base_path} (median plan wall, cpu): "
+                      f"{np.median(times[base_path]) / np.median(times[p]):.2f}x, "
+                      f"{np.median(cpu_times[base_path]) / np.median(cpu_times[p]):.2f}x")
+    for p in ("planning", "fast"):
+        if p in paths:
+            fc = forecasters[p].frame_cache
+            print(f"  {p} frame cache: {fc.hits} hits, {fc.misses} misses")
     return 0
 
 
