@@ -138,9 +138,9 @@ def test_planner_forecast_is_the_decoded_one_with_the_static_world(micro_checkpo
     from occplan.data.dataset import WindowDataset
 
     s = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
-    on = Planner.from_pretrained(micro_checkpoint, controller="none")
-    off = Planner(on.forecaster, None,
-                  replace(default_planner_config(), static_world=StaticWorldConfig(False)))
+    full = replace(default_planner_config(), forecast_decode="full")  # every layer decoded
+    on = Planner.from_pretrained(micro_checkpoint, controller="none", config=full)
+    off = Planner(on.forecaster, None, replace(full, static_world=StaticWorldConfig(False)))
     cmd = history_commands(s.command, s.history_command)
     occ_hist, disp = np.asarray(s.history_occ), np.asarray(s.history_disp)
     decoded, modes, mode = on.decoded_forecast(occ_hist, disp, cmd)
