@@ -313,8 +313,8 @@ class CasadiController:
         xlo[0] = xhi[0] = pb.x0
         xlo[1:, IV], xhi[1:, IV] = blo[:, 0], bhi[:, 0]
         xlo[1:, ISTEER], xhi[1:, ISTEER] = blo[:, 1], bhi[:, 1]
-        ulo = np.tile([lim.min_accel, -lim.max_steer_rate], n)
-        uhi = np.tile([lim.max_accel, lim.max_steer_rate], n)
+        ulo = np.stack([np.full(n, lim.min_accel), -pb.rate_bound], -1).ravel()
+        uhi = np.stack([np.full(n, lim.max_accel), pb.rate_bound], -1).ravel()
         lbx = np.concatenate([xlo.ravel(), ulo, np.zeros(n * d)])
         ubx = np.concatenate([xhi.ravel(), uhi, np.full(n * d, np.inf)])
         w0 = np.clip(w0, lbx, ubx)

@@ -22,8 +22,8 @@ Layouts (float64 unless said):
 * ``fields`` (M, 6): sdf [m], d sdf / dx, d sdf / dy, off-road distance [m],
   d off / dx, d off / dy at M points (the bilinear lookup of
   :meth:`CostMaps.lookup` / :meth:`CostMaps.offroad_lookup`).
-* ``lim`` (7,): ``(min_accel, max_accel, max_steer_rate, min_speed, max_speed,
-  max_steer, wheelbase)`` in SI units (:func:`limits_vector`).
+* ``lim`` (8,): ``(min_accel, max_accel, max_steer_rate, min_speed, max_speed,
+  max_steer, wheelbase, steer_rate_speed)`` in SI units (:func:`limits_vector`).
 * ``weights`` (12,): the :class:`controllers.problem.MPCWeights` fields in
   declaration order (:func:`weights_vector`).
 * states (N+1, 5) ``(x, y, yaw, v, steer)``, controls (N, 2) ``(accel, steer_rate)``.
@@ -42,9 +42,8 @@ from occplan.jitcache import cache_available
 _JIT = {"cache": cache_available(lambda: None), "nogil": True}  # occplan/jitcache.py
 
 # Indices into ``lim``.
-L_MIN_ACCEL, L_MAX_ACCEL, L_MAX_STEER_RATE, L_MIN_SPEED, L_MAX_SPEED, L_MAX_STEER, L_WHEELBASE = (
-    range(7)
-)
+(L_MIN_ACCEL, L_MAX_ACCEL, L_MAX_STEER_RATE, L_MIN_SPEED, L_MAX_SPEED, L_MAX_STEER, L_WHEELBASE,
+ L_STEER_RATE_SPEED) = range(8)  # fmt: skip
 # Indices into ``weights`` (MPCWeights declaration order).
 (W_POSITION, W_YAW, W_SPEED, W_TERMINAL, W_ACCEL, W_STEER_RATE, W_JERK, W_STEER_ACCEL, W_LATERAL,
  W_CLEARANCE, W_OFFROAD, W_SLACK) = range(12)  # fmt: skip
@@ -53,10 +52,10 @@ COST_TERMS = ("tracking", "effort", "smoothness", "lateral", "clearance", "offro
 
 
 def limits_vector(limits) -> np.ndarray:
-    """``lim`` (7,) of a :class:`controllers.vehicle.VehicleLimits`."""
+    """``lim`` (8,) of a :class:`controllers.vehicle.VehicleLimits`."""
     return np.array([limits.min_accel, limits.max_accel, limits.max_steer_rate,
-                     limits.min_speed, limits.max_speed, limits.max_steer, limits.wheelbase],
-                    dtype=np.float64)  # fmt: skip
+                     limits.min_speed, limits.max_speed, limits.max_steer, limits.wheelbase,
+                     limits.steer_rate_speed], dtype=np.float64)  # fmt: skip
 
 
 def weights_vector(weights) -> np.ndarray:
@@ -233,6 +232,9 @@ def _clipped_step(x, y, yaw, v, s, accel, rate, dt, lim):
     a_lo = max(a_min, min((v_min - v) / dt, a_max))
     a_hi = min(a_max, max((v_max - v) / dt, a_min))
     a = min(max(accel, a_lo), a_hi)
+    v_top = max(v, v + dt * a, 1e-9)  # the step's higher speed: its steering-rate bound
+    if v_top > lim[L_STEER_RATE_SPEED]:
+        r_max = r_max * (lim[L_STEER_RATE_SPEED] / v_top) ** 2
     r_lo = max(-r_max, min((-s_max - s) / dt, r_max))
     r_hi = min(r_max, max((s_max - s) / dt, -r_max))
     r = min(max(rate, r_lo), r_hi)
@@ -250,8 +252,9 @@ def saturated_rollout(x0, controls, dt, lim, u_out, x_out):
     roll the bicycle model out from x0 (5,): ``u_out`` (N, 2), ``x_out`` (N+1, 5).
 
     Per step: accel within [min_accel, max_accel] and such that the next speed stays
-    in [min_speed, max_speed]; steering rate within +-max_steer_rate and such that
-    the next steering stays within +-max_steer (a start outside those bounds is
+    in [min_speed, max_speed]; steering rate within +-max_steer_rate (lowered above
+    steer_rate_speed, :func:`controllers.vehicle.steer_rate_bound`, at the step's higher
+    speed) and such that the next steering stays within +-max_steer (a start outside those bounds is
     brought back as fast as the rate limits allow); then the step of
     :func:`controllers.vehicle.bicycle_step` (midpoint rule). Controls inside the
     limits pass unchanged.
@@ -569,7 +572,7 @@ def warm_up() -> None:
     states, controls = np.zeros((n + 1, 5)), np.zeros((n, 2))
     fields = np.zeros((n * d, 6))
     offsets, fixed, soft = np.zeros(d), np.zeros((d, 2)), np.ones(d)
-    lim = np.array([-6.0, 2.5, 0.6, 0.0, 20.0, 0.5, 2.6])
+    lim = np.array([-6.0, 2.5, 0.6, 0.0, 40.0, 0.5, 2.6, 20.0])
     weights = np.ones(12)
     map_fields(np.zeros((n * d, 2)), *maps, fields)
     map_values(np.zeros((n * d, 2)), base, base, False, sdf, off, h, w, grid, np.empty((n * d, 2)))

@@ -264,6 +264,8 @@ class OSQPController:
         rows = r0 + STATE_DIM * np.arange(1, n + 1)
         lo[rows + IV], hi[rows + IV] = blo[:, 0], bhi[:, 0]
         lo[rows + ISTEER], hi[rows + ISTEER] = blo[:, 1], bhi[:, 1]
+        rate = r0 + (n + 1) * STATE_DIM + CONTROL_DIM * np.arange(n) + 1  # steer-rate rows
+        lo[rate], hi[rate] = -pb.rate_bound, pb.rate_bound
 
     def _constant_bounds(self) -> None:
         """l, u templates (``_lo0``, ``_hi0``) with the rows that never change: control

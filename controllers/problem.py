@@ -57,6 +57,7 @@ from controllers.vehicle import (
     footprint_discs,
     lateral_accel,
     saturate_controls,
+    steer_rate_bound,
 )
 from occplan.constants import KEYFRAME_DT, NUM_FUTURE
 from occplan.costmap import CostMaps
@@ -302,9 +303,13 @@ class Problem:
     disc_times: np.ndarray  # (N * D,) time of each (step, disc) lookup, step-major
     reach: tuple[np.ndarray, np.ndarray]  # (N, 2) lo, hi of (v, steer) (reachable_bounds)
     lat_bound: np.ndarray  # (N,) [m/s^2] hard bound on |lateral accel| of states 1..N
+    rate_bound: np.ndarray | None = None  # (N,) [rad/s] bound on |steer rate| of controls
+    # 0..N-1 (steering_rate_bounds; None: computed from reach)
 
     def __post_init__(self):
         self._lookup = DiscLookup(self.costmaps, self.disc_times)
+        if self.rate_bound is None:
+            self.rate_bound = steering_rate_bounds(self.x0, self.reach, self.config.limits)
         self._cache_key = None
         self._cache_val = None
         lim = self.config.limits
@@ -551,6 +556,18 @@ def reachable_bounds(x0: np.ndarray, n: int, dt: float, limits: VehicleLimits
     s_lo = np.clip(-limits.max_steer, s_lo_r, s_hi_r)
     s_hi = np.clip(limits.max_steer, s_lo_r, s_hi_r)
     return np.stack([v_lo, s_lo], -1), np.stack([v_hi, s_hi], -1)
+
+
+def steering_rate_bounds(x0: np.ndarray, reach: tuple[np.ndarray, np.ndarray],
+                         limits: VehicleLimits) -> np.ndarray:  # fmt: skip
+    """(N,) bound [rad/s] on |steer rate| of controls 0..N-1: :func:`steer_rate_bound` at
+    the highest speed either end of the step can reach from x0 (5,) (``reach``, the bounds
+    of states 1..N, :func:`reachable_bounds`). A box bound both back ends can impose
+    before the speeds are known; it is never looser than the bound of the plan's own speeds
+    (which :func:`controllers.vehicle.saturate_controls` and ``limit_violation`` use), and
+    equals ``max_steer_rate`` wherever the reachable speed stays below ``steer_rate_speed``."""
+    v_hi = np.concatenate([[max(float(x0[IV]), 0.0)], reach[1][:, 0]])  # (N+1,)
+    return steer_rate_bound(np.maximum(v_hi[:-1], v_hi[1:]), limits)
 
 
 def lateral_bounds(reach: tuple[np.ndarray, np.ndarray], limits: VehicleLimits) -> np.ndarray:

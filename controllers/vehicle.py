@@ -33,10 +33,12 @@ from controllers.kernels import limits_vector, saturated_rollout
 from occplan.constants import (
     EGO_LENGTH,
     EGO_MAX_ACCEL,
+    EGO_MAX_SPEED,
     EGO_MAX_STEER,
     EGO_MAX_STEER_RATE,
     EGO_MIN_ACCEL,
     EGO_REAR_AXLE_TO_CENTER,
+    EGO_STEER_RATE_SPEED,
     EGO_WHEELBASE,
     EGO_WIDTH,
     LIDAR2EGO_TRANSLATION,
@@ -66,6 +68,12 @@ class VehicleLimits:
     linearised per SQP iterate, so held to the linearisation error; relaxed at the
     steps where the start state cannot meet it, :func:`controllers.problem.lateral_bounds`;
     a fallback plan tracks the reference and may exceed it).
+
+    At speed two bounds take over from the fixed ones: the lateral-acceleration bounds
+    cap the steering angle at ``atan(L a_lat / v^2)`` (0.007 rad at 40 m/s for 4.5 m/s^2),
+    and the steering rate is bounded by :func:`steer_rate_bound` above
+    ``steer_rate_speed`` (a hard limit like ``max_steer_rate``). Below that speed both are
+    as before: an urban plan never meets the speed-dependent rate bound.
     """
 
     wheelbase: float = EGO_WHEELBASE  # [m] rear axle to front axle
@@ -77,10 +85,12 @@ class VehicleLimits:
     min_accel: float = EGO_MIN_ACCEL  # [m/s^2] strongest braking
     max_accel: float = EGO_MAX_ACCEL  # [m/s^2]
     min_speed: float = 0.0  # [m/s] no reversing
-    max_speed: float = 20.0  # [m/s]
+    max_speed: float = EGO_MAX_SPEED  # [m/s] top of the speed range (configurable)
     max_lateral_accel: float = 4.0  # [m/s^2] soft limit on v^2 tan(steer) / L
     hard_lateral_accel: float = 4.5  # [m/s^2] hard limit on |v^2 tan(steer) / L| (inf: none)
     num_discs: int = 3  # discs covering the collision box (>= 3, see footprint_discs)
+    steer_rate_speed: float = EGO_STEER_RATE_SPEED  # [m/s] above it |steer rate| <=
+    # max_steer_rate * (steer_rate_speed / v)^2 (steer_rate_bound; inf: no speed dependence)
 
     def __post_init__(self):
         positive = ("wheelbase", "length", "width", "max_steer", "max_steer_rate", "max_speed",
@@ -88,6 +98,9 @@ class VehicleLimits:
         for name in positive:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"VehicleLimits.{name}: expected > 0, got {getattr(self, name)}")
+        if not self.steer_rate_speed > 0:  # inf allowed (no speed dependence); NaN fails
+            raise ConfigError(f"VehicleLimits.steer_rate_speed: expected > 0 m/s, got "
+                              f"{self.steer_rate_speed}")  # fmt: skip
         if not self.min_accel < 0 < self.max_accel:
             raise ConfigError(
                 f"VehicleLimits: expected min_accel < 0 < max_accel, "
@@ -369,17 +382,32 @@ def saturate_controls(initial_state: np.ndarray, controls: np.ndarray, dt: float
     return u_out, states
 
 
+def steer_rate_bound(speed: np.ndarray | float, limits: VehicleLimits) -> np.ndarray:
+    """Bound [rad/s] on |steer rate| at speed [m/s] (any shape): ``max_steer_rate`` up to
+    ``steer_rate_speed``, then ``max_steer_rate * (steer_rate_speed / v)^2``.
+
+    Why: the lateral jerk of a steering change is about ``v^2 * steer_rate / L``; a fixed
+    rate bound that suits town lets a car at 40 m/s jerk sideways four times as hard as
+    at 20 m/s. Above ``steer_rate_speed`` the bound holds that jerk at its value there.
+    A control step's bound is taken at the higher of its two speeds (start and end).
+    """
+    v = np.maximum(np.asarray(speed, dtype=np.float64), 1e-9)
+    return limits.max_steer_rate * np.minimum(1.0, (limits.steer_rate_speed / v) ** 2)
+
+
 def limit_violation(states: np.ndarray, controls: np.ndarray, limits: VehicleLimits) -> float:
     """Largest violation (>= 0) of the hard limits by states (T+1, 5) and controls (T, 2).
 
     Units mixed ([m/s], [rad], [m/s^2], [rad/s]); 0 means every limit holds.
-    The start state (row 0) is not the plan's choice and is not checked.
+    The start state (row 0) is not the plan's choice and is not checked; the steering
+    rate of step k is held to :func:`steer_rate_bound` at the higher of speeds k, k+1.
     """
     v, s = states[1:, IV], states[1:, ISTEER]
     a, r = controls[:, IACCEL], controls[:, ISTEER_RATE]
+    rate_max = steer_rate_bound(np.maximum(states[:-1, IV], states[1:, IV]), limits)
     parts = [
         limits.min_speed - v, v - limits.max_speed, np.abs(s) - limits.max_steer,
-        limits.min_accel - a, a - limits.max_accel, np.abs(r) - limits.max_steer_rate,
+        limits.min_accel - a, a - limits.max_accel, np.abs(r) - rate_max,
     ]  # fmt: skip
     return float(max(0.0, max(float(np.max(p)) for p in parts)))
 

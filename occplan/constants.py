@@ -78,6 +78,12 @@ EGO_MAX_STEER = 0.5  # [rad] |front wheel angle|
 EGO_MAX_STEER_RATE = 0.6  # [rad/s]
 EGO_MIN_ACCEL = -6.0  # [m/s^2] strongest braking
 EGO_MAX_ACCEL = 2.5  # [m/s^2]
+EGO_MAX_SPEED = 40.0  # [m/s] top of the speed range (highway traffic runs at 20 - 33 m/s)
+EGO_STEER_RATE_SPEED = 20.0
+"""[m/s] speed up to which the full steering rate is allowed; above it the bound falls as
+(EGO_STEER_RATE_SPEED / v)^2, which holds the lateral jerk a steering change causes,
+v^2 * steer_rate / wheelbase, at its value at this speed (about 93 m/s^3: no bound in town,
+0.15 rad/s at 40 m/s). controllers.vehicle.steer_rate_bound."""
 METRIC_EGO_BOX_OFFSET = 0.5  # [m] published metric: ego box centre ahead of the waypoint
 
 # --- LIDAR_TOP extrinsics written by the synthetic generator (real nuScenes values) ---

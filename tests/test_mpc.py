@@ -616,3 +616,30 @@ def test_solver_status_is_an_enum_that_reads_as_its_value():
     assert SolverStatus.SOLVED == "solved" and str(SolverStatus.TIME_LIMIT) == "time_limit"
     assert json.dumps({"s": SolverStatus.MAX_ITERATIONS}) == '{"s": "max_iterations"}'
     assert SolverStatus("infeasible_start") is SolverStatus.INFEASIBLE_START
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_highway_speed_lane_change_keeps_speed_and_the_speed_dependent_limits(backend):
+    # 35 m/s, a 3.5 m lane change to the left within 3 s on an empty road: the speed is
+    # kept (the former 20 m/s cap would have braked), the lateral acceleration stays
+    # within its hard bound and the steering rate within steer_rate_bound(v)
+    from controllers.problem import steering_rate_bounds
+    from controllers.vehicle import lateral_accel, steer_rate_bound
+
+    v = 35.0
+    x0 = VehicleState(v=v)
+    t = 0.5 * np.arange(1, 7)
+    y = 3.5 * np.clip(t / 3.0, 0, 1) ** 2 * (3 - 2 * np.clip(t / 3.0, 0, 1))
+    ref = np.stack([v * t, y, np.zeros(6)], -1)
+    res = build_controller(CFG, backend).solve(x0, ref, make_maps(road=(-10.0, 10.0)))
+    check_plan(res, x0)  # limit_violation includes the speed-dependent rate bound
+    assert res.states[-1, 3] > 33.0
+    assert res.states[-1, 1] > 2.0
+    lat = np.abs(lateral_accel(res.states[1:], CFG.limits.wheelbase))
+    assert lat.max() <= CFG.limits.hard_lateral_accel + 0.05
+    rate = np.abs(res.controls[:, 1])
+    bound = steer_rate_bound(np.maximum(res.states[:-1, 3], res.states[1:, 3]), CFG.limits)
+    assert np.all(rate <= bound + 1e-9) and bound.max() < 0.25
+    reach_bound = steering_rate_bounds(x0.as_array(), (np.zeros((30, 2)), np.full((30, 2), v)),
+                                       CFG.limits)  # fmt: skip
+    np.testing.assert_allclose(reach_bound, 0.6 * (20.0 / v) ** 2)

@@ -35,6 +35,7 @@ from controllers.vehicle import (
     bicycle_step_jacobians,
     lateral_accel,
     saturate_controls,
+    steer_rate_bound,
 )
 from occplan.constants import KEYFRAME_DT
 
@@ -62,8 +63,9 @@ def saturated_step_reference(state, accel, steer_rate, dt, lim):
     a_lo = max(lim.min_accel, min((lim.min_speed - v) / dt, lim.max_accel))
     a_hi = min(lim.max_accel, max((lim.max_speed - v) / dt, lim.min_accel))
     a = min(max(accel, a_lo), a_hi)
-    r_lo = max(-lim.max_steer_rate, min((-lim.max_steer - s) / dt, lim.max_steer_rate))
-    r_hi = min(lim.max_steer_rate, max((lim.max_steer - s) / dt, -lim.max_steer_rate))
+    r_max = float(steer_rate_bound(max(v, v + dt * a), lim))
+    r_lo = max(-r_max, min((-lim.max_steer - s) / dt, r_max))
+    r_hi = min(r_max, max((lim.max_steer - s) / dt, -r_max))
     r = min(max(steer_rate, r_lo), r_hi)
     h = 0.5 * dt
     vm = v + h * a

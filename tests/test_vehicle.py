@@ -263,3 +263,22 @@ def test_reference_interpolation_hits_the_waypoints():
 def test_vehicle_state_rejects_nan():
     with pytest.raises(DataError, match="VehicleState.v"):
         VehicleState(v=float("nan"))
+
+
+def test_steer_rate_bound_falls_only_above_its_speed():
+    from controllers.vehicle import steer_rate_bound
+
+    lim = VehicleLimits()
+    assert lim.max_speed == 40.0 and lim.steer_rate_speed == 20.0
+    np.testing.assert_allclose(steer_rate_bound([0.0, 10.0, 20.0, 40.0], lim),
+                               [0.6, 0.6, 0.6, 0.15])  # fmt: skip
+    # saturation holds it at speed: full steering-rate commands at 30 m/s are cut
+    u = np.tile([0.0, 0.6], (10, 1))
+    u_sat, states = saturate_controls(np.array([0, 0, 0, 30.0, 0]), u, 0.1, lim)
+    np.testing.assert_allclose(u_sat[:, 1], 0.6 * (20 / 30) ** 2)
+    assert limit_violation(states, u_sat, lim) == 0.0
+    assert limit_violation(states, u, lim) > 0.3  # the uncut commands violate it
+    unbounded = VehicleLimits(steer_rate_speed=np.inf)
+    assert float(steer_rate_bound(40.0, unbounded)) == 0.6
+    with pytest.raises(ConfigError, match="steer_rate_speed"):
+        VehicleLimits(steer_rate_speed=0.0)
