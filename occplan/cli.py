@@ -44,6 +44,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "score a file of plans from any planner with the evaluation's metrics"),
     "refine": ("occplan.eval.cli", "register_plans", "refine a file of plans with the MPC "
                "on GT / forecast occupancy and score both"),
+    "rule-plans": ("occplan.eval.cli", "register_plans", "write the plans of a rule-based "
+                   "planner (cv-idm, pdm-closed) over a split as a plans file"),
     "viz": ("occplan.viz.render", "register",
             "render an evaluated sample: BEV figure, GIF, forecast strip"),
     "sim": ("occplan.sim.cli", "register", "closed-loop simulation: the planner drives the "

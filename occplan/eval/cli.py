@@ -144,6 +144,39 @@ def register_plans(sub) -> None:
     r.add_argument("--mpc-config", default=None, help="YAML file of MPCConfig overrides")
     r.set_defaults(func=cmd_refine)
 
+    g = sub.add_parser("rule-plans", help="write the plans of a rule-based planner (cv-idm, "
+                       "pdm-closed) over a split as a plans file")  # fmt: skip
+    g.add_argument("--planner", required=True, choices=RULE_PLANNERS,
+                   help="cv-idm (constant velocity, IDM braking) or pdm-closed (PDM-Closed-"
+                        "style proposals scored on the objects' constant-velocity forecast)")
+    g.add_argument("--data-root", required=True, help="directory holding gts/<scene>/")
+    g.add_argument("--infos", default=None, help="info pickle (default: the one "
+                   "nuscenes_infos_*.pkl in the data root)")
+    g.add_argument("--protocol", choices=("clean", "occworld"), default="clean",
+                   help="windowing protocol (default: %(default)s)")
+    g.add_argument("--max-samples", type=int, default=None, help="the first N windows")
+    g.add_argument("--out", required=True, help="plans file to write (JSON lines)")
+    g.set_defaults(func=cmd_rule_plans)
+
+
+RULE_PLANNERS = ("cv-idm", "pdm-closed")
+
+
+def cmd_rule_plans(args) -> int:
+    from occplan.eval.runner import EvalSettings, open_dataset, selected_indices
+    from occplan.planners import run_planner, write_plans
+    from occplan.rule_planners import IDMPlanner, PDMClosedPlanner
+
+    settings = EvalSettings(data_root=str(args.data_root), infos=infos_path(args),
+                            protocol=args.protocol, max_samples=args.max_samples)
+    dataset = open_dataset(settings, load_future_occ=False)
+    planner = IDMPlanner() if args.planner == "cv-idm" else PDMClosedPlanner()
+    samples = (dataset[i] for i in selected_indices(settings, len(dataset)))
+    path = write_plans(args.out, run_planner(planner, samples))
+    print(f"wrote {path} ({args.planner}); score it: occplan score --plans {path} "
+          f"--row {args.planner} --data-root {args.data_root}")
+    return 0
+
 
 def cmd_score(args) -> int:
     from occplan.eval.external import score_plans
