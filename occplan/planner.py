@@ -33,6 +33,7 @@ horizon; the lowest score wins, ties going to the mode of the default command
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass
@@ -61,6 +62,7 @@ from occplan.costmap.build import height_band
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
+from occplan.proposals import REFERENCE_RULES, CandidateConfig, choose_reference
 from occplan.static_world import StaticWorldConfig, carry_static_world
 from occplan.validate import class_ids, float_array
 from worldmodel import Forecaster, load_checkpoint
@@ -147,6 +149,13 @@ class PlannerConfig:
     only the height layers of the cost maps' band, :func:`planning_layers`, the others
     FREE; the cost maps, hence the plans, are those of the full decode) or "full" (every
     layer, for a caller that shows or scores ``PlanResult.forecast_occ``)."""
+    reference: str
+    """What the MPC refines: "learned" (the selected learned plan) or "candidates" (the
+    best of the learned modes, constant velocity and IDM speed profiles / lateral offsets
+    along the learned and constant-velocity paths, scored on the cost maps in the manner
+    of PDM-Closed: :func:`occplan.proposals.choose_reference`, docs/mpc.md)."""
+    candidates: CandidateConfig
+    """The candidate set and its switching margin (``reference: candidates``)."""
 
     def __post_init__(self):
         if self.trajectory_rule not in TRAJECTORY_RULES:
@@ -155,6 +164,9 @@ class PlannerConfig:
         if self.forecast_decode not in FORECAST_DECODES:
             raise ConfigError(f"PlannerConfig.forecast_decode: {self.forecast_decode!r} is not "
                               f"one of {FORECAST_DECODES}")
+        if self.reference not in REFERENCE_RULES:
+            raise ConfigError(f"PlannerConfig.reference: {self.reference!r} is not one of "
+                              f"{REFERENCE_RULES}")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -185,13 +197,22 @@ class PlanResult:
     occupancy: str
     """Occupancy source of the cost maps."""
     timings: dict[str, float]
-    """[s] per stage: forecast, costmaps, mode_selection, mpc, total."""
+    """[s] per stage: forecast, costmaps, mode_selection, reference (choosing the MPC's
+    reference among candidates), mpc, total."""
     status: str = "ok"
     """'ok', or 'unrepresentable_history' when the history is one the vehicle model
     cannot represent (reversing, beyond its speed range, a heading change beyond its
     steering): the plan is made all the same; ``warnings`` says what."""
     warnings: tuple[str, ...] = ()
-    """One line per problem found in the inputs (empty when ``status`` is 'ok')."""
+    """One line per problem found in the inputs (empty when ``status`` is 'ok'), and
+    :data:`BEYOND_GRID_WARNING` lines when the plan leaves the observed area."""
+    reference: str | None = None
+    """Which candidate the MPC refined (``PlannerConfig.reference: candidates``; names as
+    :func:`occplan.proposals.choose_reference`), "learned" with the learned reference, None
+    without an MPC."""
+    beyond_grid: bool = False
+    """The plan's ego box leaves the observed area (the cost maps' extent, +-40 m): the MPC
+    assumed free space there (docs/mpc.md, "Beyond the grid")."""
 
     @property
     def plan_lidar(self) -> np.ndarray:
@@ -254,6 +275,30 @@ STATUS_UNREPRESENTABLE_HISTORY = "unrepresentable_history"
 faster than the vehicle's speed range, a heading change its steering cannot make): the
 plan is still made (speed clamped, the turn clipped) and ``PlanResult.warnings`` says
 what was wrong."""
+
+
+STATUS_BEYOND_GRID = "beyond_grid"
+"""``PlanResult.status`` when the history is fine but the plan leaves the observed area."""
+BEYOND_GRID_WARNING = ("plan: the ego box leaves the observed area (the cost maps' extent, "
+                       "+-40 m): the MPC assumed free, drivable space there")  # fmt: skip
+
+
+def plan_beyond_grid(traj_lidar: np.ndarray, extent: tuple[float, float, float, float],
+                     lidar2ego: np.ndarray | None = None,
+                     limits: VehicleLimits | None = None) -> bool:  # fmt: skip
+    """Whether the ego box of a plan (6, 2) [m] (lidar-origin waypoints, current lidar frame)
+    reaches past ``extent`` (x_min, x_max, y_min, y_max) [m] of the planning (current ego)
+    frame, e.g. ``CostMaps.extent``, at any waypoint: its front or rear edge, along the
+    path's heading, beyond it (on a +-40 m grid: above about 12 m/s held for 3 s)."""
+    limits = limits or VehicleLimits()
+    rear = lidar_waypoints_to_rear_axle(check_plan(traj_lidar), lidar2ego)  # (6, 3) ego frame
+    heading = np.stack([np.cos(rear[:, 2]), np.sin(rear[:, 2])], -1)
+    ends = [rear[:, :2] + (limits.rear_axle_to_center + sign * limits.length / 2) * heading
+            for sign in (-1.0, 1.0)]  # fmt: skip
+    pts = np.concatenate(ends)
+    x0, x1, y0, y1 = extent
+    return bool(np.any((pts[:, 0] < x0) | (pts[:, 0] > x1) | (pts[:, 1] < y0)
+                       | (pts[:, 1] > y1)))  # fmt: skip
 
 
 def check_plan(traj_lidar: np.ndarray, what: str = "plan") -> np.ndarray:
@@ -485,18 +530,25 @@ class Planner:
                           forecast_occ=forecast_occ, costmaps=costmaps, occupancy=source,
                           status=STATUS_UNREPRESENTABLE_HISTORY if flags else STATUS_OK,
                           warnings=tuple(flags))
-            results = {LEARNED: PlanResult(
+            results = {LEARNED: self._flag_grid(PlanResult(
                 optimized_lidar=None, optimized_poses_ego=None, mpc=None,
-                timings=timings | {"total": t_forecast + t3 - t1}, **common)}
+                timings=timings | {"total": t_forecast + t3 - t1}, **common))}
+            ref, ref_name, t_ref = learned, "learned", 0.0
+            if controllers and reference is None and self.config.reference == "candidates":
+                t4 = time.perf_counter()
+                ref, ref_name = self.candidate_reference(learned, modes, mode, disp, yaw_change,
+                                                         costmaps, controllers[0])  # fmt: skip
+                t_ref = time.perf_counter() - t4
             for controller in controllers:
                 t4 = time.perf_counter()
-                optimized, poses, mpc = self.refine(learned, disp, costmaps, yaw_change,
+                optimized, poses, mpc = self.refine(ref, disp, costmaps, yaw_change,
                                                     controller=controller)  # fmt: skip
                 t_mpc = time.perf_counter() - t4
-                results[controller.backend] = PlanResult(
+                results[controller.backend] = self._flag_grid(PlanResult(
                     optimized_lidar=optimized, optimized_poses_ego=poses, mpc=mpc,
-                    timings=timings | {"mpc": t_mpc, "total": t_forecast + t3 - t1 + t_mpc},
-                    **common)  # fmt: skip
+                    timings=timings | {"reference": t_ref, "mpc": t_mpc,
+                                       "total": t_forecast + t3 - t1 + t_ref + t_mpc},
+                    reference=ref_name if reference is None else "given", **common))  # fmt: skip
             plans[source] = results
         return plans
 
@@ -522,6 +574,31 @@ class Planner:
         )  # fmt: skip
 
     # --- parts ------------------------------------------------------------------------
+    def candidate_reference(self, learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
+                            selected_mode: int | None, history_disp: np.ndarray,
+                            yaw_change: float | None, costmaps: CostMaps, controller
+                            ) -> tuple[np.ndarray, str]:  # fmt: skip
+        """The MPC reference (6, 2) [m] of ``reference: candidates`` and its name: the best
+        of the candidate set on these cost maps (:func:`occplan.proposals.choose_reference`,
+        judged with ``controller``'s footprint from its estimate of the ego's speed)."""
+        state = estimate_initial_state(history_disp, controller.config.limits,
+                                       yaw_change=yaw_change, lidar2ego=self.lidar2ego)
+        return choose_reference(learned_lidar, modes_lidar, selected_mode,
+                                constant_velocity_lidar(history_disp), history_disp,
+                                0.0 if yaw_change is None else float(yaw_change), state.v,
+                                costmaps, footprint_discs(controller.config.limits),
+                                self.config.candidates)  # fmt: skip
+
+    def _flag_grid(self, result: PlanResult) -> PlanResult:
+        """``result`` flagged (``beyond_grid``, a warning, status ``beyond_grid`` where it was
+        'ok') when its plan leaves the cost maps' extent (:func:`plan_beyond_grid`)."""
+        if not plan_beyond_grid(result.plan_lidar, result.costmaps.extent, self.lidar2ego,
+                                self.limits):  # fmt: skip
+            return result
+        status = STATUS_BEYOND_GRID if result.status == STATUS_OK else result.status
+        return dataclasses.replace(result, beyond_grid=True, status=status,
+                                   warnings=(*result.warnings, BEYOND_GRID_WARNING))
+
     def refine(self, learned_lidar: np.ndarray, history_disp: np.ndarray, costmaps: CostMaps,
                yaw_change: float | None = None, controller=None
                ) -> tuple[np.ndarray, np.ndarray, MPCResult]:  # fmt: skip

@@ -9,6 +9,13 @@ planner:                  # occplan.planner.PlannerConfig
   mode_offroad_weight: 1.0  # [1] weight of the discs' off-road distance in the mode score
   trajectory_rule: arc    # world-model displacements -> waypoints: arc (turned) | sum (the reference's)
   forecast_decode: band   # decode the cost maps' height band only (same plans, less work) | full
+  reference: learned      # what the MPC refines: learned (the learned plan) | candidates (the best
+                          # of a PDM-Closed-style candidate set on the cost maps, docs/mpc.md)
+  candidates:             # occplan.proposals.CandidateConfig (reference: candidates)
+    lateral_offsets: [-1.0, 0.0, 1.0]  # [m] sideways shifts of each path (left > 0)
+    speed_scales: [0.0, 0.4, 0.7, 1.0]  # target speeds / current speed (0: brake to a stop)
+    paths: [learned, cv]  # proposals along the learned plan's and the constant-velocity path
+    switch_margin: 0.1    # [1] the learned plan is kept unless a candidate scores this much more
   costmap:                # occplan.costmap.CostMapConfig (component defaults: configs/costmap.yaml)
     obstacle_classes: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]  # hard obstacles in the height band
     drivable_classes: [11]  # driveable_surface
@@ -48,6 +55,8 @@ mpc:                      # controllers.MPCConfig
     min_accel: -5.0       # [m/s^2]
     max_accel: 1.8        # [m/s^2]
     max_lateral_accel: 3.3  # [m/s^2] soft limit
+    max_speed: 40.0       # [m/s] top of the speed range (highway traffic: 20 - 33 m/s)
+    steer_rate_speed: 20.0  # [m/s] above it |steer rate| <= 0.6 rad/s * (20 / v)^2 (docs/mpc.md)
   weights:                # running terms are integrals over time (per second)
     position: 10.0        # [1/(m^2 s)] position tracking
     yaw: 1.0              # [1/(rad^2 s)] heading tracking

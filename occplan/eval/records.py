@@ -36,6 +36,7 @@ class RowRecord:
     traj_lidar: (6, 2) [m] lidar-origin waypoints, current lidar frame.
     heading_ego: (6,) [rad] ego-frame heading of the plan (MPC state), or None (from the path).
     status / solve_time [s] / slack_max [m] / fallback / iterations: solver outcome (MPC rows).
+    reference: the candidate the MPC refined (``PlanResult.reference``), MPC rows only.
     """
 
     traj_lidar: np.ndarray
@@ -47,6 +48,7 @@ class RowRecord:
     iterations: int | None = None
     limit_hit: bool = False
     selected_mode: int | None = None
+    reference: str | None = None  # the candidate an MPC row refined (PlanResult.reference)
 
     def __post_init__(self):
         traj = np.asarray(self.traj_lidar, dtype=np.float64)
@@ -67,6 +69,7 @@ class RowRecord:
             "status": self.status, "solve_time": self.solve_time, "slack_max": self.slack_max,
             "fallback": self.fallback, "iterations": self.iterations,
             "limit_hit": self.limit_hit, "selected_mode": self.selected_mode,
+            "reference": self.reference,
         }  # fmt: skip
         return d
 

@@ -204,7 +204,7 @@ def rows_of_plans(settings: EvalSettings, plans: dict[str, dict[str, PlanResult]
                 solve_time=finite_or_none(res.solve_time),
                 slack_max=finite_or_none(res.slack_max), fallback=res.fallback,
                 iterations=int(res.iterations), limit_hit=_limit_hit(res),
-                selected_mode=r.selected_mode,
+                selected_mode=r.selected_mode, reference=r.reference,
             )  # fmt: skip
     return rows
 

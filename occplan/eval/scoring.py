@@ -19,10 +19,15 @@ from occplan.metrics.collision_detail import CollisionDetailAccumulator
 from occplan.metrics.paired import SampleScore, paired_markdown, paired_vs_reference
 from occplan.metrics.planning import PlanningMetricAccumulator
 from occplan.metrics.quality import QualityAccumulator
-from occplan.metrics.results import AVG, EvalResults, at_t
+from occplan.metrics.results import AVG, EvalResults, at_t, markdown_table
+from occplan.planner import plan_beyond_grid
+from occplan.proposals import CANDIDATE_FAMILIES, candidate_family
 
 GT_MAP_CONFIG = CostMapConfig()
 """GT obstacle / drivable masks for the quality metrics: the default class grouping."""
+GRID_EXTENT = (*GT_MAP_CONFIG.x_range, *GT_MAP_CONFIG.y_range)
+"""[m] the planner's observed area (planning frame): a plan beyond it is counted in
+``plan.beyond_grid_rate``."""
 
 
 class RowScorer:
@@ -37,6 +42,9 @@ class RowScorer:
         self.slack_positive = 0
         self.fallbacks = 0
         self.solves = 0
+        self.beyond_grid = 0  # plans whose ego box leaves the planner's grid
+        self.plans = 0
+        self.references: dict[str, int] = {}  # candidate family -> MPC solves it won
 
     @staticmethod
     def gt_maps(sample):
@@ -58,6 +66,11 @@ class RowScorer:
         offroad = None if gt_maps is None else \
             np.nan_to_num(quality.offroad_share) > self.quality.config.offroad_threshold
         self.detail.add_sample(row.traj_lidar, sample, published, offroad)
+        self.plans += 1
+        self.beyond_grid += int(plan_beyond_grid(row.traj_lidar, GRID_EXTENT))
+        if row.reference is not None:
+            family = candidate_family(row.reference) if row.reference != "given" else "given"
+            self.references[family] = self.references.get(family, 0) + 1
         if row.solve_time is not None:
             self.solves += 1
             self.solve_times.append(row.solve_time)
@@ -67,6 +80,8 @@ class RowScorer:
 
     def summary(self) -> dict[str, float]:
         out = self.planning.summary() | self.quality.summary() | self.detail.summary()
+        if self.plans:
+            out["plan.beyond_grid_rate"] = 100.0 * self.beyond_grid / self.plans
         if self.solves:
             times = 1000.0 * np.asarray(self.solve_times)
             out["solve.time_median_ms"] = float(np.median(times))
@@ -91,6 +106,10 @@ def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
     a.slack_positive += b.slack_positive
     a.fallbacks += b.fallbacks
     a.solves += b.solves
+    a.beyond_grid += b.beyond_grid
+    a.plans += b.plans
+    for family, n in b.references.items():
+        a.references[family] = a.references.get(family, 0) + n
     return a
 
 
@@ -117,6 +136,9 @@ def summarize(scorers, settings=None, metadata: dict | None = None) -> EvalResul
     paired = paired_vs_reference({name: s.scores for name, s in scorers.rows.items()})
     if paired:
         results.metadata["paired_vs_learned"] = paired
+    won = {name: dict(s.references) for name, s in scorers.rows.items() if s.references}
+    if won:
+        results.metadata["reference_candidates"] = won
     return results
 
 
@@ -124,4 +146,21 @@ def table_markdown(results: EvalResults, families=None) -> str:
     """table.md: the metric table (``families`` as in ``EvalResults.to_markdown``), then
     the paired changes against the learned plan."""
     paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
-    return results.to_markdown(families) + "\n" + (f"\n{paired}\n" if paired else "")
+    won = reference_markdown(results.metadata.get("reference_candidates") or {})
+    return (results.to_markdown(families) + "\n" + (f"\n{paired}\n" if paired else "")
+            + (f"\n{won}\n" if won else ""))  # fmt: skip
+
+
+def reference_markdown(won: dict[str, dict[str, int]]) -> str:
+    """Which candidate each MPC row refined, how often (% of its solves): the
+    ``reference_candidates`` of metrics.json (``PlannerConfig.reference``)."""
+    if not won or all(set(c) == {"learned"} for c in won.values()):
+        return ""
+    families = [f for f in (*CANDIDATE_FAMILIES, "given") if any(f in c for c in won.values())]
+    body = []
+    for row, counts in won.items():
+        total = sum(counts.values())
+        body.append([row, *(f"{100.0 * counts.get(f, 0) / total:.1f}" for f in families),
+                     str(total)])  # fmt: skip
+    return ("MPC reference: the candidate each row refined (% of its solves)\n\n"
+            + markdown_table(["row", *families, "solves"], body))

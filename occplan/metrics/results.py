@@ -143,6 +143,10 @@ METRIC_FAMILIES: dict[str, MetricFamily] = _families(
         "arc length along the GT route reached by the plan / GT route length",
     ),
     MetricFamily(
+        "plan.beyond_grid_rate", "Beyond grid (%)", False,
+        "plans whose ego box leaves the planner's +-40 m grid (the MPC assumed free space there)",
+    ),
+    MetricFamily(
         "solve.time_median_ms", "Solve time median (ms)", False, "median optimiser wall time"
     ),
     MetricFamily("solve.time_p95_ms", "Solve time p95 (ms)", False, "95th percentile wall time"),

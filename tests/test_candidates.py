@@ -1,0 +1,111 @@
+"""The MPC's candidate-set reference (PlannerConfig.reference: candidates) and the
+beyond-grid flag: a candidate that collides on the cost map never wins over a free one; a
+plan beyond the +-40 m grid is flagged."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controllers import VehicleLimits, footprint_discs
+from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
+from occplan.costmap import CostMapConfig, build_costmaps
+from occplan.planner import (
+    BEYOND_GRID_WARNING,
+    LEARNED,
+    STATUS_BEYOND_GRID,
+    Planner,
+    default_mpc_config,
+    default_planner_config,
+    plan_beyond_grid,
+)
+from occplan.proposals import (
+    CANDIDATE_FAMILIES,
+    CostMapJudge,
+    ScoreConfig,
+    candidate_family,
+    choose_reference,
+    score_trajectories,
+    trajectories_from_waypoints,
+)
+
+from .planner_fixtures import untimed, write_micro_checkpoint
+
+FP = footprint_discs(VehicleLimits())
+CFG = default_planner_config().candidates
+HIST_OCC = np.full((5, *GRID_SHAPE), FREE, dtype=np.uint8)
+
+
+def _cells(lo, hi, axis):
+    return slice(int(round((lo - GRID_MIN[axis]) / VOXEL_SIZE)),
+                 int(round((hi - GRID_MIN[axis]) / VOXEL_SIZE)))  # fmt: skip
+
+
+def scene(cars=()):
+    """7 static frames (now + 6): a road |y| < 8 m, car boxes (x0, x1, y0, y1) [m] (ego frame)."""
+    occ = np.full((7, *GRID_SHAPE), FREE, dtype=np.uint8)
+    occ[:, :, _cells(-8.0, 8.0, 1), 2] = DRIVEABLE_SURFACE
+    for x0, x1, y0, y1 in cars:
+        occ[:, _cells(x0, x1, 0), _cells(y0, y1, 1), 3:6] = CAR
+    return occ
+
+
+def maps(cars=()):
+    return build_costmaps(scene(cars), np.tile(np.eye(4), (7, 1, 1)), CostMapConfig(),
+                          0.5 * np.arange(7))  # fmt: skip
+
+
+def straight(v):  # lidar frame: y forward
+    return np.stack([np.zeros(6), v * 0.5 * np.arange(1, 7)], -1)
+
+
+def test_a_candidate_colliding_on_the_cost_map_never_wins_over_a_free_one():
+    v = 10.0
+    disp = np.tile([0.0, 0.5 * v], (5, 1))
+    blocked = maps([(18.0, 22.5, -1.0, 1.0)])  # a stopped car on the lane, 18 m ahead
+    learned = straight(v)  # drives through it
+    ref, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, blocked, FP, CFG)
+    assert name not in ("learned", "cv") and candidate_family(name) in CANDIDATE_FAMILIES
+    traj = trajectories_from_waypoints(np.stack([learned, ref]), v, ("learned", name))
+    verdict = CostMapJudge(blocked, FP)(traj, ScoreConfig())
+    assert verdict.collision.tolist() == [True, False]
+    scores = score_trajectories(traj, verdict)
+    assert scores[1] > scores[0] == 0.0
+    # on a free road the learned plan stays the reference
+    ref, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, maps(), FP, CFG)
+    assert name == "learned" and np.array_equal(ref, learned)
+
+
+def test_candidates_reference_is_refined_and_recorded(tmp_path):
+    # a micro world model's learned plan on GT occupancy with a car across the lane: with
+    # reference: candidates the MPC refines a named candidate, with learned the learned plan
+    ckpt = write_micro_checkpoint(tmp_path / "micro.safetensors")
+    v = 8.0
+    disp = np.tile([0.0, 0.5 * v], (5, 1))
+    occ = scene([(14.0, 18.5, -6.0, 6.0)])
+    names = {}
+    for rule in ("learned", "candidates"):
+        cfg = dataclasses.replace(default_planner_config(), reference=rule)
+        planner = Planner.from_pretrained(ckpt, controller="osqp", config=cfg,
+                                          mpc_config=untimed(default_mpc_config()))
+        res = planner.plan_sources(HIST_OCC, disp, sources=("gt",), future_occ=occ[1:],
+                                   future_poses=np.tile(np.eye(4), (6, 1, 1)))["gt"]
+        names[rule] = res["osqp"].reference
+        assert res[LEARNED].reference is None and np.all(np.isfinite(res["osqp"].plan_lidar))
+    assert names["learned"] == "learned"
+    assert candidate_family(names["candidates"]) in CANDIDATE_FAMILIES
+
+
+@pytest.mark.parametrize("speed, flagged", [(10.0, False), (16.0, True)])
+def test_a_plan_beyond_the_grid_is_flagged(speed, flagged):
+    extent = (-40.0, 40.0, -40.0, 40.0)
+    assert plan_beyond_grid(straight(speed), extent) is flagged
+    planner = Planner(None, None)
+    disp = np.tile([0.0, 0.5 * min(speed, 12.0)], (5, 1))
+    res = planner.plan_sources(HIST_OCC, disp, sources=("copy",),
+                               reference_lidar=straight(speed))["copy"][LEARNED]
+    assert res.beyond_grid is flagged
+    assert (BEYOND_GRID_WARNING in res.warnings) is flagged
+    assert (res.status == STATUS_BEYOND_GRID) is flagged
+    sideways = np.stack([np.linspace(-7, -42, 6), np.linspace(1, 6, 6)], -1)
+    assert plan_beyond_grid(sideways, extent)  # past the grid's side edge, too
