@@ -15,7 +15,7 @@ planner:                  # occplan.planner.PlannerConfig
     lateral_offsets: [-1.0, 0.0, 1.0]  # [m] sideways shifts of each path (left > 0)
     speed_scales: [0.0, 0.4, 0.7, 1.0]  # target speeds / current speed (0: brake to a stop)
     paths: [learned, cv]  # proposals along the learned plan's and the constant-velocity path
-    switch_margin: 0.1    # [1] the learned plan is kept unless a candidate scores this much more
+    switch_margin: 0.4    # [1] the learned plan is kept unless a candidate scores this much more
   costmap:                # occplan.costmap.CostMapConfig (component defaults: configs/costmap.yaml)
     obstacle_classes: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]  # hard obstacles in the height band
     drivable_classes: [11]  # driveable_surface
