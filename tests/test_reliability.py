@@ -388,7 +388,7 @@ def test_numba_without_a_writable_cache_still_imports(tmp_path):
 
 @pytest.mark.parametrize(("disp_last", "yaw", "flag"), [
     ((0.0, -5.0), None, "reversing"),
-    ((0.0, 20.0), None, "beyond the vehicle"),
+    ((0.0, 25.0), None, "beyond the vehicle"),  # 50 m/s: above the 40 m/s range
     ((0.0, 5.0), 10.0, "steering range"),
     ((0.0, 5.0), 0.05, None),
 ])
