@@ -60,12 +60,13 @@ from occplan.constants import (
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
 from occplan.costmap.build import height_band
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
+from occplan.costmap.risk import build_risk_costmaps
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.proposals import REFERENCE_RULES, CandidateConfig, choose_reference
 from occplan.static_world import StaticWorldConfig, carry_static_world
 from occplan.validate import class_ids, float_array
-from worldmodel import Forecaster, load_checkpoint
+from worldmodel import Forecaster, SamplingConfig, load_checkpoint
 from worldmodel.checkpoint import resolve_checkpoint
 
 OccupancySource = Literal["forecast", "gt", "copy"]
@@ -122,6 +123,44 @@ def default_mpc_config() -> MPCConfig:
 
 
 @dataclass(frozen=True)
+class SampledPlanningConfig:
+    """Plan the ``forecast`` source on K sampled futures instead of the argmax rollout
+    (:mod:`occplan.costmap.risk`: a hard clearance constraint on the cells at least
+    ``threshold`` of the samples occupy, the expected soft-clearance penalty of the
+    samples for the rest). Sample 0 is the argmax rollout, so the learned plan and the
+    MPC reference stay the argmax forecast's."""
+
+    enabled: bool = False
+    """False: the argmax forecast alone (the published path); True: sampled futures."""
+    num_samples: int = 4
+    """K >= 1 futures (sample 0 the argmax; K = 1 plans on the argmax forecast through
+    the risk-aware maps, which then equal the argmax maps)."""
+    temperature: float = 1.0
+    """>= 0: code-logit temperature of samples 1 .. K-1 (0: all argmax)."""
+    top_k: int | None = None
+    """None or >= 1: draw only among the top_k codes of each latent position."""
+    seed: int = 0
+    """>= 0: the samples' seed (the same seed, the same samples)."""
+    threshold: float = 0.5
+    """(0, 1]: occupancy probability from which a cell is a hard obstacle."""
+
+    def __post_init__(self):
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"SampledPlanningConfig.enabled: expected a bool, got "
+                              f"{self.enabled!r}")  # fmt: skip
+        t = self.threshold
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 1:
+            raise ConfigError(f"SampledPlanningConfig.threshold: expected a number in (0, 1], "
+                              f"got {t!r}")  # fmt: skip
+        self.sampling()  # validates num_samples, temperature, top_k, seed
+
+    def sampling(self) -> SamplingConfig:
+        """The world model's :class:`worldmodel.SamplingConfig` (sample 0 the argmax)."""
+        return SamplingConfig(num_samples=self.num_samples, temperature=self.temperature,
+                              top_k=self.top_k, seed=self.seed, include_argmax=True)
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """How the planner turns a forecast into a plan. No defaults of its own: the planner's
     are ``configs/planner.yaml`` (:func:`default_planner_config`); vary them with
@@ -156,6 +195,8 @@ class PlannerConfig:
     of PDM-Closed: :func:`occplan.proposals.choose_reference`, docs/mpc.md)."""
     candidates: CandidateConfig
     """The candidate set and its switching margin (``reference: candidates``)."""
+    sampling: SampledPlanningConfig = SampledPlanningConfig()
+    """Argmax (``enabled: false``) or sampled-future planning of the ``forecast`` source."""
 
     def __post_init__(self):
         if self.trajectory_rule not in TRAJECTORY_RULES:
@@ -431,6 +472,35 @@ class Planner:
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
         return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])
 
+    def sampled_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                         history_command: np.ndarray | None,
+                         sampling: SamplingConfig | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
+        """K sampled futures of one window (``sampling``; default: ``config.sampling``'s,
+        sample 0 the argmax rollout): occupancy (K, 6, X, Y, Z) uint8, each sample with
+        the static world carried along its own plan (unless ``config.static_world`` is
+        off), mode plans (K, 3, 6, 2) [m] current lidar frame, and the mode fed back.
+        Decoded as :meth:`forecast` decodes (``config.forecast_decode``)."""
+        if self.forecaster is None:
+            raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
+        sampling = self.config.sampling.sampling() if sampling is None else sampling
+        dev = self.forecaster.device
+        occ_t = torch.from_numpy(np.ascontiguousarray(history_occ))[None].to(dev)
+        disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
+        cmd_t = None if history_command is None else torch.from_numpy(history_command)[None]
+        layers = planning_layers(self.config.costmap) if self.config.forecast_decode == "band" \
+            else None  # the argmax path's decode (fmt: skip)
+        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE, sampling=sampling,
+                                       layers=layers)  # fmt: skip
+        occ = out.occ[0].cpu().numpy()  # (K, 6, X, Y, Z)
+        modes = out.disp_modes[0].permute(0, 2, 1, 3).double().cpu().numpy()  # (K, 3, 6, 2)
+        modes = chain_displacements(modes, self.config.trajectory_rule)
+        mode = int(out.mode[0])
+        current = np.asarray(history_occ)[-1]
+        occ = np.stack([self.carry_static(o, current, m[mode]) for o, m in zip(occ, modes,
+                                                                                strict=True)])
+        return occ, modes, mode
+
     def carry_static(self, forecast_occ: np.ndarray, current_occ: np.ndarray,
                      plan_lidar: np.ndarray) -> np.ndarray:  # fmt: skip
         """:func:`occplan.static_world.carry_static_world` with the frames' poses along
@@ -501,8 +571,12 @@ class Planner:
             controllers = () if self.controller is None else (self.controller,)
         reference = None if reference_lidar is None else check_plan(reference_lidar,
                                                                      "reference_lidar")
-        forecast_occ = modes = None
-        if reference is None or "forecast" in sources:
+        forecast_occ = modes = samples = None
+        if "forecast" in sources and self.config.sampling.enabled:
+            sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist)
+            forecast_occ, modes = sample_occ[0], sample_modes[0]  # sample 0: the argmax
+            samples = (sample_occ, sample_modes)
+        elif reference is None or "forecast" in sources:
             forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
         t_forecast = time.perf_counter() - t0
 
@@ -513,8 +587,13 @@ class Planner:
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
             t1 = time.perf_counter()
+            risk = None
+            if source == "forecast" and samples is not None:
+                risk = (samples[0], samples[1][:, default_mode], self.clearance_radii(
+                    controllers))
             costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ, warp_plan,
-                                         future_occ, future_poses, previous=previous)
+                                         future_occ, future_poses, previous=previous,
+                                         samples=risk)  # fmt: skip
             t2 = time.perf_counter()
             if reference is not None:
                 mode, selection = None, "given"
@@ -623,7 +702,8 @@ class Planner:
     def costmaps_for(self, occupancy: str, current_occ: np.ndarray,
                      forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray | None,
                      future_occ: np.ndarray | None, future_poses: np.ndarray | None,
-                     previous: tuple[np.ndarray, np.ndarray] | None = None
+                     previous: tuple[np.ndarray, np.ndarray] | None = None,
+                     samples: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None
                      ) -> CostMaps:  # fmt: skip
         """Cost maps of one occupancy source in the planning frame: the observed current
         frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
@@ -636,6 +716,11 @@ class Planner:
         it those steps would be judged on the 0.5 s map, and a forecast that smears an
         object over the ego's current position made the start look blocked (braking
         fallback on 5 % of the forecast-occupancy solves of 120 val windows).
+
+        samples: (occupancy (K, 6, X, Y, Z), plans (K, 6, 2) [m] lidar, (r_hard, r_soft)
+        [m]) of K sampled futures (``forecast`` only): risk-aware maps
+        (:func:`occplan.costmap.risk.build_risk_costmaps`, each sample placed along its own
+        plan, ``config.sampling.threshold``) instead of the maps of ``forecast_occ``.
         """
         times = KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1)
         if occupancy == "forecast":
@@ -661,7 +746,27 @@ class Planner:
         keep = None
         if occupancy == "forecast" and self.config.forecast_gate.enabled:
             keep = self.forecast_keep(current_occ, previous, times)
+        if occupancy == "forecast" and samples is not None:
+            sample_occ, plans, (r_hard, r_soft) = samples
+            k = len(sample_occ)
+            occ_k = np.concatenate([np.broadcast_to(current_occ, (k, 1, *current_occ.shape)),
+                                    np.asarray(sample_occ)], axis=1)  # (K, 7, X, Y, Z)
+            poses_k = np.stack([np.concatenate([np.eye(4)[None], poses_from_waypoints(
+                plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
+            return build_risk_costmaps(occ_k, poses_k, self.config.costmap, times,
+                                       self.config.sampling.threshold, r_hard, r_soft,
+                                       obstacle_keep=keep)  # fmt: skip
         return build_costmaps(occ, poses, self.config.costmap, times, obstacle_keep=keep)
+
+    def clearance_radii(self, controllers: tuple = ()) -> tuple[float, float]:
+        """[m] (hard, soft) clearance radii of the MPC (disc radius + safety margin, +
+        clearance buffer): the first of ``controllers``' configuration, else this
+        planner's controller's, else the default MPC's. The risk-aware maps are built for
+        these radii (controllers with other margins would read them as other costs)."""
+        ctrl = (tuple(controllers) or ((self.controller,) if self.controller else ()))
+        cfg = ctrl[0].config if ctrl else default_mpc_config()
+        radius = footprint_discs(cfg.limits).radius
+        return radius + cfg.safety_margin, radius + cfg.clearance_buffer
 
     def previous_frame(self, history_occ: np.ndarray, history_disp: np.ndarray,
                        yaw_change: float | None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -441,3 +442,41 @@ def test_shards_are_contiguous_blocks_covering_every_window_once(n, shards):
     parts = [shard_indices(indices, k, shards) for k in range(shards)]
     assert sum(parts, []) == indices  # in order, each window once
     assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+def test_sampled_rows_are_the_same_sharded_or_not(settings, synthetic_data):
+    """Sampled planning (K = 3, seeded): a window's samples and plans do not depend on the
+    windows its shard walked before it (frame cache warm or cold)."""
+    from occplan.eval.runner import SampleEvaluator, open_dataset
+
+    sampled = dataclasses.replace(settings, planner_overrides={"sampling": {
+        "enabled": True, "num_samples": 3, "temperature": 1.0, "seed": 5}})
+    ds = open_dataset(sampled)
+    walked, fresh = SampleEvaluator(sampled), SampleEvaluator(sampled)
+    for i in range(2):
+        walked(i, ds[i])
+    s = ds[2]
+    args = (np.asarray(s.history_occ), np.asarray(s.history_disp),
+            history_commands(s.command, s.history_command))
+    a, b = (e.planner.sampled_forecast(*args) for e in (walked, fresh))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    ra, rb = walked(2, s), fresh(2, s)
+    for name in ("learned", "osqp/forecast"):
+        np.testing.assert_allclose(ra.rows[name].traj_lidar, rb.rows[name].traj_lidar, atol=1e-6)
+
+
+def test_eval_forecast_cli_scores_calibration(synthetic_data, micro_checkpoint, tmp_path):
+    out = tmp_path / "fc"
+    rc = main(["eval-forecast", "--data-root", str(synthetic_data.data_root), "--infos",
+               str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint),
+               "--max-samples", "1", "--samples", "2", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    res = EvalResults.from_json(out / "forecast_metrics.json")
+    calib = res.metadata["calibration"]
+    assert list(calib) == ["argmax (K = 1)", "sampled (K = 2, T = 1)"]
+    for c in calib.values():
+        assert 0 <= c["calib.brier"] <= 1 and 0 <= c["calib.ece"] <= 100
+        assert sum(c["bins"]["count"]) == c["calib.cells"]
+    assert (out / "reliability.png").stat().st_size > 0
+    assert "ECE" in (out / "forecast_table.md").read_text()

@@ -99,6 +99,11 @@ class SamplingConfig:
     seed: int = 0
     """>= 0: seeds one generator per window from (seed, window index in the call), so the
     samples do not depend on ``batch_size`` splitting or on the frame cache."""
+    include_argmax: bool = False
+    """True: sample 0 of every window takes the argmax code at every position (it is the
+    argmax rollout, up to the float effects of the larger batch); samples 1 .. K-1 are
+    drawn as without it (the same noise). The planner uses it to keep the argmax plan
+    as its reference at no extra rollout."""
 
     def __post_init__(self) -> None:
         k, t, top, seed = self.num_samples, self.temperature, self.top_k, self.seed
@@ -111,6 +116,9 @@ class SamplingConfig:
             raise ConfigError(f"SamplingConfig.top_k: expected None or an int >= 1, got {top!r}")
         if not _is_int(seed) or seed < 0:
             raise ConfigError(f"SamplingConfig.seed: expected an int >= 0, got {seed!r}")
+        if not isinstance(self.include_argmax, bool):
+            raise ConfigError(f"SamplingConfig.include_argmax: expected a bool, got "
+                              f"{self.include_argmax!r}")
 
     @property
     def greedy(self) -> bool:
@@ -188,7 +196,10 @@ class CodeSampler:
                        for g in self.generators])  # (B*K, T, C or k, H, W) ~ U[0, 1)
         log_e = u.clamp_(min=torch.finfo(u.dtype).tiny).log_().neg_().log_()  # log E, finite
         pick = z.sub_(log_e).argmax(2, keepdim=True)  # (B*K, T, 1, H, W)
-        return (pick if codes is None else codes.gather(2, pick)).squeeze(2)
+        idx = (pick if codes is None else codes.gather(2, pick)).squeeze(2)  # (B*K, T, H, W)
+        if cfg.include_argmax:
+            idx[::k] = logits[::k].argmax(2)  # sample 0 of each window
+        return idx
 
 
 def window_seed(seed: int, window: int) -> int:

@@ -41,3 +41,19 @@ variants:
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}
+  - name: sampled-k1            # risk-aware maps of K = 1 (the argmax: equals default's forecast rows)
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {sampling: {enabled: true, num_samples: 1}}
+  - name: sampled-k4            # K = 4 sampled futures (sample 0 the argmax), hard part p >= 0.5
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {sampling: {enabled: true, num_samples: 4}}
+  - name: sampled-k8            # K = 8
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {sampling: {enabled: true, num_samples: 8}}
+  - name: sampled-k4-no-gate    # is the forecast gate still worth it under sampled futures?
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {sampling: {enabled: true, num_samples: 4}, forecast_gate: {enabled: false}}

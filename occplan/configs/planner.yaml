@@ -34,6 +34,13 @@ planner:                  # occplan.planner.PlannerConfig
     static_tolerance: 0.45  # [m] a cell with a previous one this close is static
     max_accel: 2.0        # [m/s^2] acceleration an object may add to its observed motion
     max_speed: 15.0       # [m/s] speed bound of a moving cell
+  sampling:               # occplan.planner.SampledPlanningConfig (forecast source only)
+    enabled: false        # true: plan on K sampled futures (risk-aware maps, docs/costmap.md)
+    num_samples: 4        # K (sample 0 is the argmax rollout, the MPC's reference)
+    temperature: 1.0      # code-logit temperature of samples 1 .. K-1
+    top_k: null           # null: draw among all codes
+    seed: 0               # the same seed, the same samples
+    threshold: 0.5        # occupancy probability from which a cell is a hard obstacle
   static_world:           # occplan.static_world.StaticWorldConfig
     enabled: true         # carry the current frame's static classes into the forecast
     classes: [1, 8, 15, 16]  # barrier, traffic_cone, manmade, vegetation

@@ -89,8 +89,21 @@ def run_ablation(grid_path: str | Path, data_root: str, infos: str, out_dir: str
         for row in res.rows:
             combined.add_row(f"{name}:{row.controller}", row.occupancy_source, row.metrics,
                              row.counts)  # fmt: skip
+        combined.metadata["variants"][-1]["timings"] = res.metadata.get("timings", {})
     combined.to_json(out_dir / "ablation.json")
-    atomic_write_text(out_dir / "ablation.md", combined.to_markdown())
+    atomic_write_text(out_dir / "ablation.md", combined.to_markdown() + "\n"
+                      + timings_markdown(combined.metadata["variants"]))
     return combined
+
+
+def timings_markdown(variants: list[dict]) -> str:
+    """Per variant the median forecast and whole-window time [s] (the price of a row)."""
+    lines = ["| variant | forecast median (s) | window median (s) |", "|---|---:|---:|"]
+    for v in variants:
+        t = v.get("timings") or {}
+        cells = [f"{t[k]:.2f}" if k in t else "-" for k in ("forecast_median_s",
+                                                            "total_median_s")]
+        lines.append(f"| {v['name']} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines) + "\n"
 
 

@@ -66,7 +66,16 @@ def register(sub) -> None:
                                              "Copy & Paste")  # fmt: skip
     add_data_args(q)
     q.add_argument("--out", default=None, help="write forecast_metrics.json / "
-                   "forecast_table.md here")
+                   "forecast_table.md (and reliability.png) here")
+    q.add_argument("--samples", type=int, default=None, metavar="K",
+                   help="also score the calibration of the occupancy probability of K "
+                        "sampled futures (sample 0 the argmax) and of the argmax forecast: "
+                        "Brier, ECE, reliability diagram (default: off)")
+    q.add_argument("--temperature", type=float, default=1.0,
+                   help="code-logit temperature of the samples (default: %(default)s)")
+    q.add_argument("--top-k", type=int, default=None,
+                   help="draw only among the top-k codes of each latent position (default: all)")
+    q.add_argument("--seed", type=int, default=0, help="the samples' seed (default: %(default)s)")
     q.set_defaults(func=cmd_eval_forecast)
 
     m = sub.add_parser("eval-merge", help="pool finished evaluations of several splits into "
@@ -279,8 +288,15 @@ def cmd_eval_forecast(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    sampling = None
+    if args.samples is not None:
+        from worldmodel import SamplingConfig
+
+        sampling = SamplingConfig(num_samples=args.samples, temperature=args.temperature,
+                                  top_k=args.top_k, seed=args.seed, include_argmax=True)
     results = evaluate_forecast(args.data_root, infos_path(args), args.checkpoint, args.protocol,
-                                args.max_samples, args.device, out_dir=args.out)  # fmt: skip
+                                args.max_samples, args.device, out_dir=args.out,
+                                sampling=sampling)  # fmt: skip
     print(forecast_markdown(results))
     return 0
 

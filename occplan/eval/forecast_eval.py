@@ -13,19 +13,32 @@ Per-class IoU
 at 1 / 2 / 3 s (default convention) of both rows goes into the metadata
 (``class_iou``) and a second table: the mIoU alone does not say which objects a
 forecast keeps.
+
+Calibration (``sampling``, :mod:`occplan.metrics.calibration`): the occupancy
+probability of the argmax forecast (K = 1: 0 / 1) and of K sampled futures (the
+planner's sampled path: sample 0 the argmax, every sample with the static world carried
+along its own plan), against the GT's obstacle columns of each step, over the planning
+area's cells that the GT or a sample marks occupied: Brier score, ECE (10 bins weighted
+by count) in the metadata (``calibration``), a third table, and the reliability diagram
+``reliability.png``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from occplan.atomic import atomic_write_text
 from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
+from occplan.costmap import CostMapConfig, bev_masks
+from occplan.costmap.probability import occupancy_probability
 from occplan.data.types import warp_occupancy
+from occplan.metrics.calibration import CalibrationAccumulator
 from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.metrics.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
+from worldmodel import SamplingConfig
 
 ROWS = ("world model", "world model, decoded only", "current frame moved by the plan",
         "copy & paste")
@@ -36,7 +49,10 @@ ROW_SOURCES = ("forecast, static world carried", "forecast", "current frame, ego
 def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str = "clean",
                       max_samples: int | None = None, device: str = "cpu",
                       out_dir: str | Path | None = None, progress: bool = True,
-                      use_command: bool = True) -> EvalResults:  # fmt: skip
+                      use_command: bool = True,
+                      sampling: SamplingConfig | None = None) -> EvalResults:  # fmt: skip
+    """Score the forecast of the first ``max_samples`` windows (module docstring);
+    ``sampling``: also the calibration of K = 1 and of these sampled futures."""
     from tqdm import tqdm
 
     from occplan.data.dataset import WindowDataset
@@ -53,6 +69,10 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     planner = Planner(Forecaster(model.to(device)))
     n = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     accs = {row: OccupancyMetricAccumulator() for row in ROWS}
+    cost_cfg = planner.config.costmap
+    area = planning_area(cost_cfg, dataset[0].history_occ.shape[1:3]) if sampling else None
+    calib = {} if sampling is None else {"argmax (K = 1)": CalibrationAccumulator(),
+                                         sampled_label(sampling): CalibrationAccumulator()}
     for i in tqdm(range(n), desc="eval-forecast", unit="sample", disable=not progress):
         s = dataset[i]
         hist_cmd = history_commands(s.command, s.history_command) if use_command else None
@@ -65,16 +85,57 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
                  copy_paste_forecast(history_occ[-1]))  # fmt: skip
         for row, pred in zip(ROWS, preds, strict=True):
             accs[row].add(pred, s.future_occ)
-    results = EvalResults(metadata={"data_root": str(data_root), "infos": str(infos),
-                                    "checkpoint": str(checkpoint), "protocol": protocol,
-                                    "samples": n, "class_iou": class_iou(accs)})  # fmt: skip
+        if sampling is not None:
+            gt_occupied, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
+            samples, _, _ = planner.sampled_forecast(history_occ, np.asarray(s.history_disp),
+                                                     hist_cmd, sampling)  # fmt: skip
+            for acc, occ in zip(calib.values(), (preds[0][None], samples), strict=True):
+                acc.add(occupancy_probability(occ, cost_cfg), gt_occupied, area)
+    metadata = {"data_root": str(data_root), "infos": str(infos), "checkpoint": str(checkpoint),
+                "protocol": protocol, "samples": n, "class_iou": class_iou(accs)}
+    if sampling is not None:
+        metadata["sampling"] = dataclasses.asdict(sampling)
+        metadata["calibration"] = {name: acc.summary() | {"bins": acc.bins()}
+                                   for name, acc in calib.items()}  # fmt: skip
+    results = EvalResults(metadata=metadata)
     for row, source in zip(ROWS, ROW_SOURCES, strict=True):
         results.add_row(row, source, accs[row].summary(), accs[row].counts())
     if out_dir is not None:
         out_dir = Path(out_dir)
         results.to_json(out_dir / "forecast_metrics.json")
         atomic_write_text(out_dir / "forecast_table.md", forecast_markdown(results))
+        if sampling is not None:
+            from occplan.viz import plot_reliability
+
+            curves = {name: c["bins"] | {"ece": c["calib.ece"]}
+                      for name, c in metadata["calibration"].items()}  # fmt: skip
+            plot_reliability(curves, out_dir / "reliability.png",
+                             title=f"Occupancy probability, {n} windows of {Path(data_root).name}")
     return results
+
+
+def sampled_label(sampling: SamplingConfig) -> str:
+    """Row name of the sampled futures' calibration."""
+    top = "" if sampling.top_k is None else f", top-k {sampling.top_k}"
+    return f"sampled (K = {sampling.num_samples}, T = {sampling.temperature:g}{top})"
+
+
+def planning_area(config: CostMapConfig, grid_xy: tuple[int, int]) -> np.ndarray:
+    """(X, Y) bool: the source-grid columns (each step's ego frame) whose centres lie in
+    the cost maps' x / y range (the planning area)."""
+    x = config.source_grid_min[0] + config.source_voxel_size * (np.arange(grid_xy[0]) + 0.5)
+    y = config.source_grid_min[1] + config.source_voxel_size * (np.arange(grid_xy[1]) + 0.5)
+    in_x = (x >= config.x_range[0]) & (x <= config.x_range[1])
+    in_y = (y >= config.y_range[0]) & (y <= config.y_range[1])
+    return in_x[:, None] & in_y[None, :]
+
+
+def calibration_markdown(calibration: dict) -> str:
+    """ECE [%], Brier score and scored cells of each calibration row."""
+    head = ["probability", "ECE (%)", "Brier", "cells scored"]
+    body = [[name, format_cell(c["calib.ece"]), f"{c['calib.brier']:.4f}", str(c["calib.cells"])]
+            for name, c in calibration.items()]  # fmt: skip
+    return markdown_table(head, body)
 
 
 def class_iou(accumulators: dict[str, OccupancyMetricAccumulator]) -> dict:
@@ -103,5 +164,10 @@ def class_iou_markdown(table: dict) -> str:
 
 def forecast_markdown(results: EvalResults) -> str:
     """The mIoU / IoU table, then the per-class IoU table."""
-    return (results.to_markdown() + "\nPer-class IoU (default convention):\n\n"
+    text = (results.to_markdown() + "\nPer-class IoU (default convention):\n\n"
             + class_iou_markdown(results.metadata["class_iou"]))
+    if "calibration" in results.metadata:
+        text += ("\nObstacle probability calibration (ego height band, planning area, cells "
+                 "the GT or a sample marks occupied; 10 bins):\n\n"
+                 + calibration_markdown(results.metadata["calibration"]))
+    return text

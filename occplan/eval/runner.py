@@ -284,6 +284,7 @@ class RowScorerSet:
     def __init__(self, rows: list[str]):
         self.rows = {name: RowScorer(name) for name in rows}
         self.samples = 0
+        self.stage_times: dict[str, list[float]] = {}  # [s] per window: forecast, total
 
     def add(self, sample, record: SampleRecord) -> None:
         missing = set(self.rows) - set(record.rows)
@@ -295,12 +296,23 @@ class RowScorerSet:
         for name, scorer in self.rows.items():
             scorer.add(sample, record.rows[name], gt_maps)
         self.samples += 1
+        for stage in ("forecast", "total"):
+            if stage in record.timings:
+                self.stage_times.setdefault(stage, []).append(float(record.timings[stage]))
 
     def merge(self, other: RowScorerSet) -> RowScorerSet:
         for name, scorer in self.rows.items():
             merge_scorers(scorer, other.rows[name])
         self.samples += other.samples
+        for stage, times in getattr(other, "stage_times", {}).items():
+            self.stage_times.setdefault(stage, []).extend(times)
         return self
+
+    def timing_summary(self) -> dict[str, float]:
+        """[s] median per window of the forecast stage and of the whole window (every
+        source and controller), from the records (what the rows cost in time)."""
+        return {f"{stage}_median_s": float(np.median(times))
+                for stage, times in getattr(self, "stage_times", {}).items() if times}
 
 
 def evaluate(settings: EvalSettings, results_dir: str | os.PathLike, workers: int = 1,
@@ -389,6 +401,7 @@ def _evaluate_distributed(settings, results_dir, device, progress, force=False):
 
 def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
     results = summarize(scorers, settings)
+    results.metadata["timings"] = scorers.timing_summary()
     results.to_json(results_dir / "metrics.json")
     atomic_write_text(results_dir / "table.md", table_markdown(results))
     n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))

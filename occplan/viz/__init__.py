@@ -9,6 +9,7 @@ from occplan.viz.animation import render_gif
 from occplan.viz.bev import bev_semantics, ego_footprint, heading_from_path, trajectory_ego
 from occplan.viz.figures import plot_l2_vs_collision, render_forecast_strip, render_sample
 from occplan.viz.palette import CLASS_COLORS, OCC3D_PALETTE_RGB, PALETTE_NAMES, class_colormap
+from occplan.viz.reliability import plot_reliability
 from occplan.viz.views import SampleView, TrajectoryView
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "ego_footprint",
     "heading_from_path",
     "plot_l2_vs_collision",
+    "plot_reliability",
     "render_forecast_strip",
     "render_gif",
     "render_sample",
