@@ -403,7 +403,11 @@ def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
     results = summarize(scorers, settings)
     results.metadata["timings"] = scorers.timing_summary()
     results.to_json(results_dir / "metrics.json")
-    atomic_write_text(results_dir / "table.md", table_markdown(results))
+    t = results.metadata["timings"]
+    times = "" if not t else (
+        f"\nTime per window (median): forecast {t.get('forecast_median_s', float('nan')):.2f} s, "
+        f"all rows {t.get('total_median_s', float('nan')):.2f} s.\n")
+    atomic_write_text(results_dir / "table.md", table_markdown(results) + times)
     n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))
     write_per_sample(results_dir, list(range(n)))
     return results
