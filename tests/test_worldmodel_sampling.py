@@ -241,3 +241,15 @@ def test_probability_rejects_bad_samples(bad, match):
 def test_forecast_outputs_unchanged_by_the_sampling_argument(model, windows, argmax):
     assert_same_forecast(Forecaster(model).forecast(*windows, steps=STEPS, sampling=None),
                          argmax)
+
+
+def test_include_argmax_makes_sample_zero_the_argmax_and_leaves_the_others(model, windows,
+                                                                          argmax):
+    config = SamplingConfig(num_samples=3, temperature=2.0, seed=1)
+    plain = sample(model, windows, config)
+    with_argmax = sample(model, windows, SamplingConfig(num_samples=3, temperature=2.0,
+                                                        seed=1, include_argmax=True))
+    assert torch.equal(with_argmax.code_indices[:, 0], argmax.code_indices)
+    assert torch.equal(with_argmax.code_indices[:, 1:], plain.code_indices[:, 1:])
+    with pytest.raises(ConfigError, match="include_argmax"):
+        SamplingConfig(include_argmax=1)
