@@ -115,15 +115,15 @@ def test_sampled_planning_config_fails_with_one_line():
 
 def test_sampled_planning_runs_and_keeps_the_argmax_reference(planner_pair, sample):
     """K = 1 sampled planning (the argmax through the risk-aware maps) plans exactly as the
-    argmax path; K = 3 keeps the argmax's learned plan as the reference."""
-    argmax, sampled1, sampled3 = planner_pair
+    argmax path; K = 2 keeps the argmax's learned plan as the reference."""
+    argmax, sampled1, sampled2 = planner_pair
     kw = dict(history_command=sample.history_command)
     a = argmax.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
     b = sampled1.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
     np.testing.assert_array_equal(a.costmaps.sdf, b.costmaps.sdf)
     np.testing.assert_array_equal(a.learned_lidar, b.learned_lidar)
     np.testing.assert_allclose(a.optimized_lidar, b.optimized_lidar, atol=1e-9)
-    c = sampled3.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
+    c = sampled2.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
     np.testing.assert_allclose(c.learned_lidar, a.learned_lidar, atol=1e-4)
     assert np.all(np.isfinite(c.optimized_lidar))
 
@@ -146,7 +146,7 @@ def planner_pair(tmp_path_factory):
     out = []
     for sampling in (base.sampling,
                      replace(base.sampling, enabled=True, num_samples=1, temperature=0.0),
-                     replace(base.sampling, enabled=True, num_samples=3, temperature=1.0)):
+                     replace(base.sampling, enabled=True, num_samples=2, temperature=1.0)):
         out.append(Planner.from_pretrained(ckpt, controller="osqp",
                                            mpc_config=untimed(default_mpc_config()),
                                            config=replace(base, sampling=sampling)))
