@@ -489,7 +489,7 @@ class Planner:
         disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
         cmd_t = None if history_command is None else torch.from_numpy(history_command)[None]
         layers = planning_layers(self.config.costmap) if self.config.forecast_decode == "band" \
-            else None  # the argmax path's decode (fmt: skip)
+            else None  # fmt: skip
         out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE, sampling=sampling,
                                        layers=layers)  # fmt: skip
         occ = out.occ[0].cpu().numpy()  # (K, 6, X, Y, Z)
