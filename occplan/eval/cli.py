@@ -297,6 +297,13 @@ def cmd_eval_forecast(args) -> int:
     results = evaluate_forecast(args.data_root, infos_path(args), args.checkpoint, args.protocol,
                                 args.max_samples, args.device, out_dir=args.out,
                                 sampling=sampling)  # fmt: skip
+    if args.out and sampling is not None:
+        from occplan.eval.forecast_eval import reliability_curves
+        from occplan.viz import plot_reliability
+
+        plot_reliability(reliability_curves(results), Path(args.out) / "reliability.png",
+                         title=f"Occupancy probability, {results.metadata['samples']} windows "
+                               f"of {Path(args.data_root).name}")  # fmt: skip
     print(forecast_markdown(results))
     return 0
 

@@ -19,8 +19,8 @@ probability of the argmax forecast (K = 1: 0 / 1) and of K sampled futures (the
 planner's sampled path: sample 0 the argmax, every sample with the static world carried
 along its own plan), against the GT's obstacle columns of each step, over the planning
 area's cells that the GT or a sample marks occupied: Brier score, ECE (10 bins weighted
-by count) in the metadata (``calibration``), a third table, and the reliability diagram
-``reliability.png``.
+by count) in the metadata (``calibration``) and a third table; ``occplan eval-forecast``
+draws the reliability diagram ``reliability.png`` from them.
 """
 
 from __future__ import annotations
@@ -104,14 +104,14 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
         out_dir = Path(out_dir)
         results.to_json(out_dir / "forecast_metrics.json")
         atomic_write_text(out_dir / "forecast_table.md", forecast_markdown(results))
-        if sampling is not None:
-            from occplan.viz import plot_reliability
-
-            curves = {name: c["bins"] | {"ece": c["calib.ece"]}
-                      for name, c in metadata["calibration"].items()}  # fmt: skip
-            plot_reliability(curves, out_dir / "reliability.png",
-                             title=f"Occupancy probability, {n} windows of {Path(data_root).name}")
     return results
+
+
+def reliability_curves(results: EvalResults) -> dict[str, dict]:
+    """The calibration rows' bins with their ECE, as :func:`occplan.viz.plot_reliability`
+    takes them (empty without calibration)."""
+    return {name: c["bins"] | {"ece": c["calib.ece"]}
+            for name, c in results.metadata.get("calibration", {}).items()}  # fmt: skip
 
 
 def sampled_label(sampling: SamplingConfig) -> str:

@@ -403,11 +403,7 @@ def _finish(settings: EvalSettings, results_dir: Path, scorers: RowScorerSet):
     results = summarize(scorers, settings)
     results.metadata["timings"] = scorers.timing_summary()
     results.to_json(results_dir / "metrics.json")
-    t = results.metadata["timings"]
-    times = "" if not t else (
-        f"\nTime per window (median): forecast {t.get('forecast_median_s', float('nan')):.2f} s, "
-        f"all rows {t.get('total_median_s', float('nan')):.2f} s.\n")
-    atomic_write_text(results_dir / "table.md", table_markdown(results) + times)
+    atomic_write_text(results_dir / "table.md", table_markdown(results))
     n = len(selected_indices(settings, len(open_dataset(settings, load_future_occ=False))))
     write_per_sample(results_dir, list(range(n)))
     return results
