@@ -38,7 +38,7 @@ import torch
 import torch.utils.data
 
 from occplan.constants import GRID_SHAPE, NUM_FUTURE, NUM_HISTORY
-from occplan.data.formats import labels_path, load_infos, load_labels
+from occplan.data.formats import labels_path, load_infos_file, load_labels, scene_kinds
 from occplan.data.types import AgentSet, _check, relative_pose
 from occplan.errors import DataError
 from occplan.geometry import invert_se3, pose_matrix
@@ -101,6 +101,9 @@ class WindowDataset:
     protocol: "clean" (default) or "occworld".
     load_future_occ: read the six target frames (False: ``future_occ`` is None).
     skip_short: skip scenes too short for one window instead of raising DataError.
+
+    ``scene_kinds`` maps each scene to its scenario kind where the info pickle records one
+    (synthetic data: :func:`occplan.data.formats.scene_kinds`), else it is empty.
     """
 
     def __init__(
@@ -119,7 +122,9 @@ class WindowDataset:
         self.load_future_occ = load_future_occ
         if not (self.data_root / "gts").is_dir():
             raise DataError(f"{self.data_root}: no 'gts' directory (expected gts/<scene>/<token>/)")
-        self.infos = load_infos(self.infos_path)
+        data = load_infos_file(self.infos_path)
+        self.infos = data["infos"]
+        self.scene_kinds = scene_kinds(data)
         need = CLEAN_WINDOW if protocol == "clean" else OCCWORLD_WINDOW
         self.index: list[tuple[str, int]] = []
         self.skipped_scenes: list[str] = []

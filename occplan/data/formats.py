@@ -324,6 +324,24 @@ def load_infos_file(path: str | os.PathLike) -> dict[str, Any]:
     return data
 
 
+def scene_kinds(data: dict[str, Any]) -> dict[str, str]:
+    """{scene name: scenario kind} of a loaded info pickle (:func:`load_infos_file`).
+
+    Synthetic datasets record each scene's kind in ``metadata["scenarios"]``
+    (``occplan data synth``); real data (nuScenes) records none, and the result is empty.
+    Raises DataError when the record is there but is not a mapping of strings.
+    """
+    meta = data.get("metadata")
+    kinds = meta.get("scenarios") if isinstance(meta, dict) else None
+    if kinds is None:
+        return {}
+    if not isinstance(kinds, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in kinds.items()
+    ):
+        raise DataError("info pickle: metadata['scenarios'] must map scene names to kind names")
+    return dict(kinds)
+
+
 def load_infos(path: str | os.PathLike) -> dict[str, list[dict]]:
     """Read and validate an info pickle; return ``{scene_name: [sample, ...]}`` in time order."""
     return load_infos_file(path)["infos"]

@@ -72,7 +72,7 @@ def score_plans(plans_path: str | os.PathLike, data_root: str, infos: str,
     windows = _windows(plans, dataset, plans_path)
     names = list(next(iter(plans.values())))
     names += [b for b in BASELINES if b not in names]
-    scorers, records = RowScorerSet(names), []
+    scorers, records = RowScorerSet(names, dataset.scene_kinds), []
     for i, token in windows:
         sample = dataset[i]
         rows = {k: RowRecord.from_dict(v) for k, v in plans[token].items()}
@@ -105,7 +105,7 @@ def refine_plans(plans_path: str | os.PathLike, settings: EvalSettings,
     windows = _windows(plans, dataset, plans_path)
     evaluator = SampleEvaluator(settings)
     names = settings.row_names()
-    scorers, records = RowScorerSet(names), []
+    scorers, records = RowScorerSet(names, dataset.scene_kinds), []
     for i, token in windows:
         sample = dataset[i]
         if row not in plans[token]:

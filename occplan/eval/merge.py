@@ -48,7 +48,7 @@ def score_finished_run(settings: EvalSettings, results_dir: str | Path) -> RowSc
     a missing record is an error)."""
     results_dir = Path(results_dir)
     dataset = open_dataset(settings)
-    scorers = RowScorerSet(settings.row_names())
+    scorers = RowScorerSet(settings.row_names(), dataset.scene_kinds)
     for i in selected_indices(settings, len(dataset)):
         record = read_record(results_dir, i)
         if record is None:

@@ -40,7 +40,13 @@ from occplan.eval.records import (
     write_per_sample,
     write_record,
 )
-from occplan.eval.scoring import RowScorer, merge_scorers, summarize, table_markdown
+from occplan.eval.scoring import (
+    RowScorer,
+    merge_scorers,
+    sample_groups,
+    summarize,
+    table_markdown,
+)
 from occplan.fingerprint import fingerprint, guard_output_dir
 from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
@@ -254,7 +260,7 @@ def run_shard(settings: EvalSettings, results_dir: str, shard: int, num_shards: 
     results_dir = Path(results_dir)
     dataset = open_dataset(settings)
     indices = shard_indices(selected_indices(settings, len(dataset)), shard, num_shards)
-    scorers = RowScorerSet(settings.row_names())
+    scorers = RowScorerSet(settings.row_names(), dataset.scene_kinds)
     evaluator = None
     bar = _progress(len(indices), f"eval shard {shard}/{num_shards}" if num_shards > 1 else "eval",
                     progress)  # fmt: skip
@@ -279,10 +285,14 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 class RowScorerSet:
-    """One :class:`RowScorer` per row; picklable and mergeable across shards."""
+    """One :class:`RowScorer` per row; picklable and mergeable across shards.
 
-    def __init__(self, rows: list[str]):
+    ``scene_kinds`` ({scene: scenario kind}, the dataset's ``scene_kinds``) adds the
+    per-kind L2 breakdown (:func:`occplan.eval.scoring.sample_groups`)."""
+
+    def __init__(self, rows: list[str], scene_kinds: dict[str, str] | None = None):
         self.rows = {name: RowScorer(name) for name in rows}
+        self.scene_kinds = dict(scene_kinds or {})
         self.samples = 0
         self.stage_times: dict[str, list[float]] = {}  # [s] per window: forecast, total
 
@@ -293,8 +303,9 @@ class RowScorerSet:
                             "it was written by an evaluation with other settings; use another "
                             "--out or delete its records/")  # fmt: skip
         gt_maps = RowScorer.gt_maps(sample)
+        groups = sample_groups(sample, self.scene_kinds)
         for name, scorer in self.rows.items():
-            scorer.add(sample, record.rows[name], gt_maps)
+            scorer.add(sample, record.rows[name], gt_maps, groups)
         self.samples += 1
         for stage in ("forecast", "total"):
             if stage in record.timings:
@@ -303,6 +314,7 @@ class RowScorerSet:
     def merge(self, other: RowScorerSet) -> RowScorerSet:
         for name, scorer in self.rows.items():
             merge_scorers(scorer, other.rows[name])
+        self.scene_kinds |= other.scene_kinds
         self.samples += other.samples
         for stage, times in getattr(other, "stage_times", {}).items():
             self.stage_times.setdefault(stage, []).extend(times)

@@ -6,12 +6,21 @@ A :class:`RowScorer` holds, for one row, the streaming accumulators of
 future occupancy warped into the current frame, feasibility, comfort,
 progress), plus the solver outcomes of MPC rows. Scorers of disjoint shards
 merge exactly.
+
+Each row also breaks its L2 at t down by group (:func:`sample_groups`): the window's
+driving command (``command.right`` / ``command.left`` / ``command.straight``, from the
+sample's one-hot command) and, where the info pickle records it (synthetic data), the
+scene's scenario kind (``kind.highway``, ...). The keys are
+``breakdown.<group>.plan.l2_at_t.<horizon>`` [m] with the group's scored windows in
+``breakdown.<group>.plan.num_samples``; real data has no kind, so only the command groups
+and the row's own (all-window) value exist there.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from occplan.constants import COMMAND_NAMES
 from occplan.costmap import CostMapConfig, build_costmaps
 from occplan.eval.records import RowRecord
 from occplan.machine import describe_machine
@@ -19,7 +28,14 @@ from occplan.metrics.collision_detail import CollisionDetailAccumulator
 from occplan.metrics.paired import SampleScore, paired_markdown, paired_vs_reference
 from occplan.metrics.planning import PlanningMetricAccumulator
 from occplan.metrics.quality import QualityAccumulator
-from occplan.metrics.results import AVG, EvalResults, at_t, markdown_table
+from occplan.metrics.results import (
+    AVG,
+    HORIZON_KEYS,
+    EvalResults,
+    at_t,
+    format_cell,
+    markdown_table,
+)
 from occplan.planner import plan_beyond_grid
 from occplan.proposals import CANDIDATE_FAMILIES, candidate_family
 
@@ -30,9 +46,37 @@ GRID_EXTENT = (*GT_MAP_CONFIG.x_range, *GT_MAP_CONFIG.y_range)
 ``plan.beyond_grid_rate``."""
 
 
+BREAKDOWN = "breakdown"
+"""Key prefix of the per-group metrics (module docstring)."""
+BREAKDOWN_L2 = "plan.l2_at_t"
+"""The metric family broken down by group."""
+
+
+def sample_groups(sample, scene_kinds: dict[str, str]) -> tuple[str, ...]:
+    """The breakdown groups of one window: ``command.<name>`` of its one-hot command
+    [right, left, straight] and, when ``scene_kinds`` names its scene, ``kind.<kind>``."""
+    groups = [f"command.{COMMAND_NAMES[int(np.argmax(sample.command))]}"]
+    kind = scene_kinds.get(sample.scene)
+    if kind is not None:
+        groups.append(f"kind.{kind}")
+    return tuple(groups)
+
+
+def breakdown_key(group: str, horizon: str = AVG) -> str:
+    """Flat key of a group's L2 at t, e.g. ``breakdown.command.left.plan.l2_at_t.avg``."""
+    return f"{BREAKDOWN}.{group}.{BREAKDOWN_L2}.{horizon}"
+
+
+def breakdown_count_key(group: str) -> str:
+    """Flat count key of a group's scored windows."""
+    return f"{BREAKDOWN}.{group}.plan.num_samples"
+
+
 class RowScorer:
     def __init__(self, name: str):
         self.name = name
+        self.group_l2: dict[str, np.ndarray] = {}  # group -> (6,) summed L2 [m] per step
+        self.group_count: dict[str, int] = {}  # group -> scored windows
         self.planning = PlanningMetricAccumulator()
         self.quality = QualityAccumulator()
         self.detail = CollisionDetailAccumulator()  # at-fault collision, raster-edge share
@@ -55,12 +99,17 @@ class RowScorer:
         return build_costmaps(np.asarray(sample.future_occ), np.asarray(sample.future_poses),
                               GT_MAP_CONFIG, times)  # fmt: skip
 
-    def add(self, sample, row: RowRecord, gt_maps) -> None:
+    def add(self, sample, row: RowRecord, gt_maps, groups: tuple[str, ...] = ()) -> None:
+        """Score one window's plan; ``groups`` (:func:`sample_groups`) get its L2 too."""
         published = self.planning.add_sample(row.traj_lidar, sample)
         if published.scored:
             self.scores.append(SampleScore(
                 sample.scene, sample.token, at_t(published.l2)[AVG],
                 at_t(100.0 * published.collision.astype(float))[AVG]))
+            for g in groups:
+                l2 = np.asarray(published.l2, dtype=np.float64)
+                self.group_l2[g] = self.group_l2.get(g, 0.0) + l2
+                self.group_count[g] = self.group_count.get(g, 0) + 1
         quality = self.quality.add_sample(row.traj_lidar, sample, gt_maps,
                                           heading_ego=row.heading_ego)
         offroad = None if gt_maps is None else \
@@ -89,11 +138,15 @@ class RowScorer:
             out["solve.limit_or_fail_rate"] = 100.0 * self.limit_hits / self.solves
             out["solve.slack_rate"] = 100.0 * self.slack_positive / self.solves
             out["solve.fallback_rate"] = 100.0 * self.fallbacks / self.solves
+        for g, total in sorted(self.group_l2.items()):
+            per_step = at_t(total / self.group_count[g])
+            out |= {breakdown_key(g, h): per_step[h] for h in HORIZON_KEYS}
         return out
 
     def counts(self) -> dict[str, int]:
+        groups = {breakdown_count_key(g): n for g, n in sorted(self.group_count.items())}
         return (self.planning.counts() | self.quality.counts() | self.detail.counts()
-                | {"solve.count": self.solves})
+                | {"solve.count": self.solves} | groups)
 
 
 def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
@@ -110,6 +163,9 @@ def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
     a.plans += b.plans
     for family, n in b.references.items():
         a.references[family] = a.references.get(family, 0) + n
+    for g, total in b.group_l2.items():
+        a.group_l2[g] = a.group_l2.get(g, 0.0) + total
+        a.group_count[g] = a.group_count.get(g, 0) + b.group_count[g]
     return a
 
 
@@ -144,11 +200,12 @@ def summarize(scorers, settings=None, metadata: dict | None = None) -> EvalResul
 
 def table_markdown(results: EvalResults, families=None) -> str:
     """table.md: the metric table (``families`` as in ``EvalResults.to_markdown``), then
-    the paired changes against the learned plan."""
+    the paired changes against the learned plan, then L2 at t avg per command and kind."""
     paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
     won = reference_markdown(results.metadata.get("reference_candidates") or {})
+    breakdown = breakdown_markdown(results)
     return (results.to_markdown(families) + "\n" + (f"\n{paired}\n" if paired else "")
-            + (f"\n{won}\n" if won else ""))  # fmt: skip
+            + (f"\n{won}\n" if won else "") + (f"\n{breakdown}" if breakdown else ""))  # fmt: skip
 
 
 def reference_markdown(won: dict[str, dict[str, int]]) -> str:
@@ -164,3 +221,37 @@ def reference_markdown(won: dict[str, dict[str, int]]) -> str:
                      str(total)])  # fmt: skip
     return ("MPC reference: the candidate each row refined (% of its solves)\n\n"
             + markdown_table(["row", *families, "solves"], body))
+
+
+def breakdown_groups(results: EvalResults) -> list[str]:
+    """The groups any row of ``results`` breaks its L2 down by: commands in
+    [right, left, straight] order, then kinds in the generator's order (others by name)."""
+    from occplan.data.synthetic.config import SCENARIO_KINDS
+
+    head, tail = f"{BREAKDOWN}.", f".{BREAKDOWN_L2}.{AVG}"
+    present = {k[len(head):-len(tail)] for r in results.rows for k in r.metrics
+               if k.startswith(head) and k.endswith(tail)}  # fmt: skip
+    order = [f"command.{c}" for c in COMMAND_NAMES] + [f"kind.{k}" for k in SCENARIO_KINDS]
+    return [g for g in order if g in present] + sorted(present - set(order))
+
+
+def breakdown_markdown(results: EvalResults, digits: int = 2) -> str:
+    """L2 at t avg (m) of every row per command and scenario kind (windows per group in
+    the header); empty when no row has a breakdown."""
+    groups = breakdown_groups(results)
+    if not groups:
+        return ""
+
+    def count(g: str) -> str:
+        ns = {r.counts.get(breakdown_count_key(g)) for r in results.rows} - {None}
+        return str(ns.pop()) if len(ns) == 1 else "/".join(str(n) for n in sorted(ns))
+
+    header = ["Controller", "Occupancy", "all"] + [
+        f"{g.partition('.')[2]} (n={count(g)})" for g in groups]
+    body = [[r.controller, r.occupancy_source,
+             format_cell(r.metrics.get(f"{BREAKDOWN_L2}.{AVG}"), digits)]
+            + [format_cell(r.metrics.get(breakdown_key(g)), digits) for g in groups]
+            for r in results.rows]  # fmt: skip
+    title = ("L2 at t avg (m) per command (the window's driving command) and per scenario "
+             "kind (synthetic data):\n\n")
+    return title + markdown_table(header, body, labels=2)
