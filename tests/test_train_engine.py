@@ -275,3 +275,24 @@ def test_train_recipes_parse_and_the_previous_recipe_differs_in_two_budgets_only
         worldmodel=dataclasses.replace(previous.worldmodel, max_train_scenes=24),
     )
     assert rebuilt == shipped
+
+
+def test_mixed_recipe_keeps_the_tokenizer_and_changes_the_ego_loss():
+    # MODEL_CARD.md: tiny-synth-mixed.yaml retrains stage 2 only, on the shipped tokenizer
+    # (its stage 1 is tiny-synth.yaml's); stage 2 trains each mode on its command's windows
+    # with the smooth displacement loss
+    import dataclasses
+    from pathlib import Path
+
+    from worldmodel.train.config import load_train_config
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "train"
+    mixed = load_train_config(root / "tiny-synth-mixed.yaml")
+    urban = load_train_config(root / "tiny-synth.yaml")
+    assert mixed.tokenizer == urban.tokenizer and mixed.seed == urban.seed
+    wm = mixed.worldmodel
+    assert (wm.disp_all_modes, wm.disp_smooth, wm.disp_weight) == (False, 0.5, 1.0)
+    assert (urban.worldmodel.disp_all_modes, urban.worldmodel.disp_smooth) == (True, 0.0)
+    same_loop = dataclasses.replace(urban.worldmodel.loop, max_steps=wm.loop.max_steps,
+                                    max_val_samples=wm.loop.max_val_samples)
+    assert wm.loop == same_loop

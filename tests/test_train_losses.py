@@ -202,3 +202,21 @@ def test_enet_class_weights_and_weighted_ce():
     nll = -logits.log_softmax(1).gather(1, occ[:, None]).squeeze(1)  # (1, 2, 2, 1)
     wv = w[occ]
     assert parts["ce"].item() == pytest.approx(((nll * wv).sum() / wv.sum()).item(), rel=1e-6)
+
+
+def test_worldmodel_loss_smooth_displacement():
+    """The pseudo-Huber displacement term: 0 at 0, ~|e|^2 / 2s below s, ~|e| - s beyond."""
+    code_logits = torch.zeros(1, 1, 1, 1, 2)
+    target_codes = torch.zeros(1, 1, 1, 1, dtype=torch.long)
+    cmd = torch.tensor([[[0.0, 0.0, 1.0]]])
+    target = torch.zeros(1, 1, 2)
+    for e, want in ((0.0, 0.0), (0.01, 0.01**2 / 1.0), (30.0, 30.0 - 0.5)):
+        modes = torch.tensor([[[[0.0, 0.0], [0.0, 0.0], [0.0, e]]]], requires_grad=True)
+        _, parts = worldmodel_loss(code_logits, target_codes, modes, target, cmd, 1.0, 1.0,
+                                   disp_all_modes=False, disp_smooth=0.5)
+        assert parts["disp_l2"].item() == pytest.approx(want, rel=1e-3, abs=1e-9)
+    modes = torch.zeros(1, 1, 3, 2, requires_grad=True)
+    total, _ = worldmodel_loss(code_logits, target_codes, modes, target, cmd, 1.0, 1.0,
+                               disp_all_modes=False, disp_smooth=0.5)
+    total.backward()
+    assert torch.isfinite(modes.grad).all() and modes.grad.abs().max() == 0.0  # smooth at 0

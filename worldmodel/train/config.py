@@ -114,11 +114,16 @@ class WorldModelStageConfig:
     protocol: Literal["clean", "occworld"] = "clean"  # windowing / ego-input protocol of the data
     code_weight: float = 1.0  # weight of the next-frame code cross-entropy
     disp_weight: float = 0.1  # weight of the ego displacement L2 (OccWorld: 0.1)
-    disp_all_modes: bool = True  # L2 on all 3 decoded modes (reference) vs the commanded one
+    # L2 on all 3 decoded modes (they learn alike) vs the commanded one only (the reference
+    # OccWorld's pose loss, which weights each mode by the command one-hot)
+    disp_all_modes: bool = True
+    # [m] pseudo-Huber scale of the displacement L2, sqrt(|e|^2 + s^2) - s (0 = the plain
+    # norm): smooth at zero error, so a residual ego head learns corrections (losses.py)
+    disp_smooth: float = 0.0
     max_train_scenes: int = 0  # train on the first N scenes of the split only (0 = all)
 
     def __post_init__(self) -> None:
-        for name in ("code_weight", "disp_weight", "max_train_scenes"):
+        for name in ("code_weight", "disp_weight", "disp_smooth", "max_train_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 

@@ -150,6 +150,7 @@ def worldmodel_loss(
     disp_weight: float,
     disp_all_modes: bool = True,
     disp_mask: torch.Tensor | None = None,
+    disp_smooth: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Stage-2 objective: next-frame code CE + ``disp_weight`` x L2 on the ego displacement.
 
@@ -160,9 +161,17 @@ def worldmodel_loss(
         disp_modes: (B, T, K, 2) decoded ego displacement per mode [m] (lidar frame).
         target_disp: (B, T, 2) ground-truth displacement of frames 1 .. T [m].
         command: (B, T, K) one-hot command selecting the scored mode.
-        disp_all_modes: reference behaviour, the L2 of every mode to the target
-            (summed over modes); otherwise only the commanded mode's L2.
+        disp_all_modes: the L2 of every mode to the target (summed over modes), which
+            trains the K modes alike; otherwise only the commanded mode's L2, as the
+            reference OccWorld's pose loss does (it weights each mode by the command
+            one-hot), so each mode learns from the windows of its command.
         disp_mask: (B, T) 1 where the displacement target is valid (default all).
+        disp_smooth: [m] when > 0, the L2 norm ``|e|`` becomes the pseudo-Huber
+            ``sqrt(|e|^2 + s^2) - s``: quadratic below ``s``, ``|e|`` beyond. The plain
+            norm's gradient has unit length however small the error, so on windows the
+            ego head's prior already gets right it is noise as large as the signal, and a
+            residual head trained on it stays at the prior (it does not learn to read the
+            scene: tests/test_train_modes.py).
 
     Returns:
         (total loss, detached parts ``{"code_ce", "disp_l2", "code_acc"}``).
@@ -171,7 +180,11 @@ def worldmodel_loss(
     code_ce = F.cross_entropy(code_logits.float().reshape(-1, num_codes), target_codes.reshape(-1))
     with torch.no_grad():
         code_acc = (code_logits.argmax(dim=-1) == target_codes).float().mean()
-    err = (disp_modes.float() - target_disp[:, :, None, :].float()).norm(dim=-1)  # (B, T, K)
+    diff = disp_modes.float() - target_disp[:, :, None, :].float()  # (B, T, K, 2)
+    if disp_smooth > 0:
+        err = (diff.square().sum(dim=-1) + disp_smooth**2).sqrt() - disp_smooth  # (B, T, K)
+    else:
+        err = diff.norm(dim=-1)  # (B, T, K)
     if disp_all_modes:
         per_step = err.sum(dim=-1)  # (B, T)
     else:

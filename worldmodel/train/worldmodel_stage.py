@@ -180,7 +180,7 @@ class WorldModelObjective(nn.Module):
         return worldmodel_loss(
             code_logits, idx[:, 1:], modes, disp[:, 1:], cmd[:, :-1],
             code_weight=self.stage.code_weight, disp_weight=disp_weight,
-            disp_all_modes=self.stage.disp_all_modes,
+            disp_all_modes=self.stage.disp_all_modes, disp_smooth=self.stage.disp_smooth,
         )
 
 
