@@ -296,3 +296,27 @@ def test_mixed_recipe_keeps_the_tokenizer_and_changes_the_ego_loss():
     same_loop = dataclasses.replace(urban.worldmodel.loop, max_steps=wm.loop.max_steps,
                                     max_val_samples=wm.loop.max_val_samples)
     assert wm.loop == same_loop
+
+
+@pytest.mark.parametrize("stage", ["tokenizer", "worldmodel"])
+def test_stage2_on_a_shipped_model_keeps_its_tokenizer_record(tmp_path, stage):
+    # retraining the transformer on a stage-2 checkpoint's tokenizer (tiny-synth-mixed.yaml)
+    # records that checkpoint's tokenizer stage, not its stage-2 record
+    from worldmodel import OccWorldConfig, TokenizerConfig, TransformerConfig, build_occworld
+    from worldmodel.checkpoint import save_checkpoint
+    from worldmodel.train.run import load_stage1
+
+    tok = TokenizerConfig(grid_shape=(16, 16, 4), class_dim=4, base_channels=8,
+                          channel_mult=(1, 2, 4), latent_dim=16, codebook_size=32)
+    cfg = OccWorldConfig(tokenizer=tok, transformer=TransformerConfig(
+        channels=(16, 32, 64), num_heads=2, temporal_layers=1, ego_layers=1, ego_dim=16))
+    tokenizer_record = {"stage": "tokenizer", "steps": 8000, "unreachable_classes": []}
+    extra = tokenizer_record if stage == "tokenizer" else {
+        "stage": "worldmodel", "steps": 240, "tokenizer_stage": tokenizer_record}
+    model = build_occworld(cfg)
+    save_checkpoint(tmp_path / "m.safetensors", model, cfg, extra=extra)
+    fresh, record = load_stage1(str(tmp_path / "m.safetensors"), cfg, seed=0)
+    assert record["steps"] == 8000 and record["unreachable_classes"] == []
+    for a, b in zip(fresh.tokenizer.state_dict().values(), model.tokenizer.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)

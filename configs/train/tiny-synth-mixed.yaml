@@ -41,7 +41,7 @@ worldmodel:
   disp_smooth: 0.5            # [m] pseudo-Huber: the plain norm's unit gradient at ~0 error kept the head at its prior
   max_train_scenes: 0         # every scene of the split
   loop:
-    max_steps: 200
+    max_steps: 100
     batch_size: 1
     log_every: 5
     checkpoint_every: 10

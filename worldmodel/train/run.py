@@ -183,8 +183,14 @@ def train_tokenizer(args: RunArgs) -> dict[str, float]:
 
 def load_stage1(path: str, model_cfg: OccWorldConfig, seed: int):
     """A fresh model of ``model_cfg`` (transformer initialised from ``seed``) holding the
-    tokenizer weights of the stage-1 checkpoint ``path``."""
+    tokenizer weights of the stage-1 checkpoint ``path``, and that stage's record.
+
+    ``path`` may also be a stage-2 checkpoint (a shipped model, to retrain its transformer
+    on its tokenizer): its record is then the ``tokenizer_stage`` it carries, not its own
+    stage-2 record."""
     trained, ckpt_cfg, extra = load_checkpoint(path)
+    if extra.get("stage") == "worldmodel" and isinstance(extra.get("tokenizer_stage"), dict):
+        extra = extra["tokenizer_stage"]
     if ckpt_cfg.tokenizer != model_cfg.tokenizer:
         raise ConfigError(f"{path}: its tokenizer config {to_dict(ckpt_cfg.tokenizer)} differs "
                           f"from --config's {to_dict(model_cfg.tokenizer)}")
