@@ -74,7 +74,9 @@ def test_breakdown_leaves_every_other_number_alone_and_needs_no_kind(windows):
     without = score(samples, records, {})  # real data: no kind recorded
     for a, b in zip(with_kinds.rows, without.rows, strict=True):
         plain = {k: v for k, v in a.metrics.items() if not k.startswith("breakdown.kind.")}
-        assert plain == b.metrics
+        assert plain.keys() == b.metrics.keys()
+        for k, v in plain.items():  # NaN: a rate over no colliding step, in both
+            assert (np.isnan(v) and np.isnan(b.metrics[k])) or v == b.metrics[k], k
         assert not any(k.startswith("breakdown.kind.") for k in b.metrics)
         assert any(k.startswith("breakdown.command.") for k in b.metrics)
 
