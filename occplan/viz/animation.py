@@ -13,6 +13,7 @@ over it. Written with matplotlib's PillowWriter, atomically.
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,24 @@ def _se2_inverse(pose: np.ndarray) -> np.ndarray:
     return out
 
 
+
+@contextmanager
+def gif_writer(fig, out_path: str | os.PathLike, fps: int, dpi: int):
+    """A PillowWriter on ``fig`` whose GIF appears at ``out_path`` only when the block
+    ends without an error (written under a temporary name, then renamed)."""
+    writer = PillowWriter(fps=int(fps))
+    with atomic_path(out_path) as tmp:
+        gif_tmp = tmp.with_name(tmp.name + ".gif")  # Pillow picks the format by suffix
+        try:
+            writer.setup(fig, gif_tmp, dpi=dpi)
+            yield writer
+            writer.finish()
+            os.replace(gif_tmp, tmp)
+        finally:
+            if gif_tmp.exists():
+                gif_tmp.unlink()
+
+
 def render_gif(view: SampleView, out_path: str | os.PathLike, fps: int = 2,
                reference: str | None = None, window: str | None = "auto") -> Path:
     """Animated GIF over the horizon, one frame per 0.5 s step.
@@ -152,44 +171,35 @@ def render_gif(view: SampleView, out_path: str | os.PathLike, fps: int = 2,
               GIF_PANEL_IN / width, GIF_PANEL_IN / height) for p in range(n)]
     legend_x = (GIF_LEFT_IN + n * GIF_PANEL_IN + (n - 1) * GIF_GAP_IN + 0.15) / width
     fig = new_figure(width, height)
-    writer = PillowWriter(fps=int(fps))
-    with atomic_path(out_path) as tmp:
-        gif_tmp = tmp.with_name(tmp.name + ".gif")  # Pillow picks the format by suffix
-        try:
-            writer.setup(fig, gif_tmp, dpi=GIF_DPI)
-            for k in range(num_frames):
-                fig.clear()
-                warp = warps[k]
-                warp_yaw = float(np.arctan2(warp[1, 0], warp[0, 0]))  # [rad]
-                bevs, lines = [], []
-                for p, (name, seq) in enumerate(panels):
-                    ax = fig.add_axes(rects[p])
-                    bev = current_bev if seq is None else bev_semantics(seq[k])
-                    bevs.append(bev)
-                    draw_occupancy(ax, bev)
-                    frame = "current ego frame" if seq is None else f"ego frame at step {k + 1}"
-                    setup_bev_axes(ax, window, f"{name}, {frame}")
-                    lines = [
-                        draw_trajectory(
-                            ax, transform_points(warp, points), heading + warp_yaw, style,
-                            view.lidar2ego, box_steps=[k] if k < traj.num_steps else [],
-                            upto=min(k, traj.num_steps - 1), label=traj.name,
-                            start_ego=transform_points(warp, start))
-                        for traj, points, heading, style in drawn
-                    ]
-                    if seq is None:
-                        draw_current_ego(ax)
-                handles = lines + ([Patch(facecolor="#333333", label="ego now")]
-                                   if panels[0][1] is None else [])
-                visible = [bev_in_window(b, window) for b in bevs]
-                fig.legend(handles=handles + class_legend_handles(*visible), loc="center left",
-                           bbox_to_anchor=(legend_x, 0.5), fontsize=7, frameon=False)
-                fig.suptitle(f"{view.title or 'sample ' + view.token}: "
-                             f"t = {(k + 1) * KEYFRAME_DT:g} s", fontsize=10)
-                writer.grab_frame()
-            writer.finish()
-            os.replace(gif_tmp, tmp)
-        finally:
-            if gif_tmp.exists():
-                gif_tmp.unlink()
+    with gif_writer(fig, out_path, fps, GIF_DPI) as writer:
+        for k in range(num_frames):
+            fig.clear()
+            warp = warps[k]
+            warp_yaw = float(np.arctan2(warp[1, 0], warp[0, 0]))  # [rad]
+            bevs, lines = [], []
+            for p, (name, seq) in enumerate(panels):
+                ax = fig.add_axes(rects[p])
+                bev = current_bev if seq is None else bev_semantics(seq[k])
+                bevs.append(bev)
+                draw_occupancy(ax, bev)
+                frame = "current ego frame" if seq is None else f"ego frame at step {k + 1}"
+                setup_bev_axes(ax, window, f"{name}, {frame}")
+                lines = [
+                    draw_trajectory(
+                        ax, transform_points(warp, points), heading + warp_yaw, style,
+                        view.lidar2ego, box_steps=[k] if k < traj.num_steps else [],
+                        upto=min(k, traj.num_steps - 1), label=traj.name,
+                        start_ego=transform_points(warp, start))
+                    for traj, points, heading, style in drawn
+                ]
+                if seq is None:
+                    draw_current_ego(ax)
+            handles = lines + ([Patch(facecolor="#333333", label="ego now")]
+                               if panels[0][1] is None else [])
+            visible = [bev_in_window(b, window) for b in bevs]
+            fig.legend(handles=handles + class_legend_handles(*visible), loc="center left",
+                       bbox_to_anchor=(legend_x, 0.5), fontsize=7, frameon=False)
+            fig.suptitle(f"{view.title or 'sample ' + view.token}: "
+                         f"t = {(k + 1) * KEYFRAME_DT:g} s", fontsize=10)
+            writer.grab_frame()
     return out_path

@@ -13,15 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from matplotlib.animation import PillowWriter
 from matplotlib.patches import Polygon
 
-from occplan.atomic import atomic_path
 from occplan.constants import LIDARSEG_HUMAN
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
 from occplan.metrics.episode import EpisodeTrace
 from occplan.sim.records import load_trace
+from occplan.viz.animation import gif_writer
 from occplan.viz.figures import new_figure
 
 WINDOW = 40.0  # [m] half side of the window around the ego
@@ -43,51 +42,42 @@ def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: in
     steps = list(range(0, len(trace.ego), every))
     drivable = trace.map.drivable if isinstance(trace.map.drivable, shapely.Geometry) else None
     fig = new_figure(5.0, 5.2)
-    writer = PillowWriter(fps=int(fps))
-    with atomic_path(out_path) as tmp:
-        gif_tmp = tmp.with_name(tmp.name + ".gif")  # Pillow picks the format by suffix
-        try:
-            writer.setup(fig, gif_tmp, dpi=80)
-            for t in steps:
-                fig.clear()
-                ax = fig.add_axes((0.08, 0.06, 0.9, 0.86))
-                cx, cy = trace.ego[t, :2]
-                ax.set_xlim(cx - WINDOW, cx + WINDOW)
-                ax.set_ylim(cy - WINDOW, cy + WINDOW)
-                ax.set_aspect("equal")
-                ax.tick_params(labelsize=6)
-                if drivable is not None:
-                    view = shapely.box(cx - WINDOW, cy - WINDOW, cx + WINDOW, cy + WINDOW)
-                    area = drivable.intersection(view)
-                    for poly in getattr(area, "geoms", [area]):
-                        if isinstance(poly, shapely.Polygon) and not poly.is_empty:
-                            ax.add_patch(Polygon(np.asarray(poly.exterior.coords), closed=True,
-                                                 facecolor="#dddddd", edgecolor="none",
-                                                 zorder=0))  # fmt: skip
-                for n in np.flatnonzero(trace.agent_valid[t]):
-                    human = trace.agent_type[n] in LIDARSEG_HUMAN
-                    _box(ax, trace.agents[t, n], *trace.agent_size[n],
-                         "#e08000" if human else "#3060c0", fill=True)  # fmt: skip
-                if trace.expert is not None:
-                    ax.plot(*trace.expert[:, :2].T, "--", color="#777777", lw=0.8, zorder=1,
-                            label="expert")  # fmt: skip
-                ax.plot(*trace.ego[: t + 1, :2].T, color="#202020", lw=1.5, zorder=4,
-                        label="driven")  # fmt: skip
-                made = np.flatnonzero(trace.plan_steps <= t)
-                if len(made):
-                    plan = trace.plans[made[-1]]
-                    ax.plot(*plan.T, "o-", color="#c02020", ms=2.5, lw=1.0, zorder=5,
-                            label="plan")  # fmt: skip
-                _box(ax, trace.ego[t], trace.ego_length, trace.ego_width, "#202020", True, 6)
-                ax.legend(loc="upper left", fontsize=6, frameon=False)
-                ax.set_title(f"{trace.episode} [{trace.planner}]  t = {t * trace.dt:.1f} s  "
-                             f"v = {trace.ego[t, 3]:.1f} m/s", fontsize=7)  # fmt: skip
-                writer.grab_frame()
-            writer.finish()
-            os.replace(gif_tmp, tmp)
-        finally:
-            if gif_tmp.exists():
-                gif_tmp.unlink()
+    with gif_writer(fig, out_path, fps, 80) as writer:
+        for t in steps:
+            fig.clear()
+            ax = fig.add_axes((0.08, 0.06, 0.9, 0.86))
+            cx, cy = trace.ego[t, :2]
+            ax.set_xlim(cx - WINDOW, cx + WINDOW)
+            ax.set_ylim(cy - WINDOW, cy + WINDOW)
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=6)
+            if drivable is not None:
+                view = shapely.box(cx - WINDOW, cy - WINDOW, cx + WINDOW, cy + WINDOW)
+                area = drivable.intersection(view)
+                for poly in getattr(area, "geoms", [area]):
+                    if isinstance(poly, shapely.Polygon) and not poly.is_empty:
+                        ax.add_patch(Polygon(np.asarray(poly.exterior.coords), closed=True,
+                                             facecolor="#dddddd", edgecolor="none",
+                                             zorder=0))  # fmt: skip
+            for n in np.flatnonzero(trace.agent_valid[t]):
+                human = trace.agent_type[n] in LIDARSEG_HUMAN
+                _box(ax, trace.agents[t, n], *trace.agent_size[n],
+                     "#e08000" if human else "#3060c0", fill=True)  # fmt: skip
+            if trace.expert is not None:
+                ax.plot(*trace.expert[:, :2].T, "--", color="#777777", lw=0.8, zorder=1,
+                        label="expert")  # fmt: skip
+            ax.plot(*trace.ego[: t + 1, :2].T, color="#202020", lw=1.5, zorder=4,
+                    label="driven")  # fmt: skip
+            made = np.flatnonzero(trace.plan_steps <= t)
+            if len(made):
+                plan = trace.plans[made[-1]]
+                ax.plot(*plan.T, "o-", color="#c02020", ms=2.5, lw=1.0, zorder=5,
+                        label="plan")  # fmt: skip
+            _box(ax, trace.ego[t], trace.ego_length, trace.ego_width, "#202020", True, 6)
+            ax.legend(loc="upper left", fontsize=6, frameon=False)
+            ax.set_title(f"{trace.episode} [{trace.planner}]  t = {t * trace.dt:.1f} s  "
+                         f"v = {trace.ego[t, 3]:.1f} m/s", fontsize=7)  # fmt: skip
+            writer.grab_frame()
     return out_path
 
 
