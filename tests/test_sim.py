@@ -238,3 +238,18 @@ def test_episode_gif(full_run, tmp_path):
     name = json.loads((full_run / "per_episode.jsonl").read_text().splitlines()[0])["episode"]
     out = render_episode_gif(load_trace(full_run, name, "cv"), tmp_path / "ep.gif")
     assert out.read_bytes()[:6] == b"GIF89a"
+
+
+def test_a_simulated_ego_beyond_the_scenery_sees_bare_terrain():
+    from occplan.data.synthetic.render import NO_OBJECT, TERRAIN, FrameRenderer, StaticMap
+
+    shape = (500, 500)  # MAP_RES (0.4 m) cells, world x, y in [-100, 100) m
+    zeros = np.zeros(shape, np.uint8)
+    smap = StaticMap(-100.0, -100.0, np.full(shape, 7, np.uint8),
+                     np.full(shape, NO_OBJECT, np.uint8), zeros, zeros)  # fmt: skip
+    with pytest.raises(ValueError, match="beyond the static map"):
+        FrameRenderer(smap).static_columns(500.0, 0.0, 0.0)
+    ground, obj, _, _ = FrameRenderer(smap, beyond_map="terrain").static_columns(500.0, 0.0, 0.0)
+    assert np.all(ground == TERRAIN) and np.all(obj == NO_OBJECT)
+    inside = FrameRenderer(smap, beyond_map="terrain").static_columns(0.0, 0.0, 0.0)[0]
+    np.testing.assert_array_equal(inside, FrameRenderer(smap).static_columns(0.0, 0.0, 0.0)[0])

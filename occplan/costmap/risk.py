@@ -1,4 +1,4 @@
-"""Risk-aware cost maps from K sampled futures (issue 27; the rule and why:
+"""Risk-aware cost maps from K sampled futures (the rule and why:
 docs/costmap.md, "Risk-aware cost maps").
 
 The MPC reads one signed distance field ``f`` per step and uses it twice: the hard

@@ -98,7 +98,7 @@ class ReactiveSynthWorld(World):
         expert_xy = np.array([p[:2] for _, p in trace])
         self.route = self._route(layout, expert_xy)
         self.smap = build_static_map(layout, self.expert.ego[:, :2], cover=self.route)
-        self.renderer = FrameRenderer(self.smap)
+        self.renderer = FrameRenderer(self.smap, beyond_map="terrain")
         self.reset()
 
     # --- scene -------------------------------------------------------------------------

@@ -183,8 +183,14 @@ def paint_boxes(sem: np.ndarray, boxes_ego: np.ndarray, box_cls: np.ndarray, cx:
 class FrameRenderer:
     """Renders ego-frame Occ3D frames of one scene; grids and sensor geometry built once."""
 
-    def __init__(self, smap: StaticMap) -> None:
+    def __init__(self, smap: StaticMap, beyond_map: str = "raise") -> None:
+        """beyond_map: what a grid column outside the static map holds: "raise" (the
+        generator: its map covers every frame, so that is a bug) or "terrain" (a simulated
+        ego may drive anywhere; the world beyond the scenery is bare terrain)."""
+        if beyond_map not in ("raise", "terrain"):
+            raise ValueError(f"beyond_map must be 'raise' or 'terrain', got {beyond_map!r}")
         self.smap = smap
+        self.beyond_map = beyond_map
         self.cx = voxel_centers(0)  # (X,) [m] ego x of column centres
         self.cy = voxel_centers(1)  # (Y,)
         self.cz = voxel_centers(2)  # (Z,)
@@ -217,14 +223,16 @@ class FrameRenderer:
         m = self.smap
         i = np.floor((wx - m.x0) / MAP_RES).astype(np.int64)
         j = np.floor((wy - m.y0) / MAP_RES).astype(np.int64)
-        if (
-            i.min() < 0
-            or j.min() < 0
-            or i.max() >= m.ground.shape[0]
-            or j.max() >= m.ground.shape[1]
-        ):
+        inside = (i >= 0) & (j >= 0) & (i < m.ground.shape[0]) & (j < m.ground.shape[1])
+        if inside.all():
+            return m.ground[i, j], m.obj_cls[i, j], m.obj_bottom[i, j], m.obj_top[i, j]
+        if self.beyond_map == "raise":
             raise ValueError("ego grid extends beyond the static map")
-        return m.ground[i, j], m.obj_cls[i, j], m.obj_bottom[i, j], m.obj_top[i, j]
+        i, j = np.where(inside, i, 0), np.where(inside, j, 0)
+        return (np.where(inside, m.ground[i, j], TERRAIN).astype(np.uint8),
+                np.where(inside, m.obj_cls[i, j], NO_OBJECT).astype(np.uint8),
+                np.where(inside, m.obj_bottom[i, j], 0).astype(np.uint8),
+                np.where(inside, m.obj_top[i, j], 0).astype(np.uint8))  # fmt: skip
 
     def render(
         self, ego_pose: tuple[float, float, float], boxes_ego: np.ndarray, box_cls: np.ndarray
