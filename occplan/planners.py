@@ -31,6 +31,7 @@ from occplan.constants import NUM_FUTURE
 from occplan.data.types import TrackedObjects, Trajectory
 from occplan.errors import DataError
 from occplan.planner import Planner, check_plan, constant_velocity_lidar, history_yaw_change
+from occplan.validate import polyline
 
 
 @dataclass(frozen=True)
@@ -66,9 +67,7 @@ class EgoObservation:
         if self.objects is not None and not isinstance(self.objects, TrackedObjects):
             raise DataError(f"{w}: objects must be TrackedObjects, got {type(self.objects)}")
         if self.route is not None:
-            r = np.asarray(self.route)
-            if r.ndim != 2 or r.shape[1] != 2 or len(r) < 2 or not np.all(np.isfinite(r)):
-                raise DataError(f"{w}: route must be a finite (M >= 2, 2) array, got {r.shape}")
+            polyline(f"{w}: route", self.route)
         if self.speed_limit is not None and not (np.isfinite(self.speed_limit)
                                                  and self.speed_limit > 0):  # fmt: skip
             raise DataError(f"{w}: speed_limit must be a positive number, got {self.speed_limit}")

@@ -44,6 +44,20 @@ def float_array(name: str, value: Any, shape: tuple[int | None, ...] | None = No
     return arr
 
 
+def polyline(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 (M >= 2, 2) polyline of finite points [m] (a route, a lane
+    centreline)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(f"{name} must be a finite (M >= 2, 2) array of points, got "
+                        f"{type(value).__name__}") from None  # fmt: skip
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 2 or not np.all(np.isfinite(arr)):
+        raise DataError(f"{name} must be a finite (M >= 2, 2) array of points, got shape "
+                        f"{arr.shape}" + ("" if np.all(np.isfinite(arr)) else " with NaN/inf"))
+    return arr
+
+
 def class_ids(name: str, value: Any, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
     """``value`` as uint8 semantic class ids (0 .. NUM_CLASSES - 1) of ``shape``."""
     arr = np.asarray(value)

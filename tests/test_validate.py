@@ -8,7 +8,7 @@ import pytest
 from occplan.constants import NUM_CLASSES
 from occplan.errors import DataError, UsageError
 from occplan.planner import Planner
-from occplan.validate import class_ids, float_array, shape_text
+from occplan.validate import class_ids, float_array, polyline, shape_text
 
 
 def test_shape_text_prints_free_axes_as_n():
@@ -52,3 +52,15 @@ def test_a_planner_asked_for_what_it_lacks_is_a_usage_error():
         planner.refine(np.zeros((6, 2)), np.zeros((5, 2)), costmaps=None)
     with pytest.raises(UsageError, match="needs a world model"):
         planner.decoded_forecast(np.zeros((5, 200, 200, 16), np.uint8), np.zeros((5, 2)), None)
+
+
+@pytest.mark.parametrize("value", [np.zeros((1, 2)), np.zeros((3, 3)), np.full((3, 2), np.inf),
+                                   "route", [[0.0, "a"], [1.0, 2.0]]])  # fmt: skip
+def test_a_polyline_needs_two_finite_points(value):
+    with pytest.raises(DataError, match="route must be a finite"):
+        polyline("route", value)
+
+
+def test_a_polyline_comes_back_as_float64():
+    out = polyline("route", [[0, 0], [1, 2]])
+    assert out.dtype == np.float64 and out.shape == (2, 2)

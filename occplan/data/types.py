@@ -294,7 +294,7 @@ class AgentSet:
     @property
     def yaw_lidar(self) -> np.ndarray:
         """Heading [rad] of each box in the lidar frame: -yaw_s - pi/2."""
-        return -self.boxes[:, 6] - np.pi / 2
+        return _yaw_lidar(self.boxes)
 
     def future_centers(self) -> np.ndarray:
         """(N, 6, 2) box-centre xy [m] at each future step: centre + cumsum of displacements."""
@@ -314,6 +314,10 @@ class AgentSet:
         vel = np.zeros((len(self), 2)) if self.velocity is None else self.velocity
         return TrackedObjects(self.boxes.copy(), np.asarray(vel, dtype=np.float64).copy(),
                               self.lidarseg_type.copy())  # fmt: skip
+
+
+def _yaw_lidar(boxes: np.ndarray) -> np.ndarray:
+    return -boxes[:, 6] - np.pi / 2
 
 
 def _obstacle_types(t: np.ndarray) -> np.ndarray:
@@ -350,7 +354,7 @@ class TrackedObjects:
     @property
     def yaw_lidar(self) -> np.ndarray:
         """Heading [rad] of each box in the lidar frame: -yaw_s - pi/2."""
-        return -self.boxes[:, 6] - np.pi / 2
+        return _yaw_lidar(self.boxes)
 
     def obstacle_mask(self) -> np.ndarray:
         """bool (N,): vehicle or human objects (the metric's obstacles)."""

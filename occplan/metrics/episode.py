@@ -17,6 +17,7 @@ import numpy as np
 import shapely
 
 from occplan.errors import DataError
+from occplan.validate import polyline
 
 
 @dataclass(frozen=True)
@@ -28,9 +29,7 @@ class Lane:
     speed_limit: float | None = None  # [m/s]
 
     def __post_init__(self) -> None:
-        c = np.asarray(self.centreline)
-        if c.ndim != 2 or c.shape[1] != 2 or len(c) < 2 or not np.all(np.isfinite(c)):
-            raise DataError(f"Lane.centreline: expected finite (P >= 2, 2), got {c.shape}")
+        polyline("Lane.centreline", self.centreline)
 
 
 @dataclass(frozen=True)
@@ -66,9 +65,7 @@ class EpisodeMap:
     speed_limit: float | None = None  # [m/s] where lanes carry none
 
     def __post_init__(self) -> None:
-        r = np.asarray(self.route)
-        if r.ndim != 2 or r.shape[1] != 2 or len(r) < 2 or not np.all(np.isfinite(r)):
-            raise DataError(f"EpisodeMap.route: expected finite (M >= 2, 2), got {r.shape}")
+        polyline("EpisodeMap.route", self.route)
 
 
 @dataclass(frozen=True)
