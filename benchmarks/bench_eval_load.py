@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import load_text  # puts the repository on the import path
 
 TIMING_FIELDS = ("solve_time",)  # per row; the sample's "timings" are dropped as a whole
 
@@ -36,10 +36,6 @@ def hog(stop) -> None:
     while not stop.is_set():
         for _ in range(100_000):
             x = (x * 1103515245 + 12345) & 0xFFFFFFFF
-
-
-def load_text() -> str:
-    return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
 def stripped(line: str) -> dict:
@@ -108,8 +104,8 @@ def main(argv=None) -> int:
         for p in hogs:
             p.join()
     print(f"{args.max_samples} windows, rows {args.controllers}, {threads.thread_settings()}")
-    print(f"  quiet: {idle_s:.1f} s, load average after {idle_load}")
-    print(f"  {args.hogs} hogs: {hog_s:.1f} s, load average after {hog_load}")
+    print(f"  quiet: {idle_s:.1f} s, after it {idle_load}")
+    print(f"  {args.hogs} hogs: {hog_s:.1f} s, after it {hog_load}")
     a = (out / "idle" / "per_sample.jsonl").read_text().splitlines()
     b = (out / "hog" / "per_sample.jsonl").read_text().splitlines()
     if len(a) != len(b):

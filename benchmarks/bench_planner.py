@@ -4,6 +4,7 @@
         [--wait-policy passive] [--controllers osqp,casadi] [--samples 10]
     python benchmarks/bench_planner.py --sequential [--paths planning,fast,uncached,bf16]
         [--data DIR --infos PKL] [--samples 8]
+    python benchmarks/bench_planner.py --flops [--threads 2]
 
 Default mode: plans on windows of a synthetic val split (generated into --data if
 absent) with the shipped tiny model, and prints the median (and p95) of each stage:
@@ -20,6 +21,13 @@ weights, alternating path order from window to window:
   the cache);
 * ``bf16``: ``fast`` under bfloat16 autocast.
 
+``--flops``: the arithmetic of one sequential forecast (a window after the first of a
+scene, the planner's default path) counted by ``torch.utils.flop_counter`` per stage
+(encoding the one new frame, the transformer rollout, the planning decode), against
+this machine's fp32 rate on a large matrix product (best of 5 calls, on ``--threads``
+threads): their ratio is the fastest the forecast could run here at that rate, a
+floor no scheduling or caching of the same work goes below.
+
 Each path has its own controller (the MPC warm-starts from its previous solve). The
 first window (every path encodes all five frames) is left out of the medians. The class
 ids of every path are compared with ``uncached``'s in the layers the path decodes
@@ -34,11 +42,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import add_split_args, load_text, open_split  # repository on the path
 
 PATHS = ("planning", "fast", "uncached", "bf16")
 
@@ -51,20 +57,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="OpenMP wait policy (default: OCCPLAN_WAIT_POLICY, else passive)")
     ap.add_argument("--controllers", default="osqp,casadi")
     ap.add_argument("--samples", type=int, default=10, help="plans per controller / path")
-    ap.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "occplan_bench_val"),
-                    help="data root (a synthetic split is generated there when --infos is "
-                         "not given)")
-    ap.add_argument("--infos", default=None, help="info pickle of --data (default: generate)")
+    add_split_args(ap)
     ap.add_argument("--sequential", action="store_true",
                     help="consecutive windows of one scene, paths side by side")
     ap.add_argument("--paths", default="planning,fast,uncached",
                     help=f"forecast paths for --sequential, from {','.join(PATHS)}")
+    ap.add_argument("--flops", action="store_true",
+                    help="count the forecast's FLOP per stage against this machine's rate")
     ap.add_argument("--scene-start", type=int, default=0, help="first window (--sequential)")
     return ap.parse_args(argv)
-
-
-def load_text() -> str:
-    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def main(argv=None) -> int:
@@ -77,15 +78,14 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    from occplan.data.dataset import WindowDataset
-    from occplan.data.synthetic import generate_dataset
     from occplan.planner import Planner
 
     threads.set_threads(args.threads)
-    infos = args.infos or generate_dataset(args.data, 2, 16, 4321, "val")
-    ds = WindowDataset(args.data, infos)
+    ds = open_split(args)
     print(f"checkpoint {args.checkpoint}, {threads.thread_settings()}, torch {torch.__version__}, "
           f"{load_text()}")
+    if args.flops:
+        return flop_floor(args, ds, torch, Planner)
     if args.sequential:
         return sequential(args, ds, np, torch, Planner)
     for name in args.controllers.split(","):
@@ -184,6 +184,61 @@ def sequential(args, ds, np, torch, Planner) -> int:
         if p in paths:
             fc = forecasters[p].frame_cache
             print(f"  {p} frame cache: {fc.hits} hits, {fc.misses} misses")
+    return 0
+
+
+def matmul_rate(torch, n: int = 2048, calls: int = 5) -> float:
+    """This machine's fp32 rate [FLOP/s] on an (n, n) @ (n, n) product, best of ``calls``."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = float("inf")
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n**3 / best
+
+
+def flop_floor(args, ds, torch, Planner) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from occplan.planner import planning_layers
+
+    planner = Planner.from_pretrained(args.checkpoint, controller="none")
+    fc = planner.forecaster
+    tok = fc.model.tokenizer
+    layers = planning_layers(planner.config.costmap)
+    scene0, _ = ds.index[args.scene_start]
+    first, second = [i for i in range(args.scene_start, len(ds)) if ds.index[i][0] == scene0][:2]
+    inputs = []
+    for i in (first, second):
+        s = ds[i]
+        inputs.append((torch.as_tensor(s.history_occ)[None],
+                       torch.as_tensor(s.history_disp, dtype=torch.float32)[None],
+                       torch.as_tensor(s.history_command, dtype=torch.float32)[None]))
+
+    def gflop(fn) -> float:
+        with FlopCounterMode(display=False) as counter:
+            fn()
+        return counter.get_total_flops() / 1e9
+
+    with torch.no_grad():
+        fc.forecast(*inputs[0], layers=layers)  # fills the frame-code cache
+        total = gflop(lambda: fc.forecast(*inputs[1], layers=layers))
+        fc.clear_frame_cache()
+        fcast = fc.forecast(*inputs[1], layers=layers)
+        encode = gflop(lambda: tok.encode(inputs[1][0][0, -1:].long()))
+        decode = gflop(lambda: tok.decode_classes(fcast.code_indices[0], layers=layers))
+    rate = matmul_rate(torch) / 1e9
+    print(f"\nsequential forecast of window {second} (frame cache filled by window {first}), "
+          f"planning decode of layers {layers[0]}..{layers[1] - 1}:")
+    for name, value in (("encode 1 new frame", encode),
+                        ("transformer rollout", total - encode - decode),
+                        ("decode 6 frames", decode), ("total", total)):
+        print(f"  {name:<20} {value:7.1f} GFLOP")
+    print(f"  fp32 matmul rate here: {rate:.0f} GFLOP/s on {torch.get_num_threads()} threads; "
+          f"{load_text()}")
+    print(f"  floor at that rate: {1000 * total / rate:.0f} ms per forecast")
     return 0
 
 

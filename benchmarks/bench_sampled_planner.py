@@ -16,14 +16,11 @@ since the machine may be shared.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from dataclasses import replace
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import add_split_args, load_text, open_split  # repository on the path
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -33,15 +30,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--controller", default="osqp", help="osqp, casadi or none")
     ap.add_argument("--ks", default="4,8", help="sample counts K to time beside the argmax")
     ap.add_argument("--samples", type=int, default=6, help="timed windows")
-    ap.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "occplan_bench_val"),
-                    help="data root (a synthetic split is generated there when --infos is "
-                         "not given)")
-    ap.add_argument("--infos", default=None, help="info pickle of --data (default: generate)")
+    add_split_args(ap)
     return ap.parse_args(argv)
-
-
-def load_text() -> str:
-    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def main(argv=None) -> int:
@@ -52,13 +42,10 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    from occplan.data.dataset import WindowDataset
-    from occplan.data.synthetic import generate_dataset
     from occplan.planner import Planner
 
     threads.set_threads(args.threads)
-    infos = args.infos or generate_dataset(args.data, 2, 16, 4321, "val")
-    ds = WindowDataset(args.data, infos)
+    ds = open_split(args)
     print(f"checkpoint {args.checkpoint}, {threads.thread_settings()}, torch {torch.__version__}, "
           f"{load_text()}")
     base = Planner.from_pretrained(args.checkpoint, controller=args.controller)
