@@ -102,11 +102,34 @@ def _one_line(err: BaseException) -> str:
     return text or type(err).__name__
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run one command; every failure ends in one line on stderr and an exit status:
+def exit_status(err: BaseException, command: str) -> int:
+    """Print the one line that ends a failed ``command`` and return its exit status:
     ``EXIT_BAD_INPUT`` (2) for occplan's own errors about the input, ``EXIT_INTERNAL`` (1)
-    for an OSError (disk full, permission denied) or an unexpected exception (its
-    traceback with ``OCCPLAN_TRACEBACK=1``), 130 on Ctrl-C."""
+    for an OSError (disk full, permission denied) or an unexpected exception (re-raised,
+    traceback and all, with ``OCCPLAN_TRACEBACK=1``), 130 on Ctrl-C, 0 for a closed
+    output pipe (piped into e.g. ``head``, which has exited)."""
+    if isinstance(err, OccplanError):
+        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if isinstance(err, KeyboardInterrupt):
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    if isinstance(err, BrokenPipeError):
+        sys.stderr.close()
+        return 0
+    if isinstance(err, OSError):
+        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_INTERNAL
+    if os.environ.get("OCCPLAN_TRACEBACK"):
+        raise err
+    print(f"{command}: internal error: {type(err).__name__}: {_one_line(err)} (set "
+          "OCCPLAN_TRACEBACK=1 for the traceback)", file=sys.stderr)
+    return EXIT_INTERNAL
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; every failure ends in one line on stderr and an exit status
+    (:func:`exit_status`)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     name = next((a for a in argv if not a.startswith("-")), None)
     command = "occplan"
@@ -117,24 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         command = f"occplan {args.command}"
         threads.set_threads()
         return int(args.func(args) or 0)
-    except OccplanError as err:
-        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"{command}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into e.g. `head`, which has exited
-        sys.stderr.close()
-        return 0
-    except OSError as err:
-        print(f"{command}: error: {_one_line(err)}", file=sys.stderr)
-        return EXIT_INTERNAL
-    except Exception as err:  # noqa: BLE001 - the documented one-line contract
-        if os.environ.get("OCCPLAN_TRACEBACK"):
-            raise
-        print(f"{command}: internal error: {type(err).__name__}: {_one_line(err)} (set "
-              "OCCPLAN_TRACEBACK=1 for the traceback)", file=sys.stderr)
-        return EXIT_INTERNAL
+    except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001 - the one-line contract
+        return exit_status(err, command)
 
 
 if __name__ == "__main__":

@@ -193,3 +193,15 @@ def test_windows_agree_with_the_planning_dataset(synthetic_data, protocol):
         assert np.allclose(w.disp[:5], sample.history_disp, atol=1e-5)
         assert np.allclose(w.command[:5], sample.history_command)
         assert np.allclose(w.traj, sample.gt_traj, atol=1e-5)
+
+
+def test_torchrun_entry_fails_in_one_line_as_the_cli_does(tmp_path, capsys):
+    from worldmodel.train import cli as train_cli
+
+    missing = tmp_path / "missing.yaml"
+    args = ["tokenizer", "--config", str(missing), "--data-root", str(tmp_path),
+            "--infos", str(tmp_path / "infos.pkl"), "--out", str(tmp_path / "r")]
+    assert train_cli.main(args) == main(["train", *args]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and lines[0] == lines[1]
+    assert lines[0].startswith("occplan train: error:") and "missing.yaml" in lines[0]

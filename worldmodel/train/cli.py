@@ -99,21 +99,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m worldmodel.train.cli tokenizer|worldmodel ...`` (the torchrun entry)."""
-    from occplan.errors import OccplanError
+    """``python -m worldmodel.train.cli tokenizer|worldmodel ...`` (the torchrun entry);
+    failures end in one line and an exit status, as ``occplan train``'s do."""
+    from occplan.cli import exit_status
 
     parser = argparse.ArgumentParser(prog="python -m worldmodel.train.cli")
     register(parser.add_subparsers(dest="command", required=True))
     ns = parser.parse_args(["train", *(argv if argv is not None else sys.argv[1:])])
     try:
         return int(ns.func(ns) or 0)
-    except OccplanError as err:
-        print(f"occplan train: error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:  # disk full, permission denied: one line, as `occplan` prints it
-        where = f": {err.filename}" if err.filename else ""
-        print(f"occplan train: error: {err.strerror or err}{where}", file=sys.stderr)
-        return 1
+    except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001 - the one-line contract
+        return exit_status(err, "occplan train")
 
 
 if __name__ == "__main__":
