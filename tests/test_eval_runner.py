@@ -380,6 +380,15 @@ def test_eval_merge_refuses_what_cannot_be_pooled(settings, reference_run, synth
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
     assert not (tmp_path / "m").exists()
+    # an --out that is a merged run, or another evaluation, keeps its own results
+    before = (ref_out / "metrics.json").read_bytes()
+    for out, message in ((ref_out, "is one of the merged runs"),
+                         (gap, "holds an 'occplan eval' run")):
+        assert main(["eval-merge", "--results", str(ref_out), str(tmp_path / "run0"), "--out",
+                     str(out), "--no-plots"]) == 2  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert (ref_out / "metrics.json").read_bytes() == before
 
 
 def test_eval_compare_pairs_two_runs_window_by_window(settings, reference_run, synthetic_data,

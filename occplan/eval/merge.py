@@ -96,6 +96,21 @@ def pool_runs(results_dirs: list[str | Path], command: str = "eval-merge"
     return settings, merged, sources
 
 
+def check_merge_out(results_dirs: list[str | Path], out: str | Path) -> None:
+    """Refuse an ``out`` whose metrics.json / table.md are an evaluation's own: one of the
+    merged runs, or any directory holding an ``occplan eval`` run (its records or settings)
+    would have its results replaced by the pool's. A previous merge's directory is fine."""
+    target = Path(out).resolve()
+    for d in results_dirs:
+        if Path(d).resolve() == target:
+            raise DataError(f"eval-merge: --out {out} is one of the merged runs; its "
+                            "metrics.json would be replaced by the pool's: give a new directory")
+    if (target / "records").is_dir() or (target / "settings.json").is_file():
+        raise DataError(f"eval-merge: --out {out} holds an 'occplan eval' run (records/ or "
+                        "settings.json); its metrics.json would be replaced by the pool's: "
+                        "give a new directory")
+
+
 def split_of(settings: EvalSettings) -> tuple[Path, Path]:
     """The split an evaluation ran on: (data root, info pickle), resolved."""
     return Path(settings.data_root).resolve(), Path(settings.infos).resolve()
@@ -106,6 +121,7 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
     ``out/metrics.json`` and ``out/table.md`` (atomically) and returns the results."""
     if len(results_dirs) < 2:
         raise DataError("eval-merge: give at least two results directories")
+    check_merge_out(results_dirs, out)
     settings, merged, sources = pool_runs(results_dirs)
     results = summarize(merged, settings[0])
     pooled = dict(results.metadata["settings"])
@@ -121,5 +137,5 @@ def merge_results(results_dirs: list[str | Path], out: str | Path) -> EvalResult
     return results
 
 
-__all__ = ["load_run_settings", "merge_results", "pool_runs", "score_finished_run",
-           "split_of"]
+__all__ = ["check_merge_out", "load_run_settings", "merge_results", "pool_runs",
+           "score_finished_run", "split_of"]
