@@ -78,18 +78,34 @@ def atomic_path(path: str | os.PathLike, fsync: bool = True) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def flush_to_disk(tree: Path) -> None:
+    """fsync every file and directory under ``tree``: one pass over a directory whose
+    files were written without an fsync of their own, far cheaper than an fsync and a
+    directory fsync at each file's rename."""
+    for p in sorted(tree.rglob("*")):
+        if p.is_file():
+            _fsync_file(p)
+        elif p.is_dir():
+            _fsync_dir(p)
+    _fsync_dir(tree)
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary directory beside ``path``; rename it onto ``path`` on success.
 
     The directory gets mode 0777 minus the umask. An existing ``path`` is replaced only
-    after the new directory is complete.
+    after the new directory is complete; with ``fsync`` its files reach the disk before
+    the rename (:func:`flush_to_disk`), so a crash never leaves the new name on torn files
+    written without an fsync of their own.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        if fsync:
+            flush_to_disk(tmp)
         os.chmod(tmp, 0o777 & ~current_umask())
         if path.exists():
             old = path.with_name(f".{path.name}.old")

@@ -306,6 +306,33 @@ def test_atomic_files_follow_the_umask(tmp_path, umask, file_mode, dir_mode):
     assert stat.S_IMODE((tmp_path / "scene").stat().st_mode) == dir_mode
 
 
+def test_atomic_dir_syncs_its_files_before_the_rename(tmp_path, monkeypatch):
+    """Files written without an fsync of their own (labels.npz) reach the disk before the
+    directory takes its name, so a crash cannot leave the name on torn frames."""
+    import occplan.atomic as atomic
+
+    synced, renamed = [], []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        renamed.append((list(synced), str(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    with atomic_dir(tmp_path / "scene") as d:
+        for token in ("a", "b"):
+            (d / token).mkdir()
+            (d / token / "labels.npz").write_bytes(b"x")
+    before, target = renamed[0]
+    assert target == str(tmp_path / "scene")
+    assert sum(p.endswith("labels.npz") for p in before) == 2
+
+
 # --- 8. one line instead of a traceback ------------------------------------------------------
 
 

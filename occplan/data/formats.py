@@ -106,12 +106,13 @@ def load_labels(path: str | os.PathLike) -> OccLabels:
 
 
 def save_labels(path: str | os.PathLike, labels: OccLabels) -> None:
-    """Write ``labels`` as a compressed ``labels.npz`` (atomically; parents are created)."""
+    """Write ``labels`` as a compressed ``labels.npz`` (atomically, without an fsync of its
+    own; parents are created)."""
     if not isinstance(labels, OccLabels):
         raise TypeError(f"save_labels expects OccLabels, got {type(labels).__name__}")
     path = Path(path)
-    # no fsync per frame (it doubled the generation time): frames are rewritten
-    # deterministically, and `occplan data check` reads every one of them
+    # no fsync per frame (it doubled the generation time): a caller writing many frames
+    # flushes them at once (occplan.atomic.atomic_dir, as the generator's scenes do)
     with atomic_path(path, fsync=False) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(
