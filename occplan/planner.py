@@ -231,7 +231,8 @@ class PlanResult:
     mpc: MPCResult | None
     """The controller's full result (status, states, controls, slack, fallback, timings)."""
     forecast_occ: np.ndarray | None
-    """(6, X, Y, Z) uint8 forecast occupancy (each frame in its own ego frame)."""
+    """(6, X, Y, Z) uint8 forecast occupancy (each frame in its own ego frame); None when
+    no source of the call was ``forecast`` (the world model then only gave the plans)."""
     costmaps: CostMaps
     """The cost maps the plan was optimised on (planning frame; 7 maps: the observed
     current frame at 0 s, then 0.5 .. 3.0 s)."""
@@ -455,20 +456,22 @@ class Planner:
 
     def decoded_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
-                         layers: tuple[int, int] | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
+                         layers: tuple[int, int] | None = None, decode: bool = True
+                         ) -> tuple[np.ndarray | None, np.ndarray, int]:  # fmt: skip
         """The world model's own forecast: decoded occupancy (6, X, Y, Z) uint8, mode plans
         (3, 6, 2) [m] and the mode its rollout fed back (the last history command's).
         ``layers`` (lo, hi): decode those height layers only (the others FREE,
-        :meth:`worldmodel.Forecaster.decode_frames`); None: all."""
+        :meth:`worldmodel.Forecaster.decode_frames`); None: all. ``decode=False``: no
+        occupancy (None; the decoder is over half the forecast's work), the same plans."""
         if self.forecaster is None:
             raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
         dev = self.forecaster.device
         occ_t = torch.from_numpy(np.ascontiguousarray(history_occ))[None].to(dev)
         disp_t = torch.from_numpy(history_disp.astype(np.float32))[None].to(dev)
         cmd_t = None if history_command is None else torch.from_numpy(history_command)[None]
-        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE, layers=layers)
-        occ = out.occ[0].cpu().numpy()
+        out = self.forecaster.forecast(occ_t, disp_t, cmd_t, steps=NUM_FUTURE, layers=layers,
+                                       decode=decode)  # fmt: skip
+        occ = out.occ[0].cpu().numpy() if decode else None
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
         return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])
 
@@ -550,9 +553,10 @@ class Planner:
         this planner's own, if any). Returns ``plans[source][name]``: ``name`` is
         :data:`LEARNED` for the learned plan alone (no MPC) and each controller's
         ``backend`` for its refinement. The world model runs once (the learned plans and
-        the forecast are shared by every source); each source's cost maps are built once
-        and shared by its controllers. This is the planning path of :meth:`plan`, the
-        evaluation and the ablations.
+        the forecast are shared by every source; without the ``forecast`` source nothing
+        is decoded, since no other source reads the forecast occupancy); each source's
+        cost maps are built once and shared by its controllers. This is the planning path
+        of :meth:`plan`, the evaluation and the ablations.
 
         reference_lidar: (6, 2) [m] a plan from elsewhere (another planner, a file) to
         refine instead of the world model's; the world model then runs only where the
@@ -576,8 +580,10 @@ class Planner:
             sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist)
             forecast_occ, modes = sample_occ[0], sample_modes[0]  # sample 0: the argmax
             samples = (sample_occ, sample_modes)
-        elif reference is None or "forecast" in sources:
+        elif "forecast" in sources:
             forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
+        elif reference is None:  # the other sources need the learned plans, not the occupancy
+            _, modes, _ = self.decoded_forecast(occ_hist, disp, cmd_hist, decode=False)
         t_forecast = time.perf_counter() - t0
 
         # The mode the cost maps are warped with (forecast): the command's, else the default.

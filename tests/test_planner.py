@@ -82,6 +82,40 @@ def test_plan_sources_forecasts_once_and_equals_plan(planner, sample):
         np.testing.assert_array_equal(by_name["none"].learned_lidar, direct.learned_lidar)
 
 
+def test_sources_other_than_the_forecast_skip_the_decode(planner, sample):
+    """Without the forecast source the world model gives the plans only: nothing decoded,
+    the same learned plans and refinements as a call that decodes."""
+    decodes = []
+    tok = planner.forecaster.model.tokenizer
+    real = tok.decode_classes
+    tok.decode_classes = lambda *a, **k: decodes.append(1) or real(*a, **k)
+    try:
+        both = planner.plan_sample_sources(sample, ("forecast", "gt"))
+        n_both = len(decodes)
+        gt_only = planner.plan_sample_sources(sample, ("gt",))
+    finally:
+        del tok.decode_classes
+    assert n_both == 6 and len(decodes) == n_both  # one per forecast step, then none
+    a, b = both["gt"], gt_only["gt"]
+    assert b["none"].forecast_occ is None and a["none"].forecast_occ is not None
+    np.testing.assert_array_equal(a["none"].learned_modes_lidar, b["none"].learned_modes_lidar)
+    np.testing.assert_allclose(a["osqp"].optimized_lidar, b["osqp"].optimized_lidar,
+                               rtol=0, atol=1e-9)
+
+
+def test_forecast_without_decode_has_the_same_codes_and_modes(planner, sample):
+    fc = planner.forecaster
+    occ = torch.from_numpy(sample.history_occ)[None]
+    disp = torch.from_numpy(sample.history_disp.astype(np.float32))[None]
+    cmd = torch.from_numpy(sample.history_command)[None]
+    full, bare = fc.forecast(occ, disp, cmd), fc.forecast(occ, disp, cmd, decode=False)
+    assert bare.occ is None and full.occ is not None
+    assert torch.equal(full.code_indices, bare.code_indices)
+    assert torch.equal(full.disp_modes, bare.disp_modes) and torch.equal(full.mode, bare.mode)
+    with pytest.raises(ConfigError, match="decode=False"):
+        fc.forecast(occ, disp, cmd, decode=False, layers=(0, 8))
+
+
 def test_cv_helper_and_trajectory_rule():
     disp = np.zeros((5, 2))
     disp[-1] = [0.1, 2.0]

@@ -49,7 +49,8 @@ from worldmodel.transformer import DEFAULT_COMMAND, KVCache, check_ego_inputs, d
 class Forecast:
     """Forecast of ``S`` future frames (0.5 s apart) for a batch of ``B`` samples.
 
-    occ: (B, S, X, Y, Z) uint8 class ids, ego frame of the current sample.
+    occ: (B, S, X, Y, Z) uint8 class ids, ego frame of the current sample (None when the
+        caller asked for no decode: ``Forecaster.forecast(decode=False)``).
     disp: (B, S, 2) [m] per-step ego displacement of the selected mode, each in its own
         frame's lidar frame (cumsum gives the trajectory as the reference evaluates it).
     disp_modes: (B, S, 3, 2) [m] displacement of every command mode [right, left, straight].
@@ -60,7 +61,7 @@ class Forecast:
     code_indices: (B, S, H, W) long, the argmax codes fed back.
     """
 
-    occ: Tensor
+    occ: Tensor | None
     disp: Tensor | None
     disp_modes: Tensor | None
     mode: Tensor
@@ -69,8 +70,12 @@ class Forecast:
     code_logits: Tensor | None = None
 
     def __post_init__(self) -> None:
-        b, s = self.occ.shape[:2]
-        if self.occ.dtype != torch.uint8 or self.occ.dim() != 5:
+        if self.code_indices.dim() != 4:
+            raise DataError(f"Forecast.code_indices: expected (B, S, H, W), got "
+                            f"{tuple(self.code_indices.shape)}")
+        b, s = self.code_indices.shape[:2]
+        if self.occ is not None and (self.occ.dtype != torch.uint8 or self.occ.dim() != 5
+                                     or tuple(self.occ.shape[:2]) != (b, s)):
             raise DataError(f"Forecast.occ: expected (B, S, X, Y, Z) uint8, got "
                             f"{tuple(self.occ.shape)} {self.occ.dtype}")
         if self.disp is not None and tuple(self.disp.shape) != (b, s, DISP_DIM):
@@ -347,7 +352,8 @@ class Forecaster:
                  command: Tensor | None = None, steps: int | None = None,
                  return_logits: bool = False,
                  sampling: SamplingConfig | None = None,
-                 layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
+                 layers: tuple[int, int] | None = None,
+                 decode: bool = True) -> Forecast | SampledForecast:
         """Forecast ``steps`` (default num_future = 6) frames after the history.
 
         history_occ: (B, 5, X, Y, Z) integer class ids, oldest first, current frame last.
@@ -364,6 +370,9 @@ class Forecaster:
         layers: None (default): decode every height layer. (lo, hi): the planning decode
             (:meth:`decode_frames`): layers lo .. hi-1 as the full decode gives them, FREE
             above and below; codes and displacements are unchanged.
+        decode: False: no occupancy at all (``Forecast.occ`` None), for a caller that needs
+            only the codes and the ego modes (a planner on another occupancy source); they
+            are those of the decoded forecast, bit for bit. Not with sampling or logits.
         """
         steps = self.model.config.num_future if steps is None else steps
         self.check_inputs(history_occ, history_disp, command, steps)
@@ -377,6 +386,9 @@ class Forecaster:
         if layers is not None and return_logits:
             raise ConfigError("return_logits: the logits are those of the full decode, not "
                               "available with layers")
+        if not decode and (sampling is not None or return_logits or layers is not None):
+            raise ConfigError("decode=False: no occupancy is decoded, so sampling, "
+                              "return_logits and layers do not apply")
         b = history_occ.shape[0]
         n = b if self.batch_size is None else self.batch_size
         parts = []
@@ -387,19 +399,20 @@ class Forecaster:
             sampler = None if sampling is None else CodeSampler(
                 sampling, i, min(n, b - i), self.device)
             parts.append(self._forecast(history_occ[chunk], disp, cmd, steps, return_logits,
-                                        sampler, layers))
+                                        sampler, layers, decode))
         return parts[0] if len(parts) == 1 else _concat(parts)
 
     def _forecast(self, history_occ: Tensor, history_disp: Tensor | None,
                   command: Tensor | None, steps: int, return_logits: bool,
                   sampler: CodeSampler | None = None,
-                  layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
+                  layers: tuple[int, int] | None = None,
+                  decode: bool = True) -> Forecast | SampledForecast:
         if self.autocast_dtype is None:
             return self._rollout(history_occ, history_disp, command, steps, return_logits,
-                                 sampler, layers)
+                                 sampler, layers, decode)
         with torch.autocast(self.device.type, dtype=self.autocast_dtype):
             fc = self._rollout(history_occ, history_disp, command, steps, return_logits,
-                               sampler, layers)
+                               sampler, layers, decode)
         for name in ("disp", "disp_modes", "logits", "code_logits"):
             value = getattr(fc, name, None)
             if value is not None:
@@ -455,7 +468,8 @@ class Forecaster:
     def _rollout(self, history_occ: Tensor, history_disp: Tensor | None,
                  command: Tensor | None, steps: int, return_logits: bool,
                  sampler: CodeSampler | None = None,
-                 layers: tuple[int, int] | None = None) -> Forecast | SampledForecast:
+                 layers: tuple[int, int] | None = None,
+                 decode: bool = True) -> Forecast | SampledForecast:
         model = self.model
         dev = self.device
         dtype = next(model.parameters()).dtype
@@ -526,8 +540,11 @@ class Forecaster:
             q_codes, q_ego, q_idx = new_codes, new_ego, idx
 
         code_idx = torch.cat(step_idx, 1)  # (B*K, S, H, W)
-        occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits, layers)
-        occ_out = occ_out.view(b * k, steps, *occ_out.shape[1:])  # (B*K, S, X, Y, Z)
+        occ_out = class_logits = None
+        if decode:
+            occ_out, class_logits = self.decode_frames(code_idx.flatten(0, 1), return_logits,
+                                                       layers)  # fmt: skip
+            occ_out = occ_out.view(b * k, steps, *occ_out.shape[1:])  # (B*K, S, X, Y, Z)
         disp_modes = torch.cat(step_modes, 1) if use_ego else None
         disp_sel = (disp_modes[torch.arange(b * k, device=dev), :, mode_rows] if use_ego
                     else None)
