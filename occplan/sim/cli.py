@@ -38,7 +38,8 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", default="occworld-tiny-synth",
                    help="world model: shipped name or checkpoint path")
     p.add_argument("--workers", type=int, default=1, help="processes (episodes are sharded; "
-                   "the result equals one process's)")  # fmt: skip
+                   "the result equals one process's; under torchrun the ranks shard "
+                   "instead)")  # fmt: skip
     p.add_argument("--force", action="store_true", help="discard a run with other settings "
                    "in --out")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -57,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
                            rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()),
                            checkpoint=args.checkpoint, data=args.data,
                            infos=args.infos)  # fmt: skip
-    run_sim(settings, args.out, workers=args.workers, force=args.force,
-            progress=not args.no_progress)
-    print((Path(args.out) / "table.md").read_text(), end="")
+    records = run_sim(settings, args.out, workers=args.workers, force=args.force,
+                      progress=not args.no_progress)
+    if records:  # under torchrun only rank 0 assembles, and prints
+        print((Path(args.out) / "table.md").read_text(), end="")
     return 0

@@ -7,8 +7,10 @@ name) of a real-format dataset in log replay (:mod:`occplan.sim.replay`). Each
 (episode, row) is one record (:mod:`occplan.sim.records`); a rerun with the same
 settings resumes (skips the finished records), other settings are refused
 (``fingerprint.json``) unless ``force``. With ``workers`` K > 1, episode i goes to
-worker i mod K; every record depends only on its episode and row, so the records, and
-what is assembled from them, equal a single process's.
+worker i mod K; under ``torchrun`` (WORLD_SIZE > 1 in the environment) to rank i mod
+WORLD_SIZE, rank 0 checking the folder first and assembling last. Every record depends
+only on its episode and row, so the records, and what is assembled from them, equal a
+single process's.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,15 +133,14 @@ def _worker(args) -> None:
 def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: bool = False,
             progress: bool = True) -> list[dict]:  # fmt: skip
     """Run (or resume) every record and assemble ``per_episode.jsonl`` and ``table.md``;
-    returns the records' facts in episode, row order."""
+    returns the records' facts in episode, row order (under torchrun on rank 0; the other
+    ranks return an empty list)."""
     out = Path(out)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    log = settings.data is not None
-    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"},
-                          infos_path=_infos_path(settings) if log else None,
-                          data_root=settings.data if log else None)  # fmt: skip
-    guard_output_dir(out, current, "sim results folder", OWNED, force=force)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return _run_distributed(settings, out, force, progress)
+    _guard(settings, out, force)
     indices = list(range(settings.scenes))
     from tqdm import tqdm
 
@@ -156,6 +158,45 @@ def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: boo
     finally:
         bar.close()
     return assemble(settings, out)
+
+
+def _guard(settings: SimSettings, out: Path, force: bool) -> None:
+    """Refuse (or with ``force`` clear) a folder holding a run of other settings."""
+    log = settings.data is not None
+    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"},
+                          infos_path=_infos_path(settings) if log else None,
+                          data_root=settings.data if log else None)  # fmt: skip
+    guard_output_dir(out, current, "sim results folder", OWNED, force=force)
+
+
+def _run_distributed(settings: SimSettings, out: Path, force: bool,
+                     progress: bool) -> list[dict]:  # fmt: skip
+    """One torchrun rank: its episodes (i mod WORLD_SIZE), then rank 0 assembles."""
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    refusal = [None]
+    if rank == 0:  # one rank checks (and with force clears) the folder; all see its answer
+        try:
+            _guard(settings, out, force)
+        except (ConfigError, DataError) as err:
+            refusal = [(type(err), str(err))]
+    dist.broadcast_object_list(refusal, src=0)
+    if refusal[0] is not None:
+        kind, message = refusal[0]
+        raise kind(message)
+    from tqdm import tqdm
+
+    mine = list(range(settings.scenes))[rank::world]
+    with tqdm(total=len(mine) * len(settings.rows), desc=f"sim rank {rank}", unit="episode",
+              disable=not progress or rank != 0, dynamic_ncols=True) as bar:  # fmt: skip
+        run_shard(settings, out, mine, progress=bar.update)
+    dist.barrier()  # every record is written
+    records = assemble(settings, out) if rank == 0 else []
+    dist.barrier()  # the files are assembled before any rank returns
+    return records
 
 
 def reference_row(rows: tuple[str, ...]) -> str:

@@ -1,0 +1,41 @@
+"""``occplan sim`` under torchrun: the ranks shard the episodes, rank 0 assembles, and the
+files equal a single process's."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from occplan.sim.runner import SimSettings, run_sim
+
+from .ports import free_port
+
+SETTINGS = SimSettings(seed=5, scenes=3, kinds=("cut_in", "turn"), duration=1.0,
+                       rows=("expert", "cv"))  # fmt: skip
+
+
+def _files(path):
+    out = {name: (path / name).read_text()
+           for name in ("per_episode.jsonl", "metrics.json", "table.md", "facts.md")}
+    for p in sorted((path / "records").glob("*.npz")):
+        with np.load(p) as z:
+            out[p.name] = {k: z[k].tobytes() for k in z.files}
+    return out
+
+
+def test_torchrun_ranks_shard_the_episodes_and_equal_one_process(tmp_path):
+    single = tmp_path / "single"
+    run_sim(SETTINGS, single, progress=False)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", str(free_port()), "-m", "occplan.cli", "sim", "--out", str(out),
+           "--seed", "5", "--scenes", "3", "--kinds", "cut_in,turn", "--duration", "1.0",
+           "--rows", "expert,cv", "--no-progress"]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert _files(out) == _files(single)
+    assert proc.stdout.count("All scenario kinds") == 1  # one table, printed by rank 0 only
