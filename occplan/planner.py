@@ -475,6 +475,22 @@ class Planner:
         modes = out.disp_modes[0].permute(1, 0, 2).double().cpu().numpy()  # (3, 6, 2)
         return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])
 
+    def learned_plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                     command: np.ndarray, *, history_command: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The world model's plan alone: ``command``'s mode plan (6, 2) and the mode plans
+        (3, 6, 2) [m], current lidar frame, the same as :meth:`plan`'s ``learned_lidar``
+        and ``learned_modes_lidar``, without decoding the forecast or building cost maps
+        (over half the work), for a planner without an MPC (the closed loop's ``learned``
+        row). Needs the command: without one the mode is chosen on the cost maps."""
+        if command is None:
+            raise UsageError("learned_plan: needs a command (without one plan() picks the mode "
+                             "on the forecast's cost maps)")
+        occ_hist, disp, cmd_hist, _ = _check_history(history_occ, history_disp, command,
+                                                     history_command, None, self.limits)
+        _, modes, _ = self.decoded_forecast(occ_hist, disp, cmd_hist, decode=False)
+        return modes[int(np.argmax(command))], modes
+
     def sampled_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
                          sampling: SamplingConfig | None = None

@@ -125,6 +125,10 @@ class WorldModelPlanner(AbstractPlanner):
 
     def compute_plan(self, observation: EgoObservation) -> PlannerOutput:
         o = observation
+        if self.planner.controller is None and o.command is not None:  # no cost maps needed
+            plan, _ = self.planner.learned_plan(o.history_occ, o.history_disp, o.command,
+                                                history_command=o.history_command)  # fmt: skip
+            return _output(plan)
         r = self.planner.plan(o.history_occ, o.history_disp, o.command,
                               history_command=o.history_command, yaw_change=o.yaw_change)
         return _output(r.plan_lidar, None if r.mpc is None else r.mpc.controls)

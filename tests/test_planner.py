@@ -103,6 +103,23 @@ def test_sources_other_than_the_forecast_skip_the_decode(planner, sample):
                                rtol=0, atol=1e-9)
 
 
+def test_learned_plan_equals_the_plan_of_a_planner_without_mpc(planner, sample):
+    from occplan.errors import UsageError
+    from occplan.planners import EgoObservation, WorldModelPlanner
+
+    bare = Planner(planner.forecaster, None, planner.config)
+    r = bare.plan(sample.history_occ, sample.history_disp, sample.command,
+                  history_command=sample.history_command)  # fmt: skip
+    plan, modes = bare.learned_plan(sample.history_occ, sample.history_disp, sample.command,
+                                    history_command=sample.history_command)  # fmt: skip
+    np.testing.assert_array_equal(plan, r.learned_lidar)
+    np.testing.assert_array_equal(modes, r.learned_modes_lidar)
+    out = WorldModelPlanner(bare).compute_plan(EgoObservation.from_sample(sample))
+    np.testing.assert_array_equal(out.trajectory.xy, r.plan_lidar)
+    with pytest.raises(UsageError, match="needs a command"):
+        bare.learned_plan(sample.history_occ, sample.history_disp, None)
+
+
 def test_forecast_without_decode_has_the_same_codes_and_modes(planner, sample):
     fc = planner.forecaster
     occ = torch.from_numpy(sample.history_occ)[None]
