@@ -5,8 +5,11 @@
 3. evaluates the raw learned plan against the OSQP and CasADi MPC plans on the
    world model's forecast occupancy (and the GT oracle), published protocol +
    occplan's metrics, and prints the table;
-4. renders pictures of the samples where the MPC changed the plan most, and says
-   where everything is.
+4. renders pictures of the samples where the MPC changed the plan most;
+5. drives a few closed-loop episodes (``occplan sim``: the expert, the learned plan, the
+   learned plan refined by OSQP), prints their scores and writes the GIF of the episode
+   where the learned plan alone collides and the MPC does not (else of the first), and
+   says where everything is.
 """
 
 from __future__ import annotations
@@ -44,10 +47,16 @@ class DemoSettings:
     pictures: int = 3
     """Samples rendered (those the MPC moved most)."""
     workers: int = 1
+    sim_kinds: tuple[str, ...] = ("stopped_vehicle", "cut_in")
+    """Closed-loop episodes, one per kind (none: no closed loop)."""
+    sim_duration: float = 8.0
+    """[s] of closed loop per episode."""
+    sim_rows: tuple[str, ...] = ("expert", "learned", "learned+osqp")
 
 
 QUICK = DemoSettings(scenes=1, frames=14, max_samples=2, pictures=1,
-                     occupancy=("forecast",))  # fmt: skip
+                     occupancy=("forecast",), sim_kinds=("stopped_vehicle",),
+                     sim_duration=1.0, sim_rows=("expert", "cv"))  # fmt: skip
 """The test suite's quick mode: one tiny scene, two windows, one picture."""
 
 
@@ -55,11 +64,11 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     out = Path(settings.out_dir)
     data_root = out / "data"
-    print(f"[1/4] synthetic val split: {settings.scenes} scenes x {settings.frames} frames "
+    print(f"[1/5] synthetic val split: {settings.scenes} scenes x {settings.frames} frames "
           f"(seed {DEMO_SEED}) -> {data_root}")  # fmt: skip
     infos = generate_dataset(data_root, settings.scenes, settings.frames, DEMO_SEED, "val")
     results_dir = out / "results"
-    print(f"[2/4] world model: {settings.checkpoint}; [3/4] evaluating "
+    print(f"[2/5] world model: {settings.checkpoint}; [3/5] evaluating "
           f"{', '.join(settings.controllers)} on {', '.join(settings.occupancy)} occupancy")
     eval_settings = EvalSettings(
         data_root=str(data_root), infos=str(infos), checkpoint=settings.checkpoint,
@@ -71,23 +80,58 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
 
     print(results.to_markdown(families=SUMMARY_FAMILIES, horizons=("avg",)))
     plots = write_eval_plots(results, results_dir / "plots")
-    print(f"[4/4] pictures of the {settings.pictures} samples the MPC changed most")
+    print(f"[4/5] pictures of the {settings.pictures} samples the MPC changed most")
     pictures = []
     for token in most_changed_samples(results_dir, settings.pictures):
         pictures += render_results_sample(results_dir, token)
+    sim = closed_loop(settings, out / "sim", progress) if settings.sim_kinds else {}
     summary = {
         "results": str(results_dir / "metrics.json"), "table": str(results_dir / "table.md"),
         "per_sample": str(results_dir / "per_sample.jsonl"),
         "plots": [str(p) for p in plots], "pictures": [str(p) for p in pictures],
-        "wall_time_s": round(time.perf_counter() - t0, 1),
+        **sim, "wall_time_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     print("\nwritten:")
-    for key in ("results", "table", "per_sample"):
-        print(f"  {summary[key]}")
-    for p in summary["plots"] + summary["pictures"]:
+    for key in ("results", "table", "per_sample", "sim_table"):
+        if key in summary:
+            print(f"  {summary[key]}")
+    for p in summary["plots"] + summary["pictures"] + summary.get("sim_gifs", []):
         print(f"  {p}")
     print(f"demo finished in {summary['wall_time_s']} s")
     return summary
+
+
+def closed_loop(settings: DemoSettings, sim_dir: Path, progress: bool) -> dict:
+    """Step 5: the closed-loop episodes, their table and one GIF (:func:`telling_episode`)."""
+    from occplan.sim.records import load_trace
+    from occplan.sim.runner import SimSettings, run_sim
+    from occplan.viz.sim_gif import render_episode_gif
+
+    rows = settings.sim_rows
+    print(f"[5/5] closed loop: {len(settings.sim_kinds)} episodes of {settings.sim_duration:g} s "
+          f"({', '.join(settings.sim_kinds)}), rows {', '.join(rows)}")  # fmt: skip
+    sim = SimSettings(seed=DEMO_SEED, scenes=len(settings.sim_kinds), kinds=settings.sim_kinds,
+                      duration=settings.sim_duration, rows=rows,
+                      checkpoint=settings.checkpoint)  # fmt: skip
+    records = run_sim(sim, sim_dir, workers=settings.workers, progress=progress)
+    print((sim_dir / "table.md").read_text(), end="")
+    episode, row = telling_episode(records, rows)
+    gif = render_episode_gif(load_trace(sim_dir, episode, row), sim_dir / f"{episode}__{row}.gif")
+    return {"sim_table": str(sim_dir / "table.md"), "sim_gifs": [str(gif)]}
+
+
+def telling_episode(records: list[dict], rows: tuple[str, ...]) -> tuple[str, str]:
+    """(episode, row) worth a GIF: an episode where the learned plan alone collides at
+    fault and an MPC row does not (that MPC row), else the first episode's last row."""
+    fault = {(r["episode"], r["planner"]): any(c["at_fault"] for c in r["scores"]["collisions"])
+             for r in records}  # fmt: skip
+    mpc_rows = [r for r in rows if "+" in r]
+    for episode in dict.fromkeys(r["episode"] for r in records):
+        if fault.get((episode, "learned")):
+            for row in mpc_rows:
+                if not fault[(episode, row)]:
+                    return episode, row
+    return records[0]["episode"], rows[-1]
 
 
 def most_changed_samples(results_dir: Path, n: int) -> list[str]:

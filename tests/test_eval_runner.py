@@ -206,6 +206,25 @@ def test_demo_quick_mode(micro_checkpoint, tmp_path, capsys):
     assert "demo finished" in out and "Controller" in out
     assert (tmp_path / "demo" / "results" / "metrics.json").is_file()
     assert list((tmp_path / "demo" / "results" / "viz").glob("*/bev.png"))
+    assert "[5/5] closed loop" in out and (tmp_path / "demo" / "sim" / "table.md").is_file()
+    assert len(list((tmp_path / "demo" / "sim").glob("*.gif"))) == 1
+
+
+def test_demo_gif_shows_where_the_mpc_avoids_what_the_learned_plan_hits():
+    from occplan.demo import telling_episode
+
+    def record(episode, planner, at_fault):
+        hits = [{"at_fault": False}, {"at_fault": True}] if at_fault else [{"at_fault": False}]
+        return {"episode": episode, "planner": planner, "scores": {"collisions": hits}}
+
+    rows = ("expert", "learned", "learned+osqp", "learned+casadi")
+    records = [record("a", "expert", False), record("a", "learned", True),
+               record("a", "learned+osqp", True), record("a", "learned+casadi", True),
+               record("b", "expert", False), record("b", "learned", True),
+               record("b", "learned+osqp", True), record("b", "learned+casadi", False)]
+    assert telling_episode(records, rows) == ("b", "learned+casadi")
+    records[-1] = record("b", "learned+casadi", True)
+    assert telling_episode(records, rows) == ("a", "learned+casadi")  # none: the first episode
 
 
 def test_torchrun_shards_merge_equal_single_process(settings, reference_run, tmp_path):
