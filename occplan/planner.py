@@ -59,6 +59,7 @@ from occplan.constants import (
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
 from occplan.costmap.build import height_band
+from occplan.costmap.calibration import CalibrationMap, load_calibration
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.costmap.risk import build_risk_costmaps
 from occplan.errors import ConfigError, DataError, UsageError
@@ -143,6 +144,11 @@ class SampledPlanningConfig:
     """>= 0: the samples' seed (the same seed, the same samples)."""
     threshold: float = 0.5
     """(0, 1]: occupancy probability from which a cell is a hard obstacle."""
+    calibration: str | None = None
+    """The occupancy probability: None, the share of the samples; a calibration file
+    (:mod:`occplan.costmap.calibration`, ``occplan calibrate``) or ``"shipped"`` (the
+    shipped checkpoint's), the calibrated probability of that file's map for K. A file
+    belongs to the checkpoint it was fitted with."""
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
@@ -153,6 +159,10 @@ class SampledPlanningConfig:
             raise ConfigError(f"SampledPlanningConfig.threshold: expected a number in (0, 1], "
                               f"got {t!r}")  # fmt: skip
         self.sampling()  # validates num_samples, temperature, top_k, seed
+        if self.calibration is not None and (not isinstance(self.calibration, str)
+                                             or not self.calibration):
+            raise ConfigError(f"SampledPlanningConfig.calibration: expected null, 'shipped' or "
+                              f"a file path, got {self.calibration!r}")  # fmt: skip
 
     def sampling(self) -> SamplingConfig:
         """The world model's :class:`worldmodel.SamplingConfig` (sample 0 the argmax)."""
@@ -426,6 +436,16 @@ class Planner:
         self.limits = controller.config.limits if controller is not None else VehicleLimits()
         self.footprint = footprint_discs(self.limits)
         self.lidar2ego = lidar2ego_matrix() if lidar2ego is None else np.asarray(lidar2ego)
+        self.calibration = self._calibration_map()
+
+    def _calibration_map(self) -> CalibrationMap | None:
+        """The sampled path's calibration map (``config.sampling.calibration``), loaded
+        and checked against the sampling settings once, when sampling is on."""
+        cfg = self.config.sampling
+        if not cfg.enabled or cfg.calibration is None:
+            return None
+        return load_calibration(cfg.calibration).map_for(
+            cfg.num_samples, cfg.temperature, cfg.top_k, self.config.costmap.resolution)
 
     # --- construction -----------------------------------------------------------------
     @classmethod
@@ -777,7 +797,8 @@ class Planner:
                 plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
             return build_risk_costmaps(occ_k, poses_k, self.config.costmap, times,
                                        self.config.sampling.threshold, r_hard, r_soft,
-                                       obstacle_keep=keep)  # fmt: skip
+                                       obstacle_keep=keep,
+                                       calibration=self.calibration)  # fmt: skip
         return build_costmaps(occ, poses, self.config.costmap, times, obstacle_keep=keep)
 
     def clearance_radii(self, controllers: tuple = ()) -> tuple[float, float]:

@@ -4,23 +4,31 @@ docs/costmap.md, "Risk-aware cost maps").
 The MPC reads one signed distance field ``f`` per step and uses it twice: the hard
 constraint ``f >= r_hard`` (disc radius + safety margin, with slack) and the soft cost
 ``w max(0, r_soft - f)^2`` (disc radius + clearance buffer). From K sampled futures,
-each warped into the planning frame along its own plan, this module builds the field
-that makes both mean what the samples say:
+each warped into the planning frame along its own plan, this module builds the
+occupancy probability ``p`` of every cell (the share of the samples, or the calibrated
+probability of :mod:`occplan.costmap.calibration`) and the field that makes both
+terms mean what ``p`` says:
 
-* **hard part**: the cells that at least ``threshold`` of the samples occupy (the
-  high-probability obstacles, the ``obstacle`` mask of the result); their SDF ``d_H``
-  carries the hard constraint as in the argmax maps;
-* **soft part**: the expected soft-clearance penalty over the samples,
-  ``E = mean_k max(0, r_soft - d_k)^2`` with ``d_k`` the SDF of sample k's obstacles,
-  as the field ``g = r_soft - sqrt(E)`` (``+sdf_clip`` where E = 0): the MPC's soft
-  cost of ``g`` is then exactly ``w E``. ``g`` is floored at ``r_hard + HARD_FLOOR`` so
-  that low-probability obstacles never reach the hard constraint; their soft penalty
-  is therefore capped at ``w (r_soft - r_hard - HARD_FLOOR)^2`` per disc and second;
+* **hard part**: the cells with ``p >= threshold`` (the high-probability obstacles,
+  the ``obstacle`` mask of the result); their SDF ``d_H`` carries the hard constraint
+  as in the argmax maps;
+* **soft part**: the expected soft-clearance penalty ``E`` of the obstacle set
+  ``{p >= u}`` with u uniform on [0, 1] (the layer-cake sum over the distinct
+  probability levels ``tau_1 < ... < tau_J`` of the frame:
+  ``E = sum_j (tau_j - tau_(j-1)) max(0, r_soft - d_j)^2``, ``d_j`` the SDF of
+  ``{p >= tau_j}``). With the share of K samples whose obstacles nest this is the
+  samples' mean penalty; a level whose set is the whole frame adds the same cost
+  everywhere, which moves no plan, and is left out. ``E`` becomes the field
+  ``g = r_soft - sqrt(E)`` (``+sdf_clip`` where E = 0): the MPC's soft cost of ``g``
+  is then exactly ``w E``. ``g`` is floored at ``r_hard + HARD_FLOOR`` so that
+  low-probability obstacles never reach the hard constraint; their soft penalty is
+  therefore capped at ``w (r_soft - r_hard - HARD_FLOOR)^2`` per disc and second;
 * ``f = min(d_H, g)``.
 
-A cell occupied in every sample is in the hard part and, when every sample is the same,
-``f`` is the argmax path's SDF exactly (``g >= d_H`` wherever ``d_H < r_soft``), so it
-costs what the argmax path charges. The drivable mask is the majority of the samples.
+A cell of probability 1 (occupied in every sample, or calibrated to 1) is in the hard
+part and, when ``p`` is 0 / 1 (identical samples), ``f`` is the argmax path's SDF
+exactly (``g >= d_H`` wherever ``d_H < r_soft``), so it costs what the argmax path
+charges. The drivable mask is the majority of the samples.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from occplan.costmap.build import _validate_occ, _validate_poses, padded_bev_codes, warp_bev
+from occplan.costmap.calibration import CalibrationMap, calibrated_probability
 from occplan.costmap.config import CostMapConfig
 from occplan.costmap.distance import grid_gradient, signed_distance
 from occplan.costmap.maps import CostMaps, _map_times
@@ -66,21 +75,33 @@ def sample_masks(occ: np.ndarray, poses: np.ndarray, config: CostMapConfig,
 
 
 def risk_field(obstacle: np.ndarray, threshold: float, r_hard: float, r_soft: float,
-               resolution: float, sdf_clip: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+               resolution: float, sdf_clip: float,
+               prob: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(hard mask (M, H, W) bool, field f (M, H, W) float32 [m]) of sample obstacle masks
-    (K, M, H, W) bool (module docstring); radii [m] as the MPC's, r_hard < r_soft."""
+    (K, M, H, W) bool (module docstring); radii [m] as the MPC's, r_hard < r_soft.
+    ``prob``: (M, H, W) occupancy probability in [0, 1] (None: the share of samples)."""
     if not 0 < threshold <= 1:
         raise DataError(f"risk cost maps: threshold must be in (0, 1], got {threshold}")
     if not 0 < r_hard < r_soft <= sdf_clip:
         raise DataError(f"risk cost maps: need 0 < r_hard ({r_hard}) < r_soft ({r_soft}) <= "
                         f"sdf_clip ({sdf_clip}) [m]")  # fmt: skip
-    k, m, h, w = obstacle.shape
-    prob = obstacle.mean(axis=0)  # (M, H, W) share of samples
+    m = obstacle.shape[1]
+    prob = obstacle.mean(axis=0) if prob is None else np.asarray(prob, dtype=np.float64)
+    if prob.shape != obstacle.shape[1:] or not np.all((prob >= 0) & (prob <= 1)):
+        raise DataError(f"risk cost maps: prob must be {obstacle.shape[1:]} in [0, 1], got "
+                        f"{prob.shape}")  # fmt: skip
     hard = prob >= threshold - 1e-9
     d_hard = signed_distance(hard, resolution, sdf_clip)  # (M, H, W) float32
-    d = signed_distance(obstacle.reshape(k * m, h, w), resolution, sdf_clip).reshape(k, m, h, w)
-    short = np.maximum(0.0, r_soft - d.astype(np.float64))
-    expected = np.mean(short * short, axis=0)  # (M, H, W) [m^2] E over the samples
+    expected = np.zeros(prob.shape, dtype=np.float64)  # (M, H, W) [m^2]
+    below = 0.0
+    for tau in np.unique(prob[prob > 0]):  # the layer cake of {p >= tau}
+        level = prob >= tau
+        some = level.reshape(m, -1).any(axis=1) & ~level.reshape(m, -1).all(axis=1)
+        if np.any(some):  # frames whose level set is empty or everything add nothing
+            d = signed_distance(level[some], resolution, sdf_clip).astype(np.float64)
+            short = np.maximum(0.0, r_soft - d)
+            expected[some] += (tau - below) * short * short
+        below = tau
     g = np.where(expected > 0, r_soft - np.sqrt(expected), sdf_clip)
     g = np.maximum(g, r_hard + HARD_FLOOR).astype(np.float32)
     return hard, np.minimum(d_hard, g)
@@ -88,7 +109,8 @@ def risk_field(obstacle: np.ndarray, threshold: float, r_hard: float, r_soft: fl
 
 def build_risk_costmaps(occ: np.ndarray, poses: np.ndarray, config: CostMapConfig,
                         times: np.ndarray, threshold: float, r_hard: float, r_soft: float,
-                        obstacle_keep: np.ndarray | None = None) -> CostMaps:  # fmt: skip
+                        obstacle_keep: np.ndarray | None = None,
+                        calibration: CalibrationMap | None = None) -> CostMaps:  # fmt: skip
     """Risk-aware :class:`CostMaps` of K sampled futures (module docstring).
 
     occ: (K, M, X, Y, Z) uint8, sample k's M frames (the observed current frame as frame 0
@@ -97,13 +119,18 @@ def build_risk_costmaps(occ: np.ndarray, poses: np.ndarray, config: CostMapConfi
     times: (M,) [s] of the frames; threshold in (0, 1]; r_hard / r_soft [m]: the MPC's
         hard and soft clearance radii (disc radius + safety margin / clearance buffer).
     obstacle_keep: (M, H, W) bool, the forecast gate (None: keep all).
+    calibration: the occupancy probability's map for these K samples (frame m is forecast
+        step m; None: the share of the samples).
 
     ``obstacle`` holds the hard part (probability >= threshold); ``sdf`` the field f.
     """
     obstacle, drivable = sample_masks(occ, poses, config, obstacle_keep)
     times = _map_times(times, "build_risk_costmaps: times", obstacle.shape[1])
+    prob = None
+    if calibration is not None:
+        prob = calibrated_probability(obstacle, np.arange(obstacle.shape[1]), calibration)
     hard, field = risk_field(obstacle, threshold, r_hard, r_soft, config.resolution,
-                             config.sdf_clip)  # fmt: skip
+                             config.sdf_clip, prob)  # fmt: skip
     k = drivable.shape[0]
     drive = 2 * drivable.sum(axis=0) >= k  # (M, H, W) majority of the samples
     offroad = signed_distance(drive, config.resolution, config.sdf_clip)

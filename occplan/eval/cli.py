@@ -1,9 +1,11 @@
-"""``occplan eval``, ``eval-forecast``, ``eval-merge`` and ``eval-compare``."""
+"""``occplan eval``, ``eval-forecast``, ``calibrate``, ``eval-merge`` and ``eval-compare``."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from occplan.errors import UsageError
 
 
 def _csv(choices: tuple[str, ...]):
@@ -76,7 +78,29 @@ def register(sub) -> None:
     q.add_argument("--top-k", type=int, default=None,
                    help="draw only among the top-k codes of each latent position (default: all)")
     q.add_argument("--seed", type=int, default=0, help="the samples' seed (default: %(default)s)")
+    q.add_argument("--calibration", default=None, metavar="FILE",
+                   help="also score the calibrated probability of K = 1 and K with this "
+                        "calibration file ('shipped': the shipped checkpoint's; fit one "
+                        "with 'occplan calibrate'; default: off)")  # fmt: skip
     q.set_defaults(func=cmd_eval_forecast)
+
+    c = sub.add_parser("calibrate", help="fit the occupancy probability's calibration on a "
+                                         "tuning split")  # fmt: skip
+    add_data_args(c)
+    c.add_argument("--out", required=True, help="calibration file to write (JSON)")
+    c.add_argument("--samples", default="1,4,8", metavar="K,K",
+                   help="the K values to fit a map for, comma-separated (default: %(default)s)")
+    c.add_argument("--every", type=int, default=1, metavar="N",
+                   help="use windows 0, N, 2N, ... (one per scene on 2-window scenes: 2; "
+                        "default: %(default)s)")  # fmt: skip
+    c.add_argument("--temperature", type=float, default=1.0,
+                   help="code-logit temperature of the samples (default: %(default)s)")
+    c.add_argument("--top-k", type=int, default=None,
+                   help="draw only among the top-k codes of each latent position (default: all)")
+    c.add_argument("--seed", type=int, default=0, help="the samples' seed (default: %(default)s)")
+    c.add_argument("--max-levels", type=int, default=12,
+                   help="probability levels of each map (default: %(default)s)")
+    c.set_defaults(func=cmd_calibrate)
 
     m = sub.add_parser("eval-merge", help="pool finished evaluations of several splits into "
                                           "one table")  # fmt: skip
@@ -294,9 +318,16 @@ def cmd_eval_forecast(args) -> int:
 
         sampling = SamplingConfig(num_samples=args.samples, temperature=args.temperature,
                                   top_k=args.top_k, seed=args.seed, include_argmax=True)
+    calibration = None
+    if args.calibration is not None:
+        from occplan.costmap.calibration import load_calibration
+
+        if sampling is None:
+            raise UsageError("eval-forecast: --calibration needs --samples K")
+        calibration = load_calibration(args.calibration)
     results = evaluate_forecast(args.data_root, infos_path(args), args.checkpoint, args.protocol,
                                 args.max_samples, args.device, out_dir=args.out,
-                                sampling=sampling)  # fmt: skip
+                                sampling=sampling, calibration=calibration)  # fmt: skip
     if args.out and sampling is not None:
         from occplan.eval.forecast_eval import reliability_curves
         from occplan.viz import plot_reliability
@@ -305,6 +336,33 @@ def cmd_eval_forecast(args) -> int:
                          title=f"Occupancy probability, {results.metadata['samples']} windows "
                                f"of {Path(args.data_root).name}")  # fmt: skip
     print(forecast_markdown(results))
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    import torch
+
+    from occplan.costmap.calibration import save_calibration
+    from occplan.eval.forecast_eval import fit_calibration
+    from worldmodel import SamplingConfig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        ks = tuple(int(v) for v in args.samples.split(","))
+    except ValueError:
+        raise UsageError(f"calibrate: --samples must be comma-separated ints, got "
+                         f"{args.samples!r}") from None
+    sampling = SamplingConfig(num_samples=max(max(ks), 1), temperature=args.temperature,
+                              top_k=args.top_k, seed=args.seed, include_argmax=True)
+    calib = fit_calibration(args.data_root, infos_path(args), args.checkpoint, ks, sampling,
+                            args.protocol, args.max_samples, args.every, args.device,
+                            max_levels=args.max_levels)  # fmt: skip
+    path = save_calibration(calib, args.out)
+    for m in calib.maps:
+        print(f"K = {m.num_samples}: {len(m.levels)} levels {min(m.levels):.3f} .. "
+              f"{max(m.levels):.3f} over {m.cells} cells")  # fmt: skip
+    print(f"wrote {path}")
     return 0
 
 

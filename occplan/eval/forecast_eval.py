@@ -20,7 +20,12 @@ planner's sampled path: sample 0 the argmax, every sample with the static world 
 along its own plan), against the GT's obstacle columns of each step, over the planning
 area's cells that the GT or a sample marks occupied: Brier score, ECE (10 bins weighted
 by count) in the metadata (``calibration``) and a third table; ``occplan eval-forecast``
-draws the reliability diagram ``reliability.png`` from them.
+draws the reliability diagram ``reliability.png`` from them. With ``calibration`` (an
+:class:`occplan.costmap.calibration.OccupancyCalibration`) the calibrated probability of
+the argmax (K = 1) and of the K samples is scored beside the share, on the same cells,
+and once more over the cells the samples mark (the part of the scored set that does not
+depend on the outcome: ``calib.missed`` of the scored cells are GT obstacles no sample
+shows, outcome 1 by how the cells are chosen).
 """
 
 from __future__ import annotations
@@ -33,8 +38,9 @@ import numpy as np
 from occplan.atomic import atomic_write_text
 from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
 from occplan.costmap import CostMapConfig, bev_masks
-from occplan.costmap.probability import occupancy_probability
+from occplan.costmap.calibration import calibrated_probability
 from occplan.data.types import warp_occupancy
+from occplan.errors import ConfigError
 from occplan.metrics.calibration import CalibrationAccumulator
 from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.metrics.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
@@ -50,9 +56,11 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
                       max_samples: int | None = None, device: str = "cpu",
                       out_dir: str | Path | None = None, progress: bool = True,
                       use_command: bool = True,
-                      sampling: SamplingConfig | None = None) -> EvalResults:  # fmt: skip
+                      sampling: SamplingConfig | None = None,
+                      calibration=None) -> EvalResults:  # fmt: skip
     """Score the forecast of the first ``max_samples`` windows (module docstring);
-    ``sampling``: also the calibration of K = 1 and of these sampled futures."""
+    ``sampling``: also the calibration of K = 1 and of these sampled futures;
+    ``calibration``: an OccupancyCalibration whose maps for K = 1 and K are scored too."""
     from tqdm import tqdm
 
     from occplan.data.dataset import WindowDataset
@@ -73,6 +81,13 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     area = planning_area(cost_cfg, dataset[0].history_occ.shape[1:3]) if sampling else None
     calib = {} if sampling is None else {"argmax (K = 1)": CalibrationAccumulator(),
                                          sampled_label(sampling): CalibrationAccumulator()}
+    maps = {}
+    if sampling is not None and calibration is not None:
+        for k, name in ((1, "argmax (K = 1)"), (sampling.num_samples, sampled_label(sampling))):
+            maps[name] = calibration.map_for(k, sampling.temperature, sampling.top_k,
+                                             cost_cfg.resolution)  # fmt: skip
+            calib[f"{name}, calibrated"] = CalibrationAccumulator()
+            calib[f"{name}, calibrated, sample-marked cells"] = CalibrationAccumulator()
     for i in tqdm(range(n), desc="eval-forecast", unit="sample", disable=not progress):
         s = dataset[i]
         hist_cmd = history_commands(s.command, s.history_command) if use_command else None
@@ -89,12 +104,26 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
             gt_occupied, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
             samples, _, _ = planner.sampled_forecast(history_occ, np.asarray(s.history_disp),
                                                      hist_cmd, sampling)  # fmt: skip
-            for acc, occ in zip(calib.values(), (preds[0][None], samples), strict=True):
-                acc.add(occupancy_probability(occ, cost_cfg), gt_occupied, area)
+            for name, occ in zip(list(calib)[:2], (preds[0][None], samples), strict=True):
+                masks, _ = bev_masks(np.ascontiguousarray(occ.reshape(-1, *occ.shape[2:])),
+                                     cost_cfg)  # fmt: skip
+                masks = masks.reshape(*occ.shape[:2], *masks.shape[1:])  # (K, S, X, Y)
+                share = masks.mean(axis=0)
+                calib[name].add(share, gt_occupied, area)
+                if name in maps:
+                    steps = np.arange(1, masks.shape[1] + 1)
+                    prob = calibrated_probability(masks, steps, maps[name])
+                    marked = share > 0
+                    calib[f"{name}, calibrated"].add(prob, gt_occupied, area, marked)
+                    calib[f"{name}, calibrated, sample-marked cells"].add(
+                        prob, gt_occupied & marked, area, marked)
     metadata = {"data_root": str(data_root), "infos": str(infos), "checkpoint": str(checkpoint),
                 "protocol": protocol, "samples": n, "class_iou": class_iou(accs)}
     if sampling is not None:
         metadata["sampling"] = dataclasses.asdict(sampling)
+        if calibration is not None:
+            metadata["calibration_file"] = {"checkpoint": calibration.checkpoint,
+                                            "fitted_on": calibration.fitted_on}  # fmt: skip
         metadata["calibration"] = {name: acc.summary() | {"bins": acc.bins()}
                                    for name, acc in calib.items()}  # fmt: skip
     results = EvalResults(metadata=metadata)
@@ -132,8 +161,9 @@ def planning_area(config: CostMapConfig, grid_xy: tuple[int, int]) -> np.ndarray
 
 def calibration_markdown(calibration: dict) -> str:
     """ECE [%], Brier score and scored cells of each calibration row."""
-    head = ["probability", "ECE (%)", "Brier", "cells scored"]
-    body = [[name, format_cell(c["calib.ece"]), f"{c['calib.brier']:.4f}", str(c["calib.cells"])]
+    head = ["probability", "ECE (%)", "Brier", "cells scored", "missed (%)"]
+    body = [[name, format_cell(c["calib.ece"]), f"{c['calib.brier']:.4f}", str(c["calib.cells"]),
+             format_cell(c.get("calib.missed", float("nan")))]
             for name, c in calibration.items()]  # fmt: skip
     return markdown_table(head, body)
 
@@ -171,3 +201,56 @@ def forecast_markdown(results: EvalResults) -> str:
                  "the GT or a sample marks occupied; 10 bins):\n\n"
                  + calibration_markdown(results.metadata["calibration"]))
     return text
+
+
+def fit_calibration(data_root: str, infos: str, checkpoint: str, ks: tuple[int, ...],
+                    sampling: SamplingConfig, protocol: str = "clean",
+                    max_samples: int | None = None, every: int = 1, device: str = "cpu",
+                    progress: bool = True, use_command: bool = True,
+                    max_levels: int = 12):  # fmt: skip
+    """Fit the occupancy probability's calibration maps (:mod:`occplan.costmap.calibration`)
+    for each K in ``ks`` on a tuning split: windows 0, every, 2 every, ... (at most
+    ``max_samples``), max(ks) futures per window drawn as the planner draws them
+    (``sampling``, sample 0 the argmax); the map for K uses samples 0 .. K-1 (samples 1 ..
+    K-1 are draws like any others), fitted on every cell of the planning area of the 6
+    forecast steps against the GT's obstacle columns. Returns an OccupancyCalibration."""
+    from tqdm import tqdm
+
+    from occplan.costmap.calibration import CalibrationFitter, OccupancyCalibration
+    from occplan.data.dataset import WindowDataset
+    from occplan.planner import Planner, history_commands
+    from worldmodel import Forecaster, load_checkpoint
+    from worldmodel.checkpoint import resolve_checkpoint
+
+    if not ks or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in ks):
+        raise ConfigError(f"calibrate: K values must be ints >= 1, got {ks!r}")
+    if not isinstance(every, int) or every < 1:
+        raise ConfigError(f"calibrate: every must be an int >= 1, got {every!r}")
+    dataset = WindowDataset(data_root, infos, protocol=protocol, load_future_occ=True)
+    model, _, _ = load_checkpoint(resolve_checkpoint(checkpoint), map_location=device)
+    planner = Planner(Forecaster(model.to(device)))
+    cost_cfg = planner.config.costmap
+    sampling = dataclasses.replace(sampling, num_samples=max(ks), include_argmax=True)
+    indices = list(range(0, len(dataset), every))[:max_samples]
+    area = planning_area(cost_cfg, dataset[0].history_occ.shape[1:3])
+    fitters = {k: CalibrationFitter(k) for k in sorted(set(ks))}
+    for i in tqdm(indices, desc="calibrate", unit="sample", disable=not progress):
+        s = dataset[i]
+        hist_cmd = history_commands(s.command, s.history_command) if use_command else None
+        samples, _, _ = planner.sampled_forecast(np.asarray(s.history_occ),
+                                                 np.asarray(s.history_disp), hist_cmd,
+                                                 sampling)  # fmt: skip
+        masks, _ = bev_masks(np.ascontiguousarray(samples.reshape(-1, *samples.shape[2:])),
+                             cost_cfg)  # fmt: skip
+        masks = masks.reshape(*samples.shape[:2], *masks.shape[1:])  # (K, S, X, Y)
+        gt, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
+        steps = np.arange(1, masks.shape[1] + 1)
+        for k, fitter in fitters.items():
+            fitter.add(masks[:k], steps, gt, area)
+    name = Path(str(checkpoint)).name
+    return OccupancyCalibration(
+        checkpoint=name, temperature=float(sampling.temperature), top_k=sampling.top_k,
+        resolution=float(cost_cfg.resolution),
+        maps=tuple(f.fit(max_levels) for f in fitters.values()),
+        fitted_on=f"{Path(data_root).name}: {len(indices)} windows (every {every}), seed "
+                  f"{sampling.seed}")  # fmt: skip

@@ -6,7 +6,9 @@ whose column holds an obstacle in the ego height band; K = 1 (the argmax forecas
 0 / 1. The outcome is the same column test on the GT frame of that step.
 
 Where it is scored: the cells of the planning area (the cost maps' x / y range, in each
-step's ego frame) that the GT or at least one sample marks occupied. The cells that every
+step's ego frame) that the GT or at least one sample marks occupied (for a calibrated
+probability, :mod:`occplan.costmap.calibration`, the same cells: ``marked`` is then the
+samples' union, not where the probability is above 0). The cells that every
 sample and the GT leave free (about 97 % of a 200 x 200 frame) would each add a perfect
 (0, 0) pair and make any model look calibrated; they are left out.
 
@@ -16,6 +18,9 @@ sample and the GT leave free (about 97 % of a 200 x 200 frame) would each add a 
 * ECE (expected calibration error) [%]: ``sum_b n_b / N |mean p_b - share_b|`` (bins
   weighted by count).
 * Brier score: ``mean (p - y)^2`` over the scored cells.
+* Missed [%]: the share of the scored cells that no sample marks (GT obstacles the
+  samples miss). Each is an outcome 1 by how the cells are chosen, so it adds about
+  ``missed x (1 - p)`` to the ECE of any probability that does not know where they are.
 
 The accumulator keeps sums only (per bin: count, sum of p, sum of y; the sum of squared
 errors), so shards merge exactly by addition.
@@ -43,11 +48,14 @@ class CalibrationAccumulator:
         self.sum_p = np.zeros(num_bins, dtype=np.float64)
         self.sum_y = np.zeros(num_bins, dtype=np.int64)
         self.sum_sq = 0.0
+        self.missed = 0
 
-    def add(self, prob: np.ndarray, occupied: np.ndarray, area: np.ndarray | None = None) -> None:
+    def add(self, prob: np.ndarray, occupied: np.ndarray, area: np.ndarray | None = None,
+            marked: np.ndarray | None = None) -> None:  # fmt: skip
         """One window's probability (S, X, Y) float in [0, 1] against the GT's obstacle
         columns (S, X, Y) bool; ``area`` (X, Y) bool: the planning area (None: all cells).
-        Only cells that the GT or some sample marks occupied (p > 0) are scored."""
+        Only cells that the GT or some sample marks occupied are scored; ``marked`` (S, X,
+        Y) bool: the cells some sample occupies (None: where p > 0)."""
         p = np.asarray(prob, dtype=np.float64)
         y = np.asarray(occupied)
         if y.dtype != np.bool_ or p.shape != y.shape or p.ndim != 3:
@@ -55,7 +63,11 @@ class CalibrationAccumulator:
                             f"of the same shape, got {p.shape} and {y.dtype} {y.shape}")
         if not np.all(np.isfinite(p)) or p.min(initial=0.0) < 0 or p.max(initial=0.0) > 1:
             raise DataError("calibration: probabilities must be finite and in [0, 1]")
-        scored = (p > 0) | y
+        marked = p > 0 if marked is None else np.asarray(marked)
+        if marked.dtype != np.bool_ or marked.shape != p.shape:
+            raise DataError(f"calibration: marked must be {p.shape} bool, got {marked.dtype} "
+                            f"{marked.shape}")  # fmt: skip
+        scored = marked | y
         if area is not None:
             area = np.asarray(area)
             if area.dtype != np.bool_ or area.shape != p.shape[1:]:
@@ -63,6 +75,7 @@ class CalibrationAccumulator:
                                 f"{area.dtype} {area.shape}")  # fmt: skip
             scored &= area[None]
         ps, ys = p[scored], y[scored]
+        self.missed += int(np.count_nonzero(scored & ~marked))
         b = np.minimum((ps * self.num_bins).astype(np.int64), self.num_bins - 1)
         self.count += np.bincount(b, minlength=self.num_bins)
         self.sum_p += np.bincount(b, weights=ps, minlength=self.num_bins)
@@ -77,6 +90,7 @@ class CalibrationAccumulator:
         self.sum_p += other.sum_p
         self.sum_y += other.sum_y
         self.sum_sq += other.sum_sq
+        self.missed += other.missed
         return self
 
     @property
@@ -97,15 +111,17 @@ class CalibrationAccumulator:
                              for v, e in zip(observed, empty, strict=True)]}  # fmt: skip
 
     def summary(self) -> dict[str, float]:
-        """``calib.ece`` [%], ``calib.brier`` [1] and ``calib.cells`` (NaN when no cell
-        was scored)."""
+        """``calib.ece`` [%], ``calib.brier`` [1], ``calib.cells`` and ``calib.missed`` [%]
+        (NaN when no cell was scored)."""
         n = self.cells
         if n == 0:
-            return {"calib.ece": float("nan"), "calib.brier": float("nan"), "calib.cells": 0}
+            return {"calib.ece": float("nan"), "calib.brier": float("nan"), "calib.cells": 0,
+                    "calib.missed": float("nan")}  # fmt: skip
         full = self.count > 0
         gap = np.abs(self.sum_p[full] - self.sum_y[full]) / self.count[full]
         ece = float(np.sum(self.count[full] / n * gap))
-        return {"calib.ece": 100.0 * ece, "calib.brier": self.sum_sq / n, "calib.cells": n}
+        return {"calib.ece": 100.0 * ece, "calib.brier": self.sum_sq / n, "calib.cells": n,
+                "calib.missed": 100.0 * self.missed / n}
 
 
 __all__ = ["NUM_BINS", "CalibrationAccumulator"]
