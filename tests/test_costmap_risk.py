@@ -116,7 +116,7 @@ def test_sampled_planning_config_fails_with_one_line():
 def test_sampled_planning_runs_and_keeps_the_argmax_reference(planner_pair, sample):
     """K = 1 sampled planning (the argmax through the risk-aware maps) plans exactly as the
     argmax path; K = 2 keeps the argmax's learned plan as the reference."""
-    argmax, sampled1, sampled2 = planner_pair
+    argmax, sampled1, sampled2, _ = planner_pair
     kw = dict(history_command=sample.history_command)
     a = argmax.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
     b = sampled1.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
@@ -144,10 +144,25 @@ def planner_pair(tmp_path_factory):
     ckpt = write_micro_checkpoint(tmp_path_factory.mktemp("ckpt") / "micro.safetensors")
     base = default_planner_config()
     out = []
-    for sampling in (base.sampling,
-                     replace(base.sampling, enabled=True, num_samples=1, temperature=0.0),
-                     replace(base.sampling, enabled=True, num_samples=2, temperature=1.0)):
+    share = replace(base.sampling, calibration=None)
+    for sampling in (share,
+                     replace(share, enabled=True, num_samples=1, temperature=0.0),
+                     replace(share, enabled=True, num_samples=2, temperature=1.0),
+                     replace(share, enabled=True, num_samples=4, calibration="shipped")):
         out.append(Planner.from_pretrained(ckpt, controller="osqp",
                                            mpc_config=untimed(default_mpc_config()),
                                            config=replace(base, sampling=sampling)))
     return out
+
+
+def test_calibrated_sampled_planning_keeps_the_observed_frame_hard(planner_pair, sample):
+    """With the shipped calibration the forecast steps' maps follow the calibrated
+    probability (below 0.5 there: no hard forecast cell), the observed frame stays hard."""
+    argmax, *_, calibrated = planner_pair
+    kw = dict(history_command=sample.history_command)
+    a = argmax.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
+    c = calibrated.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
+    assert calibrated.calibration is not None and max(calibrated.calibration.levels) < 0.5
+    np.testing.assert_array_equal(c.costmaps.obstacle[0], a.costmaps.obstacle[0])
+    assert not c.costmaps.obstacle[1:].any()
+    assert np.all(np.isfinite(c.costmaps.sdf)) and np.all(np.isfinite(c.optimized_lidar))

@@ -506,3 +506,27 @@ def test_eval_forecast_cli_scores_calibration(synthetic_data, micro_checkpoint, 
         assert sum(c["bins"]["count"]) == c["calib.cells"]
     assert (out / "reliability.png").stat().st_size > 0
     assert "ECE" in (out / "forecast_table.md").read_text()
+
+
+def test_calibrate_cli_fits_a_file_that_eval_forecast_scores(synthetic_data, micro_checkpoint,
+                                                             tmp_path):  # fmt: skip
+    from occplan.costmap.calibration import load_calibration
+
+    data = ["--data-root", str(synthetic_data.data_root), "--infos",
+            str(synthetic_data.infos_path), "--checkpoint", str(micro_checkpoint)]  # fmt: skip
+    path = tmp_path / "calib.json"
+    assert main(["calibrate", *data, "--max-samples", "1", "--samples", "1,2",
+                 "--out", str(path)]) == 0  # fmt: skip
+    calib = load_calibration(path)
+    assert [m.num_samples for m in calib.maps] == [1, 2]
+    out = tmp_path / "fc"
+    assert main(["eval-forecast", *data, "--max-samples", "1", "--samples", "2",
+                 "--calibration", str(path), "--out", str(out)]) == 0  # fmt: skip
+    rows = EvalResults.from_json(out / "forecast_metrics.json").metadata["calibration"]
+    raw, cal = rows["sampled (K = 2, T = 1)"], rows["sampled (K = 2, T = 1), calibrated"]
+    assert cal["calib.cells"] == raw["calib.cells"]  # the same cells as the share
+    marked = rows["sampled (K = 2, T = 1), calibrated, sample-marked cells"]
+    assert marked["calib.cells"] == pytest.approx(raw["calib.cells"]
+                                                  * (1 - raw["calib.missed"] / 100))
+    assert main(["eval-forecast", *data, "--max-samples", "1", "--samples", "3",
+                 "--calibration", str(path)]) == 2  # no map for K = 3: one line, exit 2
