@@ -478,7 +478,8 @@ def test_sampled_rows_are_the_same_sharded_or_not(settings, synthetic_data):
     from occplan.eval.runner import SampleEvaluator, open_dataset
 
     sampled = dataclasses.replace(settings, planner_overrides={"sampling": {
-        "enabled": True, "num_samples": 2, "temperature": 1.0, "seed": 5}})
+        "enabled": True, "num_samples": 2, "temperature": 1.0, "seed": 5,
+        "calibration": None}})  # the shipped calibration has no map for K = 2
     ds = open_dataset(sampled)
 
     def args(s):
