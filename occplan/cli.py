@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval-forecast": ("occplan.eval.cli", "register",
                       "forecast mIoU / IoU at 1/2/3 s beside Copy & Paste"),
     "calibrate": ("occplan.eval.cli", "register", "fit the occupancy probability's "
-                  "calibration on a tuning split (sampled futures)"),
+                  "calibration on a tuning split"),
     "eval-merge": ("occplan.eval.cli", "register",
                    "pool finished evaluations of several splits into one table"),
     "eval-compare": ("occplan.eval.cli", "register", "compare two sets of finished "
