@@ -41,7 +41,7 @@ planner:                  # occplan.planner.PlannerConfig
     top_k: null           # null: draw among all codes
     seed: 0               # the same seed, the same samples
     threshold: 0.5        # occupancy probability from which a cell is a hard obstacle
-    calibration: shipped  # the probability: shipped (or a file, occplan calibrate); null: the share
+    calibration: null     # the probability: null, the share; shipped (or a file, occplan calibrate)
   static_world:           # occplan.static_world.StaticWorldConfig
     enabled: true         # carry the current frame's static classes into the forecast
     classes: [1, 8, 15, 16]  # barrier, traffic_cone, manmade, vegetation
