@@ -263,8 +263,10 @@ class PlanResult:
     :func:`occplan.proposals.choose_reference`), "learned" with the learned reference, None
     without an MPC."""
     beyond_grid: bool = False
-    """The plan's ego box leaves the observed area (the cost maps' extent, +-40 m): the MPC
-    assumed free space there (docs/mpc.md, "Beyond the grid")."""
+    """The plan's ego box leaves the current frame's observed area (+-40 m): there the
+    cost maps hold only the future frames' occupancy (GT or forecast, placed by their
+    poses), and free, drivable space where none covers it (docs/mpc.md, "Beyond the
+    grid")."""
 
     @property
     def plan_lidar(self) -> np.ndarray:
@@ -331,8 +333,9 @@ what was wrong."""
 
 STATUS_BEYOND_GRID = "beyond_grid"
 """``PlanResult.status`` when the history is fine but the plan leaves the observed area."""
-BEYOND_GRID_WARNING = ("plan: the ego box leaves the observed area (the cost maps' extent, "
-                       "+-40 m): the MPC assumed free, drivable space there")  # fmt: skip
+BEYOND_GRID_WARNING = ("plan: the ego box leaves the current frame's observed area (+-40 m): "
+                       "there the MPC saw only the future frames' occupancy and assumed free, "
+                       "drivable space where none covers it")  # fmt: skip
 
 
 def plan_beyond_grid(traj_lidar: np.ndarray, extent: tuple[float, float, float, float],
@@ -712,9 +715,11 @@ class Planner:
 
     def _flag_grid(self, result: PlanResult) -> PlanResult:
         """``result`` flagged (``beyond_grid``, a warning, status ``beyond_grid`` where it was
-        'ok') when its plan leaves the cost maps' extent (:func:`plan_beyond_grid`)."""
-        if not plan_beyond_grid(result.plan_lidar, result.costmaps.extent, self.lidar2ego,
-                                self.limits):  # fmt: skip
+        'ok') when its plan leaves the current frame's observed area, the part of the cost
+        maps the current frame covers (:meth:`CostMapConfig.observed_extent`: +-40 m;
+        :func:`plan_beyond_grid`)."""
+        if not plan_beyond_grid(result.plan_lidar, self.config.costmap.observed_extent(),
+                                self.lidar2ego, self.limits):  # fmt: skip
             return result
         status = STATUS_BEYOND_GRID if result.status == STATUS_OK else result.status
         return dataclasses.replace(result, beyond_grid=True, status=status,
@@ -841,7 +846,7 @@ class Planner:
         codes = padded_bev_codes(np.stack([prev_occ, current_occ]), cfg)
         observed, _ = warp_bev(codes, np.stack([prev_pose, np.eye(4)]), cfg)  # (2, H, W)
         return reachable_mask(times, observed[1], observed[0], self.config.forecast_gate,
-                              cfg.resolution)  # fmt: skip
+                              cfg.resolution, cfg.observed_cells())  # fmt: skip
 
     def mode_costs(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> np.ndarray:
         """(3,) score of each mode plan on the cost maps (module docstring)."""

@@ -8,7 +8,14 @@ from typing import Literal
 
 import numpy as np
 
-from occplan.constants import DRIVEABLE_SURFACE, GRID_MIN, NUM_CLASSES, TRUCK, VOXEL_SIZE
+from occplan.constants import (
+    DRIVEABLE_SURFACE,
+    GRID_MIN,
+    GRID_SHAPE,
+    NUM_CLASSES,
+    TRUCK,
+    VOXEL_SIZE,
+)
 from occplan.errors import ConfigError
 
 TimeRule = Literal["nearest", "union"]
@@ -112,3 +119,29 @@ class CostMapConfig:
     def origin(self) -> tuple[float, float]:
         """(x_min, y_min) [m] of cell (0, 0)'s lower corner, planning frame."""
         return (float(self.x_range[0]), float(self.y_range[0]))
+
+    def observed_extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) [m], planning frame: the part of the output maps the
+        current frame's source grid covers (``source_grid_min``, the Occ3D grid's
+        ``GRID_SHAPE``, identity pose), i.e. what the ego observes now. Maps that reach
+        past it (``x_range`` beyond the grid, for plans at speed) get the rest from the
+        future frames only (a forecast, or the oracle's GT), each placed by its pose."""
+        x0 = max(self.x_range[0], self.source_grid_min[0])
+        x1 = min(self.x_range[1], self.source_grid_min[0] + GRID_SHAPE[0] * self.source_voxel_size)
+        y0 = max(self.y_range[0], self.source_grid_min[1])
+        y1 = min(self.y_range[1], self.source_grid_min[1] + GRID_SHAPE[1] * self.source_voxel_size)
+        return (float(x0), float(max(x1, x0)), float(y0), float(max(y1, y0)))
+
+    def observed_cells(self) -> tuple[int, int, int, int]:
+        """(i0, i1, j0, j1): the output cells [i0, i1) x [j0, j1) whose centres lie in
+        :meth:`observed_extent` (at least one cell each way)."""
+        x0, x1, y0, y1 = self.observed_extent()
+        h, w = self.shape
+        r = self.resolution
+
+        def window(lo, hi, origin, n):
+            a = int(np.clip(np.ceil((lo - origin) / r - 0.5 - 1e-9), 0, n - 1))
+            b = int(np.clip(np.floor((hi - origin) / r - 0.5 + 1e-9) + 1, a + 1, n))
+            return a, b
+
+        return (*window(x0, x1, self.x_range[0], h), *window(y0, y1, self.y_range[0], w))

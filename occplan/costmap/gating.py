@@ -12,8 +12,10 @@ motion evidence comes from the last two observed frames, both in the planning fr
   by time t (the object was no faster than static_tolerance / dt and may accelerate);
 * a moving cell reaches that plus ``max_speed * t`` (its speed is not estimated: any
   speed up to max_speed, so braking, turning and cut-ins all stay inside);
-* near the grid edge, within the moving reach of it, everything is kept (objects
-  entering the view).
+* near the edge of the observed area, within the moving reach of it, and everywhere
+  beyond it, everything is kept (objects entering the view, and cells no observation
+  covers: a map that reaches past the current frame's grid, e.g. ahead of a fast ego,
+  keeps the forecast there).
 
 Gating only removes cells (it never adds an obstacle the forecast lacks) and leaves
 the observed map (t = 0) untouched. Distances are Euclidean transforms of the two
@@ -82,11 +84,14 @@ def motion_evidence(current: np.ndarray, previous: np.ndarray, config: ForecastG
 
 
 def reachable_mask(times: np.ndarray, current: np.ndarray, previous: np.ndarray,
-                   config: ForecastGateConfig, resolution: float) -> np.ndarray:  # fmt: skip
+                   config: ForecastGateConfig, resolution: float,
+                   observed: tuple[int, int, int, int] | None = None) -> np.ndarray:  # fmt: skip
     """(K, H, W) bool: the cells some observed object can occupy at each of times (K,) [s]
     after the current frame (all of a map at t <= 0); forecast obstacles outside it are
     dropped (module docstring). current / previous: (H, W) bool observed obstacle masks
     of the current and the previous frame, planning frame, cells of ``resolution`` [m].
+    observed: (i0, i1, j0, j1), the cells [i0, i1) x [j0, j1) of the map the current frame
+    observed (None: the whole map); cells outside it are always kept.
     """
     times = np.asarray(times, dtype=np.float64)
     if times.ndim != 1 or not np.all(np.isfinite(times)):
@@ -95,9 +100,14 @@ def reachable_mask(times: np.ndarray, current: np.ndarray, previous: np.ndarray,
     d_static = _distance_to(static, resolution)
     d_moving = _distance_to(moving, resolution)
     h, w = static.shape
-    i = np.minimum(np.arange(h), np.arange(h)[::-1])[:, None]  # cells to the grid edge
-    j = np.minimum(np.arange(w), np.arange(w)[::-1])[None, :]
-    d_edge = (np.minimum(i, j) + 0.5) * resolution  # (H, W) [m] cell centre to the edge
+    i0, i1, j0, j1 = (0, h, 0, w) if observed is None else observed
+    if not (0 <= i0 < i1 <= h and 0 <= j0 < j1 <= w):
+        raise DataError(f"reachable_mask: observed cells {observed} do not lie in the "
+                        f"({h}, {w}) map")  # fmt: skip
+    ii, jj = np.arange(h), np.arange(w)
+    i = np.minimum(ii - i0, i1 - 1 - ii)[:, None]  # cells to the observed area's edge
+    j = np.minimum(jj - j0, j1 - 1 - jj)[None, :]  # (negative outside it)
+    d_edge = np.maximum(np.minimum(i, j) + 0.5, 0.0) * resolution  # (H, W) [m], 0 outside
     keep = np.ones((times.size, h, w), dtype=bool)
     for k, t in enumerate(times):
         if t > 0:
