@@ -42,8 +42,9 @@ from occplan.proposals import CANDIDATE_FAMILIES, candidate_family
 GT_MAP_CONFIG = CostMapConfig()
 """GT obstacle / drivable masks for the quality metrics: the default class grouping."""
 GRID_EXTENT = (*GT_MAP_CONFIG.x_range, *GT_MAP_CONFIG.y_range)
-"""[m] the planner's observed area (planning frame): a plan beyond it is counted in
-``plan.beyond_grid_rate``."""
+"""[m] the current frame's observed area, the +-40 m grid (planning frame): a plan beyond it
+is counted in ``plan.beyond_grid_rate`` (the planner's cost maps reach further ahead, filled
+by the future frames only)."""
 
 
 BREAKDOWN = "breakdown"
@@ -86,7 +87,7 @@ class RowScorer:
         self.slack_positive = 0
         self.fallbacks = 0
         self.solves = 0
-        self.beyond_grid = 0  # plans whose ego box leaves the planner's grid
+        self.beyond_grid = 0  # plans whose ego box leaves the current frame's grid
         self.plans = 0
         self.references: dict[str, int] = {}  # candidate family -> MPC solves it won
 
