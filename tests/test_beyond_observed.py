@@ -1,8 +1,8 @@
 """Cost maps that reach past the current frame's +-40 m grid (PlannerConfig.costmap.x_range
-ahead to 120 m): a stopped car that only the future GT frames show, 52 m ahead of an ego
-at 20 m/s, is avoided by the MPC of both back ends (which drove into it on the +-40 m
-maps); the forecast gate keeps what lies beyond the observed area; the observed area is
-the current frame's grid."""
+ahead to 120 m, the option configs/planner-ahead.yaml): a stopped car that only the future
+GT frames show, 52 m ahead of an ego at 20 m/s, is avoided by the MPC of both back ends
+(which drive into it on the default +-40 m maps); the forecast gate keeps what lies beyond
+the observed area; the observed area is the current frame's grid."""
 
 import dataclasses
 
@@ -18,6 +18,7 @@ from occplan.planner import Planner, default_mpc_config, default_planner_config,
 from .planner_fixtures import untimed
 
 SPEED = 20.0  # [m/s] the ego's speed and the straight reference's
+AHEAD = (-40.0, 120.0)  # [m] x_range of configs/planner-ahead.yaml
 CAR_BOX = (52.0, 56.5, -1.0, 1.0)  # [m] planning frame: a stopped car on the lane
 GT_X = SPEED * 0.5 * np.arange(1, 7) - 2.0 * (0.5 * np.arange(1, 7)) ** 2  # logged ego braking
 
@@ -72,10 +73,11 @@ def clearance_to_car(result) -> float:
 
 
 def test_a_stopped_car_that_only_the_future_gt_frames_show_is_avoided_by_the_mpc():
-    for backend, res in plan_into_stopped_car(default_planner_config().costmap.x_range).items():
+    for backend, res in plan_into_stopped_car(AHEAD).items():
         assert clearance_to_car(res) > 0.3, backend  # stopped short of it or steered past
         assert res.mpc.slack_max == 0.0 and res.fallback is None, backend
-    # on the former +-40 m maps the car lies outside them: both drive into it
+    # on the default +-40 m maps the car lies outside them: both drive into it
+    assert default_planner_config().costmap.x_range == (-40.0, 40.0)
     for backend, res in plan_into_stopped_car((-40.0, 40.0)).items():
         assert clearance_to_car(res) == 0.0, backend
 
@@ -104,3 +106,12 @@ def test_the_observed_area_is_the_current_frames_grid():
     small = CostMapConfig(x_range=(-20.0, 20.0), y_range=(-50.0, 50.0), resolution=0.5)
     assert small.observed_extent() == (-20.0, 20.0, -40.0, 40.0)
     assert small.observed_cells() == (0, 80, 20, 180)
+
+
+def test_the_ahead_config_file_sets_the_120_m_maps():
+    from pathlib import Path
+
+    from occplan.config import load_yaml
+
+    path = Path(__file__).parents[1] / "configs" / "planner-ahead.yaml"
+    assert tuple(load_yaml(path)["costmap"]["x_range"]) == AHEAD

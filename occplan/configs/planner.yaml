@@ -22,9 +22,9 @@ planner:                  # occplan.planner.PlannerConfig
     z_min: -1.0           # [m] height band of both masks (voxel centres, each frame's ego frame)
     z_max: 2.0
     resolution: 0.4       # [m] BEV cell
-    x_range: [-40.0, 120.0]  # [m] planning-frame extent: ahead, what 40 m/s reaches in 3 s
-                          # (beyond the current frame's +-40 m only the future frames, GT or
-                          # forecast, placed by their poses, fill it; docs/mpc.md)
+    x_range: [-40.0, 40.0]  # [m] planning-frame extent; [-40, 120] (configs/planner-ahead.yaml)
+                          # reaches what 40 m/s covers in 3 s, filled by the future frames only
+                          # (an option: docs/mpc.md "Beyond the grid")
     y_range: [-40.0, 40.0]
     time_rule: nearest    # MPC step times between forecast frames: nearest | union
     sdf_clip: 3.0         # [m] SDF saturation: clears the MPC's hard (1.55 m) and soft (2.0 m) radii
