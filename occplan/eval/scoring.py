@@ -43,8 +43,8 @@ GT_MAP_CONFIG = CostMapConfig()
 """GT obstacle / drivable masks for the quality metrics: the default class grouping."""
 GRID_EXTENT = (*GT_MAP_CONFIG.x_range, *GT_MAP_CONFIG.y_range)
 """[m] the current frame's observed area, the +-40 m grid (planning frame): a plan beyond it
-is counted in ``plan.beyond_grid_rate`` (the planner's cost maps reach further ahead, filled
-by the future frames only)."""
+is counted in ``plan.beyond_grid_rate`` (cost maps that reach further ahead, an option,
+hold only the future frames' occupancy there)."""
 
 
 BREAKDOWN = "breakdown"

@@ -144,8 +144,8 @@ METRIC_FAMILIES: dict[str, MetricFamily] = _families(
     ),
     MetricFamily(
         "plan.beyond_grid_rate", "Beyond grid (%)", False,
-        "plans whose ego box leaves the current frame's +-40 m grid (beyond it the MPC sees "
-        "only the future frames' occupancy)",
+        "plans whose ego box leaves the current frame's +-40 m grid (the MPC assumed free "
+        "space there, or saw only the future frames' occupancy with longer maps)",
     ),
     MetricFamily(
         "solve.time_median_ms", "Solve time median (ms)", False, "median optimiser wall time"
