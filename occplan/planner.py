@@ -62,6 +62,7 @@ from occplan.costmap.build import height_band
 from occplan.costmap.calibration import CalibrationMap, load_calibration
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.costmap.risk import build_risk_costmaps
+from occplan.costmap.road import RoadConfig, with_road
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.proposals import REFERENCE_RULES, CandidateConfig, choose_reference
@@ -207,6 +208,9 @@ class PlannerConfig:
     """The candidate set and its switching margin (``reference: candidates``)."""
     sampling: SampledPlanningConfig = SampledPlanningConfig()
     """Argmax (``enabled: false``) or sampled-future planning of the ``forecast`` source."""
+    road: RoadConfig = RoadConfig()
+    """The road the off-road distance of every source's cost maps measures
+    (:mod:`occplan.costmap.road`: the observed frame's road, eroded by a margin)."""
 
     def __post_init__(self):
         if self.trajectory_rule not in TRAJECTORY_RULES:
@@ -315,6 +319,29 @@ def constant_velocity_lidar(history_disp: np.ndarray, steps: int = NUM_FUTURE) -
     """Constant-velocity baseline (steps, 2): the displacement into the current frame repeated."""
     last = np.asarray(history_disp, dtype=np.float64)[-1]
     return last[None] * np.arange(1, steps + 1)[:, None]
+
+
+def cap_plan_speed(traj_lidar: np.ndarray, max_speed: float, dt: float = KEYFRAME_DT
+                   ) -> np.ndarray:  # fmt: skip
+    """The plan (T, 2) [m] (lidar-origin waypoints from the origin at 0 s, lidar frame)
+    retimed along its own path so that no step is faster than ``max_speed`` [m/s]: each
+    step's arc length is cut to ``max_speed * dt`` and the waypoints are moved back along
+    the path. The path's shape is unchanged; a plan within the limit is returned as is.
+
+    Why: the world model's ego head continues the history's acceleration. Open-loop that
+    is a small error; in closed loop the faster plan makes a faster history and the next
+    plan is faster again (the learned row drove 1.4x the expert's distance, docs/sim.md),
+    so a planner that knows the road's speed limit holds its plan to it.
+    """
+    traj = np.asarray(traj_lidar, dtype=np.float64)
+    pts = np.concatenate([np.zeros((1, 2)), traj])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    step = max_speed * dt
+    if np.all(seg <= step + 1e-9):
+        return traj
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s_new = np.cumsum(np.minimum(seg, step))  # (T,) arc length of each retimed waypoint
+    return np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], axis=1)
 
 
 HISTORY_REVERSE_TOLERANCE = 0.05
@@ -583,7 +610,8 @@ class Planner:
                      sources: tuple[str, ...] = ("forecast",),
                      future_occ: np.ndarray | None = None,
                      future_poses: np.ndarray | None = None, yaw_change: float | None = None,
-                     controllers: tuple | None = None, reference_lidar: np.ndarray | None = None
+                     controllers: tuple | None = None, reference_lidar: np.ndarray | None = None,
+                     speed_limit: float | None = None
                      ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
         """One forecast, planned on several occupancy sources with several controllers.
 
@@ -600,6 +628,11 @@ class Planner:
         reference_lidar: (6, 2) [m] a plan from elsewhere (another planner, a file) to
         refine instead of the world model's; the world model then runs only where the
         ``forecast`` source needs its occupancy (its own plan places the forecast frames).
+
+        speed_limit: [m/s] the road's speed limit where the caller knows it (closed loop):
+        the selected learned plan, hence the learned result and the MPC's reference, is
+        held to it (:func:`cap_plan_speed`); None (open-loop logs): the plan as the model
+        made it.
         """
         t0 = time.perf_counter()
         occ_hist, disp, cmd_hist, flags = _check_history(
@@ -612,6 +645,8 @@ class Planner:
                             f"{OCCUPANCY_SOURCES}")  # fmt: skip
         if controllers is None:
             controllers = () if self.controller is None else (self.controller,)
+        if speed_limit is not None and not (np.isfinite(speed_limit) and speed_limit > 0):
+            raise DataError(f"speed_limit must be a positive number [m/s], got {speed_limit}")
         reference = None if reference_lidar is None else check_plan(reference_lidar,
                                                                      "reference_lidar")
         forecast_occ = modes = samples = None
@@ -649,6 +684,8 @@ class Planner:
             t3 = time.perf_counter()
             timings = {"forecast": t_forecast, "costmaps": t2 - t1, "mode_selection": t3 - t2}
             learned = reference if reference is not None else modes[mode]
+            if speed_limit is not None and reference is None:
+                learned = cap_plan_speed(learned, speed_limit)
             common = dict(learned_modes_lidar=modes, selected_mode=mode,
                           mode_selection=selection, learned_lidar=learned,
                           forecast_occ=forecast_occ, costmaps=costmaps, occupancy=source,
@@ -800,11 +837,13 @@ class Planner:
                                     np.asarray(sample_occ)], axis=1)  # (K, 7, X, Y, Z)
             poses_k = np.stack([np.concatenate([np.eye(4)[None], poses_from_waypoints(
                 plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
-            return build_risk_costmaps(occ_k, poses_k, self.config.costmap, times,
-                                       self.config.sampling.threshold, r_hard, r_soft,
-                                       obstacle_keep=keep,
-                                       calibration=self.calibration)  # fmt: skip
-        return build_costmaps(occ, poses, self.config.costmap, times, obstacle_keep=keep)
+            return with_road(build_risk_costmaps(occ_k, poses_k, self.config.costmap, times,
+                                                 self.config.sampling.threshold, r_hard,
+                                                 r_soft, obstacle_keep=keep,
+                                                 calibration=self.calibration),
+                             self.config.road)  # fmt: skip
+        return with_road(build_costmaps(occ, poses, self.config.costmap, times,
+                                        obstacle_keep=keep), self.config.road)  # fmt: skip
 
     def clearance_radii(self, controllers: tuple = ()) -> tuple[float, float]:
         """[m] (hard, soft) clearance radii of the MPC (disc radius + safety margin, +

@@ -7,12 +7,15 @@ import json
 import numpy as np
 import pytest
 
-from occplan.data.synthetic.generate import generate_scene
+from occplan.data.dataset import WindowDataset
+from occplan.data.synthetic.generate import generate_dataset, generate_scene
 from occplan.data.types import Trajectory
 from occplan.errors import ConfigError
 from occplan.metrics.closed_loop import score_episode
+from occplan.planner import history_yaw_change
 from occplan.planners import AbstractPlanner, ConstantVelocityPlanner, PlannerOutput
 from occplan.sim import PlannerFailure, ReactiveSynthWorld, SimConfig, run_episode
+from occplan.sim.loop import Route, _observation, route_command
 from occplan.sim.records import facts, load_trace, read_facts, record_paths
 from occplan.sim.runner import SimSettings, assemble, run_shard, run_sim
 
@@ -69,6 +72,30 @@ def test_expert_replay_reproduces_the_generated_scene():
             np.testing.assert_allclose(world.agent_states()[0][:, :3], scene.sim.agent_pose[k])
         if step < world.num_steps:
             world.step(ego, replay_expert=True)
+
+
+def test_the_planner_inputs_at_the_expert_poses_are_the_datasets(tmp_path):
+    # frames of the closed-loop inputs: the observation built from the ego's own poses
+    # (displacements into each lidar frame, the heading change, the command, the frames)
+    # equals the dataset window the world model was trained on, at the expert's poses
+    world = ReactiveSynthWorld(0, 0, "val", duration=1.0)
+    frames = len(world.expert.ego)
+    pkl = generate_dataset(tmp_path, 1, frames, 0, "val")
+    sample = WindowDataset(tmp_path, pkl, load_future_occ=False)[0]
+    route = Route(world.episode_map().route)
+    poses, occ, cmd = [], [], []
+    for step in range(world.takeover_step + 1):
+        ego = world.expert_state(step)
+        if step % world.sub == 0:
+            poses.append(ego[:3].copy())
+            occ.append(world.render(ego))
+            cmd.append(route_command(route, ego))
+        world.step(ego, replay_expert=True)
+    obs = _observation(world, ego, route, poses, occ, cmd, world.takeover_step)
+    np.testing.assert_allclose(obs.history_disp, sample.history_disp, atol=1e-5)
+    assert obs.yaw_change == pytest.approx(history_yaw_change(sample), abs=1e-6)
+    np.testing.assert_array_equal(obs.history_occ, sample.history_occ)
+    np.testing.assert_array_equal(obs.command, sample.command)
 
 
 def test_same_seed_same_episode(stopped_world):

@@ -58,7 +58,7 @@ class ForecastPlanner(AbstractPlanner):
     def _result(self, o: EgoObservation, source: str, **kw):
         plans = self.planner.plan_sources(
             o.history_occ, o.history_disp, o.command, history_command=o.history_command,
-            sources=(source,), yaw_change=o.yaw_change,
+            sources=(source,), yaw_change=o.yaw_change, speed_limit=o.speed_limit,
             controllers=() if self.controller is None else (self.controller,), **kw)
         key = LEARNED if self.controller is None else self.controller.backend
         return plans[source][key]
