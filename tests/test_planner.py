@@ -11,6 +11,7 @@ import torch
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.planner import (
     Planner,
+    cap_plan_speed,
     constant_velocity_lidar,
     default_mpc_config,
     default_planner_config,
@@ -212,3 +213,20 @@ def test_costmaps_for_rejects_a_missing_or_misshapen_forecast():
     with pytest.raises(DataError, match="future occupancy of shape"):
         planner.costmaps_for("forecast", current, np.zeros((5, *GRID_SHAPE), np.uint8), plan,
                              None, None)  # fmt: skip
+
+
+def test_a_speed_limit_caps_the_learned_plan_and_the_mpc_reference(planner, sample):
+    kw = dict(command=sample.command, history_command=sample.history_command,
+              sources=("copy",))
+    free = planner.plan_sources(sample.history_occ, sample.history_disp, **kw)["copy"]
+    limit = 0.5 * float(np.linalg.norm(np.diff(free["none"].learned_lidar, axis=0),
+                                       axis=1).max()) / 0.5  # half its fastest step [m/s]
+    capped = planner.plan_sources(sample.history_occ, sample.history_disp, speed_limit=limit,
+                                  **kw)["copy"]  # fmt: skip
+    want = cap_plan_speed(free["none"].learned_lidar, limit)
+    assert not np.allclose(want, free["none"].learned_lidar)
+    for name in ("none", "osqp"):  # the learned result and the MPC's reference
+        np.testing.assert_array_equal(capped[name].learned_lidar, want)
+    np.testing.assert_array_equal(capped["none"].plan_lidar, want)
+    with pytest.raises(DataError, match="speed_limit"):
+        planner.plan_sources(sample.history_occ, sample.history_disp, speed_limit=-1.0, **kw)
