@@ -280,3 +280,16 @@ def test_a_simulated_ego_beyond_the_scenery_sees_bare_terrain():
     assert np.all(ground == TERRAIN) and np.all(obj == NO_OBJECT)
     inside = FrameRenderer(smap, beyond_map="terrain").static_columns(0.0, 0.0, 0.0)[0]
     np.testing.assert_array_equal(inside, FrameRenderer(smap).static_columns(0.0, 0.0, 0.0)[0])
+
+
+def test_closed_loop_rows_keep_the_observed_road_the_open_loop_default_does_not():
+    from occplan.planner import default_mpc_config, default_planner_config
+    from occplan.sim.rows import CLOSED_LOOP_OFFROAD_WEIGHT, CLOSED_LOOP_ROAD, build_rows
+
+    rows = build_rows(("learned", "learned+osqp", "oracle-mpc"))
+    for name in ("learned+osqp", "oracle-mpc"):
+        assert rows[name].planner.config.road == CLOSED_LOOP_ROAD
+        assert rows[name].controller.config.weights.offroad == CLOSED_LOOP_OFFROAD_WEIGHT
+    assert rows["learned"].planner.config.road == CLOSED_LOOP_ROAD
+    assert not default_planner_config().road.observed
+    assert default_mpc_config().weights.offroad != CLOSED_LOOP_OFFROAD_WEIGHT

@@ -45,8 +45,8 @@ planner:                  # occplan.planner.PlannerConfig
     threshold: 0.5        # occupancy probability from which a cell is a hard obstacle
     calibration: null     # the probability: null, the share; shipped (or a file, occplan calibrate)
   road:                   # occplan.costmap.road.RoadConfig: what the MPC's off-road term measures
-    observed: true        # the observed frame's road (drivable or obstacle columns) at every step
-    margin: 1.0           # [m] disc centres this close to the road edge already count as off-road
+    observed: false       # true: the observed frame's road (drivable or obstacle columns), every step
+    margin: 0.0           # [m] disc centres this close to the road edge already count as off-road
   static_world:           # occplan.static_world.StaticWorldConfig
     enabled: true         # carry the current frame's static classes into the forecast
     classes: [1, 8, 15, 16]  # barrier, traffic_cone, manmade, vegetation
@@ -81,7 +81,7 @@ mpc:                      # controllers.MPCConfig
     steer_accel: 0.02     # (steering-rate change / dt)^2
     lateral: 50.0         # lateral acceleration beyond its soft limit, squared (stiff: the judge)
     clearance: 20.0       # clearance below radius + clearance_buffer, squared
-    offroad: 200.0        # disc centre outside the drivable area [m], squared
+    offroad: 10.0         # disc centre outside the drivable area [m], squared
     slack: 200.0          # [1/m] L1 weight of the hard-clearance slack
   osqp:                   # SQP on OSQP
     max_iterations: 12    # QP solves at most (the stiff lateral weight needs more than 8)

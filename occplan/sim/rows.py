@@ -11,8 +11,9 @@
 * ``cv-idm`` / ``pdm-closed``: the rule-based planners of ``occplan.rule_planners`` where
   that module is installed.
 
-Every learned row shares one world model (``occplan.planner.Planner`` with the planner
-YAML's defaults). Users drop their own planner in as an ``AbstractPlanner``
+Every learned row shares one world model; the MPC rows plan with the closed-loop settings
+(:func:`closed_loop_configs`: the planner YAML's defaults with the observed road kept
+under the car). Users drop their own planner in as an ``AbstractPlanner``
 (:func:`occplan.sim.run_episode` takes any).
 """
 
@@ -26,9 +27,19 @@ import numpy as np
 
 from controllers import MPCConfig
 from occplan.constants import NUM_FUTURE
+from occplan.costmap.road import RoadConfig
 from occplan.data.types import Trajectory
 from occplan.errors import ConfigError
-from occplan.planner import LEARNED, Planner, check_plan, make_controller
+from occplan.planner import (
+    LEARNED,
+    Planner,
+    PlannerConfig,
+    cap_plan_speed,
+    check_plan,
+    default_mpc_config,
+    default_planner_config,
+    make_controller,
+)
 from occplan.planners import (
     AbstractPlanner,
     ConstantVelocityPlanner,
@@ -43,6 +54,32 @@ LEARNED_ROWS = ("learned", "learned+osqp", "learned+casadi", "oracle-mpc")
 RULE_ROWS = ("cv-idm", "pdm-closed")
 ROWS = (EXPERT, "cv", *LEARNED_ROWS, *RULE_ROWS)
 DEFAULT_ROWS = (EXPERT, "learned", "learned+osqp", "oracle-mpc")
+
+CLOSED_LOOP_ROAD = RoadConfig(observed=True, margin=1.0)
+"""The road the closed-loop MPC keeps the car on: the observed frame's, eroded by 1 m."""
+CLOSED_LOOP_OFFROAD_WEIGHT = 200.0
+"""``MPCWeights.offroad`` in closed loop (the open-loop default is the planner YAML's)."""
+
+
+def closed_loop_configs(mpc_config: MPCConfig | None = None
+                        ) -> tuple[PlannerConfig, MPCConfig]:  # fmt: skip
+    """(PlannerConfig, MPCConfig) of the closed-loop MPC rows: the shipped defaults with
+    :data:`CLOSED_LOOP_ROAD` and, unless ``mpc_config`` is given, the off-road weight
+    :data:`CLOSED_LOOP_OFFROAD_WEIGHT`.
+
+    Why only here: driven, the car must stay on its road for seconds, and with the
+    open-loop road term the MPC rows left it in most episodes (docs/sim.md, "Leaving the
+    road and drifting"); in the open-loop eval these settings were tried on one tuning
+    split only (a fallback and a colliding step more on 30 windows), so the open-loop
+    defaults, and the README's tables, stay as they were measured."""
+    from dataclasses import replace
+
+    pcfg = replace(default_planner_config(), road=CLOSED_LOOP_ROAD)
+    if mpc_config is None:
+        base = default_mpc_config()
+        mpc_config = replace(base, weights=replace(base.weights,
+                                                   offroad=CLOSED_LOOP_OFFROAD_WEIGHT))
+    return pcfg, mpc_config
 
 
 class ForecastPlanner(AbstractPlanner):
@@ -70,7 +107,15 @@ class ForecastPlanner(AbstractPlanner):
         return PlannerOutput(Trajectory(check_plan(result.plan_lidar)), controls)
 
     def compute_plan(self, observation: EgoObservation) -> PlannerOutput:
-        return self._output(self._result(observation, "forecast"))
+        o = observation
+        if self.controller is None and o.command is not None:  # no cost maps: no decode
+            plan, _ = self.planner.learned_plan(o.history_occ, o.history_disp, o.command,
+                                                history_command=o.history_command)  # fmt: skip
+            if o.speed_limit is not None:
+                plan = cap_plan_speed(plan, o.speed_limit)
+            self.last, self.last_fallback = None, False
+            return PlannerOutput(Trajectory(check_plan(plan)))
+        return self._output(self._result(o, "forecast"))
 
 
 class OracleMPCPlanner(ForecastPlanner, PrivilegedPlanner):
@@ -107,6 +152,7 @@ def build_rows(names: tuple[str, ...], checkpoint: str | Path = "occworld-tiny-s
         model, _, _ = load_checkpoint(resolve_checkpoint(checkpoint), map_location=device)
         model.to(device)
         forecaster = Forecaster(model)
+    pcfg, mpc_config = closed_loop_configs(mpc_config)
     out: dict[str, AbstractPlanner | None] = {}
     for n in names:
         if n == EXPERT:
@@ -114,13 +160,13 @@ def build_rows(names: tuple[str, ...], checkpoint: str | Path = "occworld-tiny-s
         elif n == "cv":
             out[n] = ConstantVelocityPlanner()
         elif n == "learned":
-            out[n] = ForecastPlanner(n, Planner(forecaster, None))
+            out[n] = ForecastPlanner(n, Planner(forecaster, None, pcfg))
         elif n in ("learned+osqp", "learned+casadi"):
             ctrl = make_controller(n.split("+")[1], mpc_config)
-            out[n] = ForecastPlanner(n, Planner(forecaster, ctrl), ctrl)
+            out[n] = ForecastPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl)
         elif n == "oracle-mpc":
             ctrl = make_controller("osqp", mpc_config)
-            out[n] = OracleMPCPlanner(n, Planner(forecaster, ctrl), ctrl)
+            out[n] = OracleMPCPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl)
         else:
             out[n] = _rule_planner(n)
     return out
