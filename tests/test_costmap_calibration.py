@@ -10,7 +10,6 @@ import json
 import numpy as np
 import pytest
 
-from occplan.constants import CAR, FREE
 from occplan.costmap import CostMapConfig, build_costmaps
 from occplan.costmap.calibration import (
     FEATURES,
@@ -28,6 +27,8 @@ from occplan.costmap.calibration import (
 from occplan.costmap.risk import build_risk_costmaps
 from occplan.errors import ConfigError, DataError
 from occplan.planner import Planner, PlannerConfig, SampledPlanningConfig, default_planner_config
+
+from .test_costmap_risk import frames  # (M, 200, 200, 16) free occupancy with car boxes
 
 CFG = CostMapConfig(sdf_clip=3.0)
 R_HARD, R_SOFT = 1.55, 2.0  # [m] about the planner's
@@ -135,15 +136,6 @@ def test_shipped_calibration_loads_for_the_planner_settings():
     assert load_calibration(SHIPPED) == calib
     for k in (1, 4, 8):
         assert calib.map_for(k, 1.0, None, 0.4).num_samples == k
-
-
-def frames(boxes):
-    """(M, 200, 200, 16) free occupancy with car boxes (rows, cols) per frame."""
-    occ = np.full((len(boxes), 200, 200, 16), FREE, dtype=np.uint8)
-    for m, bs in enumerate(boxes):
-        for r0, r1, c0, c1 in bs:
-            occ[m, r0:r1, c0:c1, 3] = CAR
-    return occ
 
 
 def test_probability_one_on_every_sampled_obstacle_costs_what_the_argmax_charges():
