@@ -67,19 +67,20 @@ def with_road(maps: CostMaps, config: RoadConfig) -> CostMaps:
     if not config.margin < maps.sdf_clip:
         raise ConfigError(f"RoadConfig.margin {config.margin} m must be below the cost maps' "
                           f"sdf_clip {maps.sdf_clip} m")  # fmt: skip
-    k = maps.shape[0]
-    if config.observed:
-        road = np.broadcast_to(observed_road(maps.obstacle[0], maps.drivable[0]), maps.shape)
+    if config.observed:  # one road for every step: its distance is computed once
+        road = observed_road(maps.obstacle[0], maps.drivable[0])[None]
     else:
-        road = maps.drivable
-    road = np.ascontiguousarray(np.broadcast_to(road, (k, *maps.shape[1:])))
+        road = np.ascontiguousarray(maps.drivable)
     # the eroded road's distance: the road's, shifted by the margin (exact, no cell
     # rounding); saturated at +sdf_clip, so it has a gradient up to sdf_clip - margin
     # beyond the road's edge
     off = signed_distance(road, maps.resolution, maps.sdf_clip)
     off = np.minimum(off + np.float32(config.margin), np.float32(maps.sdf_clip))
-    road = off < 0
-    return CostMaps(times=maps.times, obstacle=maps.obstacle, drivable=road, sdf=maps.sdf,
+    grad = grid_gradient(off, maps.resolution)
+    k = maps.shape[0]
+    if len(off) != k:
+        off, grad = np.repeat(off, k, axis=0), np.repeat(grad, k, axis=0)
+    return CostMaps(times=maps.times, obstacle=maps.obstacle, drivable=off < 0, sdf=maps.sdf,
                     grad=maps.grad, origin=maps.origin, resolution=maps.resolution,
                     time_rule=maps.time_rule, sdf_clip=maps.sdf_clip, offroad_dist=off,
-                    offroad_grad=grid_gradient(off, maps.resolution))  # fmt: skip
+                    offroad_grad=grad)  # fmt: skip
