@@ -344,6 +344,11 @@ def cap_plan_speed(traj_lidar: np.ndarray, max_speed: float, dt: float = KEYFRAM
     return np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], axis=1)
 
 
+def _check_speed_limit(speed_limit: float | None) -> None:
+    if speed_limit is not None and not (np.isfinite(speed_limit) and speed_limit > 0):
+        raise DataError(f"speed_limit must be a positive number [m/s], got {speed_limit}")
+
+
 HISTORY_REVERSE_TOLERANCE = 0.05
 """[m] backward motion of a history step (along the lidar frame's forward axis y) above
 which the history counts as reversing: the vehicle model drives forward only."""
@@ -526,20 +531,24 @@ class Planner:
         return occ, chain_displacements(modes, self.config.trajectory_rule), int(out.mode[0])
 
     def learned_plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                     command: np.ndarray, *, history_command: np.ndarray | None = None
+                     command: np.ndarray, *, history_command: np.ndarray | None = None,
+                     speed_limit: float | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The world model's plan alone: ``command``'s mode plan (6, 2) and the mode plans
-        (3, 6, 2) [m], current lidar frame, the same as :meth:`plan`'s ``learned_lidar``
-        and ``learned_modes_lidar``, without decoding the forecast or building cost maps
-        (over half the work), for a planner without an MPC (the closed loop's ``learned``
-        row). Needs the command: without one the mode is chosen on the cost maps."""
+        (3, 6, 2) [m], current lidar frame, the same as :meth:`plan_sources`'
+        ``learned_lidar`` (held to ``speed_limit`` as there) and ``learned_modes_lidar``,
+        without decoding the forecast or building cost maps (over half the work), for a
+        planner without an MPC (the closed loop's ``learned`` row). Needs the command:
+        without one the mode is chosen on the cost maps."""
         if command is None:
             raise UsageError("learned_plan: needs a command (without one plan() picks the mode "
                              "on the forecast's cost maps)")
+        _check_speed_limit(speed_limit)
         occ_hist, disp, cmd_hist, _ = _check_history(history_occ, history_disp, command,
                                                      history_command, None, self.limits)
         _, modes, _ = self.decoded_forecast(occ_hist, disp, cmd_hist, decode=False)
-        return modes[int(np.argmax(command))], modes
+        plan = modes[int(np.argmax(command))]
+        return (plan if speed_limit is None else cap_plan_speed(plan, speed_limit)), modes
 
     def sampled_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
@@ -645,8 +654,7 @@ class Planner:
                             f"{OCCUPANCY_SOURCES}")  # fmt: skip
         if controllers is None:
             controllers = () if self.controller is None else (self.controller,)
-        if speed_limit is not None and not (np.isfinite(speed_limit) and speed_limit > 0):
-            raise DataError(f"speed_limit must be a positive number [m/s], got {speed_limit}")
+        _check_speed_limit(speed_limit)
         reference = None if reference_lidar is None else check_plan(reference_lidar,
                                                                      "reference_lidar")
         forecast_occ = modes = samples = None

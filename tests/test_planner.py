@@ -228,5 +228,12 @@ def test_a_speed_limit_caps_the_learned_plan_and_the_mpc_reference(planner, samp
     for name in ("none", "osqp"):  # the learned result and the MPC's reference
         np.testing.assert_array_equal(capped[name].learned_lidar, want)
     np.testing.assert_array_equal(capped["none"].plan_lidar, want)
+    alone, _ = planner.learned_plan(sample.history_occ, sample.history_disp, sample.command,
+                                    history_command=sample.history_command,
+                                    speed_limit=limit)  # fmt: skip
+    np.testing.assert_array_equal(alone, want)  # the no-decode path holds it the same way
     with pytest.raises(DataError, match="speed_limit"):
         planner.plan_sources(sample.history_occ, sample.history_disp, speed_limit=-1.0, **kw)
+    with pytest.raises(DataError, match="speed_limit"):
+        planner.learned_plan(sample.history_occ, sample.history_disp, sample.command,
+                             speed_limit=-1.0)

@@ -34,7 +34,6 @@ from occplan.planner import (
     LEARNED,
     Planner,
     PlannerConfig,
-    cap_plan_speed,
     check_plan,
     default_mpc_config,
     default_planner_config,
@@ -110,9 +109,8 @@ class ForecastPlanner(AbstractPlanner):
         o = observation
         if self.controller is None and o.command is not None:  # no cost maps: no decode
             plan, _ = self.planner.learned_plan(o.history_occ, o.history_disp, o.command,
-                                                history_command=o.history_command)  # fmt: skip
-            if o.speed_limit is not None:
-                plan = cap_plan_speed(plan, o.speed_limit)
+                                                history_command=o.history_command,
+                                                speed_limit=o.speed_limit)  # fmt: skip
             self.last, self.last_fallback = None, False
             return PlannerOutput(Trajectory(check_plan(plan)))
         return self._output(self._result(o, "forecast"))
