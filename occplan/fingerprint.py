@@ -18,12 +18,12 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 from occplan.atomic import atomic_write_text
-from occplan.errors import DataError
+from occplan.errors import DataError, OccplanError
 
 FINGERPRINT_FILE = "fingerprint.json"
 FINGERPRINT_VERSION = 1
@@ -144,6 +144,24 @@ def guard_output_dir(path: str | os.PathLike, current: dict[str, Any], kind: str
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_text(fp_path, json.dumps(current, indent=2, sort_keys=True) + "\n")
     return resumed
+
+
+def guard_on_rank_zero(guard: Callable[[], None]) -> None:
+    """Under torch.distributed: run ``guard`` (an output-folder check, which with force
+    may also clear the folder) on rank 0 only, and raise its error, if any, on every
+    rank, so that one rank touches the folder and all stop with the same line."""
+    import torch.distributed as dist
+
+    refusal = [None]
+    if dist.get_rank() == 0:
+        try:
+            guard()
+        except OccplanError as err:
+            refusal = [(type(err), str(err))]
+    dist.broadcast_object_list(refusal, src=0)
+    if refusal[0] is not None:
+        kind, message = refusal[0]
+        raise kind(message)
 
 
 def claim_dir(path: str | os.PathLike, kind: str, owned: Iterable[str], force: bool,

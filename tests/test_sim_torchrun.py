@@ -39,3 +39,21 @@ def test_torchrun_ranks_shard_the_episodes_and_equal_one_process(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _files(out) == _files(single)
     assert proc.stdout.count("All scenario kinds") == 1  # one table, printed by rank 0 only
+
+
+def test_torchrun_ranks_all_stop_on_rank_zeros_refusal(tmp_path):
+    """A foreign --out: rank 0 checks it (occplan.fingerprint.guard_on_rank_zero), every
+    rank ends with the same one line, and nothing is written there."""
+    out = tmp_path / "foreign"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", str(free_port()), "-m", "occplan.cli", "sim", "--out", str(out),
+           "--seed", "5", "--scenes", "2", "--duration", "1.0", "--rows", "expert,cv",
+           "--no-progress"]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode != 0
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("occplan sim: error:")]
+    assert len(lines) == 2 and lines[0] == lines[1] and "not empty" in lines[0]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]

@@ -47,7 +47,7 @@ from occplan.eval.scoring import (
     summarize,
     table_markdown,
 )
-from occplan.fingerprint import fingerprint, guard_output_dir
+from occplan.fingerprint import fingerprint, guard_on_rank_zero, guard_output_dir
 from occplan.geometry import protocol_trajectory_rule
 from occplan.planner import (
     LEARNED,
@@ -389,15 +389,7 @@ def _evaluate_distributed(settings, results_dir, device, progress, force=False):
     if not dist.is_initialized():
         dist.init_process_group(backend)
     rank, world = dist.get_rank(), dist.get_world_size()
-    refusal = [None]
-    if rank == 0:  # one rank checks (and with force clears) the folder; all see its answer
-        try:
-            guard_results_dir(settings, results_dir, force)
-        except DataError as err:
-            refusal = [str(err)]
-    dist.broadcast_object_list(refusal, src=0)
-    if refusal[0] is not None:
-        raise DataError(refusal[0])
+    guard_on_rank_zero(lambda: guard_results_dir(settings, results_dir, force))
     scorers = run_shard(settings, str(results_dir), rank, world, device, progress and rank == 0)
     gathered = [None] * world if rank == 0 else None
     dist.gather_object(scorers, gathered, dst=0)

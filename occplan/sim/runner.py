@@ -25,7 +25,7 @@ from pathlib import Path
 from occplan.atomic import atomic_write_text
 from occplan.data.synthetic.config import SCENARIO_KINDS
 from occplan.errors import ConfigError, DataError
-from occplan.fingerprint import fingerprint, guard_output_dir
+from occplan.fingerprint import fingerprint, guard_on_rank_zero, guard_output_dir
 from occplan.metrics.closed_loop import EpisodeScores, write_results
 from occplan.metrics.paired import REFERENCE_ROW
 from occplan.sim.loop import SimConfig, run_episode
@@ -177,16 +177,7 @@ def _run_distributed(settings: SimSettings, out: Path, force: bool,
     if not dist.is_initialized():
         dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
-    refusal = [None]
-    if rank == 0:  # one rank checks (and with force clears) the folder; all see its answer
-        try:
-            _guard(settings, out, force)
-        except (ConfigError, DataError) as err:
-            refusal = [(type(err), str(err))]
-    dist.broadcast_object_list(refusal, src=0)
-    if refusal[0] is not None:
-        kind, message = refusal[0]
-        raise kind(message)
+    guard_on_rank_zero(lambda: _guard(settings, out, force))
     from tqdm import tqdm
 
     mine = list(range(settings.scenes))[rank::world]
