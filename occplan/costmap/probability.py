@@ -19,18 +19,14 @@ from occplan.costmap.config import CostMapConfig
 from occplan.errors import DataError
 
 
-def occupancy_probability(occ_samples: np.ndarray,
+def sample_obstacle_masks(occ_samples: np.ndarray,
                           config: CostMapConfig | None = None) -> np.ndarray:  # fmt: skip
-    """Obstacle probability (S, X, Y) float32 in [0, 1] of sampled futures.
+    """Each sample's obstacle columns (K, S, X, Y) bool: the cost maps' column test
+    (``bev_masks``) of every step of every sample, in the step's own ego frame.
 
-    occ_samples: (K, S, X, Y, Z) uint8 class ids, K samples of S forecast steps, each
-        step in its own ego frame (one window of ``SampledForecast.occ``).
-    config: class grouping and height band (default :class:`CostMapConfig`()).
-
-    Returns, for each step and cell of the source grid (the ego frame of that step, not
-    yet warped into the planning frame), the number of samples whose column is an
-    obstacle divided by K.
-    """
+    occ_samples: (K, S, X, Y, Z) uint8 class ids, K samples of S forecast steps (one window
+        of ``SampledForecast.occ``); config: class grouping and height band (default
+        :class:`CostMapConfig`())."""
     config = CostMapConfig() if config is None else config
     if not isinstance(occ_samples, np.ndarray):
         raise DataError(f"occupancy_probability: occ_samples must be a numpy array, got "
@@ -41,5 +37,21 @@ def occupancy_probability(occ_samples: np.ndarray,
     k, s = occ_samples.shape[:2]
     frames = np.ascontiguousarray(occ_samples.reshape(k * s, *occ_samples.shape[2:]))
     obstacle, _ = bev_masks(frames, config)  # (K*S, X, Y) bool
-    counts = obstacle.reshape(k, s, *obstacle.shape[1:]).sum(axis=0, dtype=np.int64)
-    return (counts / k).astype(np.float32)  # (S, X, Y)
+    return obstacle.reshape(k, s, *obstacle.shape[1:])
+
+
+def occupancy_probability(occ_samples: np.ndarray,
+                          config: CostMapConfig | None = None) -> np.ndarray:  # fmt: skip
+    """Obstacle probability (S, X, Y) float32 in [0, 1] of sampled futures.
+
+    occ_samples: (K, S, X, Y, Z) uint8 class ids, K samples of S forecast steps, each
+        step in its own ego frame (one window of ``SampledForecast.occ``).
+    config: class grouping and height band (default :class:`CostMapConfig`()).
+
+    Returns, for each step and cell of the source grid (the ego frame of that step, not
+    yet warped into the planning frame), the number of samples whose column is an
+    obstacle divided by K (:func:`sample_obstacle_masks`).
+    """
+    masks = sample_obstacle_masks(occ_samples, config)
+    counts = masks.sum(axis=0, dtype=np.int64)
+    return (counts / masks.shape[0]).astype(np.float32)  # (S, X, Y)

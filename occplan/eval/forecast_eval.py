@@ -39,6 +39,7 @@ from occplan.atomic import atomic_write_text
 from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
 from occplan.costmap import CostMapConfig, bev_masks
 from occplan.costmap.calibration import calibrated_probability
+from occplan.costmap.probability import sample_obstacle_masks
 from occplan.data.types import warp_occupancy
 from occplan.errors import ConfigError
 from occplan.metrics.calibration import CalibrationAccumulator
@@ -105,9 +106,7 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
             samples, _, _ = planner.sampled_forecast(history_occ, np.asarray(s.history_disp),
                                                      hist_cmd, sampling)  # fmt: skip
             for name, occ in zip(list(calib)[:2], (preds[0][None], samples), strict=True):
-                masks, _ = bev_masks(np.ascontiguousarray(occ.reshape(-1, *occ.shape[2:])),
-                                     cost_cfg)  # fmt: skip
-                masks = masks.reshape(*occ.shape[:2], *masks.shape[1:])  # (K, S, X, Y)
+                masks = sample_obstacle_masks(occ, cost_cfg)  # (K, S, X, Y)
                 share = masks.mean(axis=0)
                 calib[name].add(share, gt_occupied, area)
                 if name in maps:
@@ -240,9 +239,7 @@ def fit_calibration(data_root: str, infos: str, checkpoint: str, ks: tuple[int, 
         samples, _, _ = planner.sampled_forecast(np.asarray(s.history_occ),
                                                  np.asarray(s.history_disp), hist_cmd,
                                                  sampling)  # fmt: skip
-        masks, _ = bev_masks(np.ascontiguousarray(samples.reshape(-1, *samples.shape[2:])),
-                             cost_cfg)  # fmt: skip
-        masks = masks.reshape(*samples.shape[:2], *masks.shape[1:])  # (K, S, X, Y)
+        masks = sample_obstacle_masks(samples, cost_cfg)  # (K, S, X, Y)
         gt, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
         steps = np.arange(1, masks.shape[1] + 1)
         for k, fitter in fitters.items():
