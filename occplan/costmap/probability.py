@@ -29,10 +29,10 @@ def sample_obstacle_masks(occ_samples: np.ndarray,
         :class:`CostMapConfig`())."""
     config = CostMapConfig() if config is None else config
     if not isinstance(occ_samples, np.ndarray):
-        raise DataError(f"occupancy_probability: occ_samples must be a numpy array, got "
+        raise DataError(f"sampled occupancy: occ_samples must be a numpy array, got "
                         f"{type(occ_samples).__name__}")
     if occ_samples.dtype != np.uint8 or occ_samples.ndim != 5 or min(occ_samples.shape) == 0:
-        raise DataError(f"occupancy_probability: occ_samples must be (K, S, X, Y, Z) uint8 "
+        raise DataError(f"sampled occupancy: occ_samples must be (K, S, X, Y, Z) uint8 "
                         f"with K, S >= 1, got {occ_samples.shape} {occ_samples.dtype}")
     k, s = occ_samples.shape[:2]
     frames = np.ascontiguousarray(occ_samples.reshape(k * s, *occ_samples.shape[2:]))
