@@ -217,18 +217,17 @@ def flop_floor(args, ds, torch, Planner) -> int:
                        torch.as_tensor(s.history_disp, dtype=torch.float32)[None],
                        torch.as_tensor(s.history_command, dtype=torch.float32)[None]))
 
-    def gflop(fn) -> float:
+    def gflop(fn):
+        """(GFLOP of ``fn()``, its result)."""
         with FlopCounterMode(display=False) as counter:
-            fn()
-        return counter.get_total_flops() / 1e9
+            out = fn()
+        return counter.get_total_flops() / 1e9, out
 
     with torch.no_grad():
         fc.forecast(*inputs[0], layers=layers)  # fills the frame-code cache
-        total = gflop(lambda: fc.forecast(*inputs[1], layers=layers))
-        fc.clear_frame_cache()
-        fcast = fc.forecast(*inputs[1], layers=layers)
-        encode = gflop(lambda: tok.encode(inputs[1][0][0, -1:].long()))
-        decode = gflop(lambda: tok.decode_classes(fcast.code_indices[0], layers=layers))
+        total, fcast = gflop(lambda: fc.forecast(*inputs[1], layers=layers))
+        encode, _ = gflop(lambda: tok.encode(inputs[1][0][0, -1:].long()))
+        decode, _ = gflop(lambda: tok.decode_classes(fcast.code_indices[0], layers=layers))
     rate = matmul_rate(torch) / 1e9
     print(f"\nsequential forecast of window {second} (frame cache filled by window {first}), "
           f"planning decode of layers {layers[0]}..{layers[1] - 1}:")
