@@ -28,6 +28,7 @@ import numpy as np
 
 from occplan.atomic import atomic_write_text
 from occplan.constants import NUM_FUTURE
+from occplan.costmap.maps import CostMaps
 from occplan.data.types import TrackedObjects, Trajectory
 from occplan.errors import DataError
 from occplan.planner import Planner, check_plan, constant_velocity_lidar, history_yaw_change
@@ -85,10 +86,13 @@ class EgoObservation:
 @dataclass(frozen=True)
 class PlannerOutput:
     """A planner's answer. trajectory: 6 waypoints, lidar frame [m]; controls: optional
-    (N, 2) (acceleration [m/s^2], steering rate [rad/s]) at the planner's own step."""
+    (N, 2) (acceleration [m/s^2], steering rate [rad/s]) at the planner's own step;
+    costmaps: optional, the cost maps the plan was made on (current ego frame), which the
+    closed-loop GIF draws."""
 
     trajectory: Trajectory
     controls: np.ndarray | None = None
+    costmaps: CostMaps | None = None
 
     def __post_init__(self):
         if self.trajectory.frame != "lidar" or len(self.trajectory) != NUM_FUTURE:
@@ -98,6 +102,9 @@ class PlannerOutput:
             c = np.asarray(self.controls)
             if c.ndim != 2 or c.shape[1] != 2 or not np.all(np.isfinite(c)):
                 raise DataError(f"PlannerOutput.controls: expected finite (N, 2), got {c.shape}")
+        if self.costmaps is not None and not isinstance(self.costmaps, CostMaps):
+            raise DataError(f"PlannerOutput.costmaps: expected CostMaps or None, got "
+                            f"{type(self.costmaps).__name__}")  # fmt: skip
 
 
 class AbstractPlanner(ABC):

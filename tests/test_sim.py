@@ -257,13 +257,42 @@ def test_learned_rows_drive(tmp_path):
         assert planner.control_dt == pytest.approx(0.1)
         assert planner.last.occupancy == "gt" and planner.last.mpc is not None
         assert np.all(np.isfinite(trace.ego))
+    _check_replan_obstacles(trace, tmp_path)
+
+
+def _check_replan_obstacles(trace, tmp_path):
+    """The MPC row's cost-map obstacles are recorded per replan in its planning frame
+    (every road user on the grid stands on a cell the observed map marks), survive the
+    record, and the GIF draws them (opaque exactly where a map marks a cell)."""
+    from occplan.sim.frames import to_frame, world_ego
+    from occplan.sim.records import write_record
+    from occplan.viz.sim_gif import obstacle_image, render_episode_gif
+
+    obs = trace.obstacles
+    assert obs is not None and obs.first.shape == (1, 200, 200) and len(obs.times) == 7
+    cells = (to_frame(world_ego(*obs.pose[0]), trace.agents[0, trace.agent_valid[0], :2])
+             - np.array(obs.origin)) // obs.resolution  # fmt: skip
+    on_grid = cells[np.all((cells >= 0) & (cells < 200), axis=1)].astype(int)
+    assert len(on_grid) >= 3 and np.all(obs.first[0][on_grid[:, 0], on_grid[:, 1]] == 1)
+    write_record(tmp_path, trace)
+    back = load_trace(tmp_path, trace.episode, trace.planner).obstacles
+    assert np.array_equal(back.first, obs.first) and np.array_equal(back.pose, obs.pose)
+    assert back.origin == obs.origin and back.resolution == obs.resolution
+    image = obstacle_image(back, 0)
+    assert image.shape == (200, 200, 4)
+    assert np.array_equal(image[..., 3] > 0, obs.first[0].T > 0)
+    gif = render_episode_gif(load_trace(tmp_path, trace.episode, trace.planner),
+                             tmp_path / "ep.gif")  # fmt: skip
+    assert gif.read_bytes()[:6] == b"GIF89a"
 
 
 def test_episode_gif(full_run, tmp_path):
     from occplan.viz.sim_gif import render_episode_gif
 
     name = json.loads((full_run / "per_episode.jsonl").read_text().splitlines()[0])["episode"]
-    out = render_episode_gif(load_trace(full_run, name, "cv"), tmp_path / "ep.gif")
+    trace = load_trace(full_run, name, "cv")
+    assert trace.obstacles is None  # no cost maps: nothing to draw
+    out = render_episode_gif(trace, tmp_path / "ep.gif")
     assert out.read_bytes()[:6] == b"GIF89a"
 
 
@@ -293,3 +322,16 @@ def test_closed_loop_rows_keep_the_observed_road_the_open_loop_default_does_not(
     assert rows["learned"].planner.config.road == CLOSED_LOOP_ROAD
     assert not default_planner_config().road.observed
     assert default_mpc_config().weights.offroad != CLOSED_LOOP_OFFROAD_WEIGHT
+
+
+def test_replan_obstacles_are_validated():
+    from occplan.errors import DataError
+    from occplan.metrics.episode import ReplanObstacles
+
+    good = dict(first=np.zeros((2, 4, 4), np.uint8), times=np.array([0.0, 0.5]),
+                pose=np.zeros((2, 3)), origin=(-0.8, -0.8), resolution=0.4)  # fmt: skip
+    ReplanObstacles(**good)
+    for bad in ({"first": np.zeros((2, 4, 4), np.int64)}, {"pose": np.zeros((1, 3))},
+                {"first": np.full((2, 4, 4), 3, np.uint8)}, {"resolution": 0.0}):
+        with pytest.raises(DataError, match="ReplanObstacles"):
+            ReplanObstacles(**{**good, **bad})

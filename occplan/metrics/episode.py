@@ -69,6 +69,40 @@ class EpisodeMap:
 
 
 @dataclass(frozen=True)
+class ReplanObstacles:
+    """What the planner's cost maps held at each replan (for the episode GIF, not scored).
+
+    first: (R, H, W) uint8, per replan and cell of its planning frame: 0 where none of the
+    replan's K maps marks the cell an obstacle, else 1 + the index of the first map that
+    does; times: (K,) [s] of the maps after the replan (0: the observed frame); pose:
+    (R, 3) world x, y, yaw of each replan's planning frame (the ego's rear axle, x
+    forward, y left); origin: (x_min, y_min) [m] of cell (0, 0)'s lower corner in that
+    frame (axis 0 along x, axis 1 along y); resolution: [m] cell edge.
+    """
+
+    first: np.ndarray
+    times: np.ndarray
+    pose: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+
+    def __post_init__(self) -> None:
+        first, times, pose = (np.asarray(a) for a in (self.first, self.times, self.pose))
+        if first.ndim != 3 or first.dtype != np.uint8:
+            raise DataError(f"ReplanObstacles.first: expected uint8 (R, H, W), got "
+                            f"{first.dtype} {first.shape}")  # fmt: skip
+        if times.ndim != 1 or len(times) < 1 or int(first.max(initial=0)) > len(times):
+            raise DataError(f"ReplanObstacles: times {times.shape} do not cover the map "
+                            f"indices of first (max {int(first.max(initial=0))})")  # fmt: skip
+        if pose.shape != (len(first), 3) or not np.all(np.isfinite(pose)):
+            raise DataError(f"ReplanObstacles.pose: expected finite (R={len(first)}, 3), got "
+                            f"{pose.shape}")  # fmt: skip
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise DataError(f"ReplanObstacles.resolution must be positive, got "
+                            f"{self.resolution}")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class EpisodeTrace:
     """One episode driven by one planner row.
 
@@ -80,7 +114,9 @@ class EpisodeTrace:
     ``plan_steps`` (R,), for plots and debugging; fallback: (R,) bool, the planner
     reported a fallback plan at that replan. scene: the scene the episode was cut from
     (episodes of one scene share it, so the closed-loop bootstrap resamples them
-    together); empty: the episode is its own scene.
+    together); empty: the episode is its own scene. obstacles: the cost maps' obstacles at
+    each replan (:class:`ReplanObstacles`, R replans), or None where the planner builds no
+    cost maps.
     """
 
     episode: str  # episode id (scene name and seed)
@@ -101,6 +137,7 @@ class EpisodeTrace:
     plan_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     fallback: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     scene: str = ""
+    obstacles: ReplanObstacles | None = None
 
     def __post_init__(self) -> None:
         w = f"EpisodeTrace({self.episode}, {self.planner})"
@@ -128,6 +165,9 @@ class EpisodeTrace:
         r = len(np.asarray(self.plan_steps))
         if np.asarray(self.plans).shape != (r, 6, 2) or np.asarray(self.fallback).shape != (r,):
             raise DataError(f"{w}: plans (R, 6, 2), plan_steps (R,), fallback (R,) disagree")
+        if self.obstacles is not None and len(self.obstacles.first) != r:
+            raise DataError(f"{w}: obstacles hold {len(self.obstacles.first)} replans, "
+                            f"plans {r}")  # fmt: skip
 
     @property
     def duration(self) -> float:
@@ -135,4 +175,4 @@ class EpisodeTrace:
         return (len(self.ego) - 1) * self.dt
 
 
-__all__ = ["DrivableRaster", "EpisodeMap", "EpisodeTrace", "Lane"]
+__all__ = ["DrivableRaster", "EpisodeMap", "EpisodeTrace", "Lane", "ReplanObstacles"]

@@ -12,7 +12,9 @@ points the ego would reach at its current speed over 3 s), the road users it per
 replans the ego follows the plan through the kinematic bicycle model
 (:mod:`occplan.sim.tracking`): the planner's controls where it returns them (and says
 their step, ``control_dt``), else pure pursuit + speed control. The expert row replays the
-expert over the same steps.
+expert over the same steps. Each replan's plan, fallback flag and, where the planner
+returns them (``PlannerOutput.costmaps``), its cost maps' obstacles are kept in the
+trace for plots.
 
 A planner that raises or returns a non-finite plan stops the episode with one
 :class:`PlannerFailure` line naming the planner and the episode; nothing is recorded.
@@ -35,10 +37,11 @@ from occplan.constants import (
     NUM_FUTURE,
     NUM_HISTORY,
 )
+from occplan.costmap.maps import CostMaps
 from occplan.data.formats import command_from_traj
 from occplan.errors import ConfigError, OccplanError
 from occplan.geometry import wrap_angle
-from occplan.metrics.episode import EpisodeTrace
+from occplan.metrics.episode import EpisodeTrace, ReplanObstacles
 from occplan.planners import AbstractPlanner, EgoObservation, PlannerOutput
 from occplan.sim.frames import (
     LIDAR2EGO,
@@ -157,7 +160,7 @@ def run_episode(world: World, planner: AbstractPlanner | None,
     agent_size, agent_type = world.agent_info()
     kf_pose, kf_occ, kf_cmd = [], [], []
     ego_rec, agent_rec, valid_rec, expert_rec = [], [], [], []
-    plans, plan_steps, fallback = [], [], []
+    plans, plan_steps, fallback, seen = [], [], [], []
     last = min(world.num_steps, world.takeover_step + int(round(config.duration / dt)))
     ego = world.expert_state(0)
     controls = control_dt = None
@@ -182,6 +185,7 @@ def run_episode(world: World, planner: AbstractPlanner | None,
                 plans.append(lidar_world)
                 plan_steps.append(step - world.takeover_step)
                 fallback.append(bool(getattr(planner, "last_fallback", False)))
+                seen.append((ego[:3].copy(), out.costmaps))
                 control_dt = getattr(planner, "control_dt", None)
                 controls = None if control_dt is None else out.controls
                 ref = plan_reference(ego, rear_world)
@@ -212,7 +216,29 @@ def run_episode(world: World, planner: AbstractPlanner | None,
         expert=np.stack(expert_rec),
         plans=np.array(plans).reshape(-1, NUM_FUTURE, 2),
         plan_steps=np.array(plan_steps, dtype=np.int64), fallback=np.array(fallback, dtype=bool),
+        obstacles=replan_obstacles(seen),
     )  # fmt: skip
+
+
+def replan_obstacles(seen: list[tuple[np.ndarray, CostMaps | None]]) -> ReplanObstacles | None:
+    """The obstacles of each replan's cost maps (``(rear-axle pose, maps)`` per replan)
+    as :class:`ReplanObstacles`, or None when no replan returned cost maps. A replan
+    without maps, or with maps of another grid than the first one's, is left empty."""
+    ref = next((m for _, m in seen if m is not None), None)
+    if ref is None:
+        return None
+    shape = ref.obstacle.shape
+    first = np.zeros((len(seen),) + shape[1:], dtype=np.uint8)
+    for i, (_, m) in enumerate(seen):
+        if m is None or m.obstacle.shape != shape or m.origin != ref.origin \
+                or m.resolution != ref.resolution:  # fmt: skip
+            continue
+        hit = m.obstacle.any(axis=0)
+        first[i][hit] = 1 + np.argmax(m.obstacle, axis=0)[hit]
+    return ReplanObstacles(first=first, times=np.asarray(ref.times, dtype=np.float64),
+                           pose=np.array([p for p, _ in seen]).reshape(-1, 3),
+                           origin=tuple(float(v) for v in ref.origin),
+                           resolution=float(ref.resolution))  # fmt: skip
 
 
 def _observation(world: World, ego: np.ndarray, route: Route, kf_pose, kf_occ, kf_cmd,

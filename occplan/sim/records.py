@@ -1,7 +1,8 @@
 """Per-episode records of a closed-loop run, on disk, and the simple facts of a trace.
 
-Layout under ``OUT``: ``records/<episode>__<row>.npz`` (the trace's arrays and the map's
-route, drivable area as WKB and speed limit) and ``records/<episode>__<row>.json`` (its
+Layout under ``OUT``: ``records/<episode>__<row>.npz`` (the trace's arrays, the map's
+route, drivable area as WKB and speed limit, and the cost maps' obstacles per replan where
+the planner returned cost maps) and ``records/<episode>__<row>.json`` (its
 facts and its closed-loop scores, :func:`occplan.metrics.closed_loop.score_episode`
 on the full map, lanes included), each written atomically, the JSON last: a record
 exists complete or not at all, so an interrupted run resumes by skipping the records
@@ -24,7 +25,7 @@ from occplan.atomic import atomic_path, atomic_write_text
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
 from occplan.metrics.closed_loop import score_episode
-from occplan.metrics.episode import EpisodeMap, EpisodeTrace
+from occplan.metrics.episode import EpisodeMap, EpisodeTrace, ReplanObstacles
 from occplan.sim.loop import Route
 
 RECORD_VERSION = 1
@@ -89,6 +90,10 @@ def write_record(out: Path, trace: EpisodeTrace) -> dict:
     arrays["route"] = np.asarray(m.route)
     if isinstance(m.drivable, shapely.Geometry):
         arrays["drivable_wkb"] = np.frombuffer(shapely.to_wkb(m.drivable), dtype=np.uint8)
+    if trace.obstacles is not None:
+        o = trace.obstacles
+        arrays.update(obstacles_first=o.first, obstacles_times=o.times, obstacles_pose=o.pose,
+                      obstacles_grid=np.array([*o.origin, o.resolution]))  # fmt: skip
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     with atomic_path(npz) as tmp:
@@ -126,6 +131,12 @@ def load_trace(out: str | Path, episode: str, row: str) -> EpisodeTrace:
     with np.load(npz) as z:
         a = {k: z[k] for k in z.files}
     drivable = shapely.from_wkb(a["drivable_wkb"].tobytes()) if "drivable_wkb" in a else None
+    obstacles = None
+    if "obstacles_first" in a:
+        grid = a["obstacles_grid"]
+        obstacles = ReplanObstacles(first=a["obstacles_first"], times=a["obstacles_times"],
+                                    pose=a["obstacles_pose"], origin=(grid[0], grid[1]),
+                                    resolution=float(grid[2]))  # fmt: skip
     return EpisodeTrace(
         episode=d["episode"], kind=d["kind"], planner=d["planner"], dt=d["dt"], ego=a["ego"],
         ego_length=d["ego_length"], ego_width=d["ego_width"],
@@ -133,7 +144,7 @@ def load_trace(out: str | Path, episode: str, row: str) -> EpisodeTrace:
         agent_valid=a["agent_valid"], agent_size=a["agent_size"], agent_type=a["agent_type"],
         map=EpisodeMap(route=a["route"], drivable=drivable, speed_limit=d["speed_limit"]),
         expert=a["expert"], plans=a["plans"], plan_steps=a["plan_steps"],
-        fallback=a["fallback"])  # fmt: skip
+        fallback=a["fallback"], obstacles=obstacles)  # fmt: skip
 
 
 def facts_table(records: list[dict], rows: tuple[str, ...]) -> str:

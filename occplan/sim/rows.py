@@ -103,7 +103,8 @@ class ForecastPlanner(AbstractPlanner):
         self.last = result
         self.last_fallback = result.fallback is not None
         controls = None if result.mpc is None else result.mpc.controls
-        return PlannerOutput(Trajectory(check_plan(result.plan_lidar)), controls)
+        return PlannerOutput(Trajectory(check_plan(result.plan_lidar)), controls,
+                             result.costmaps)
 
     def compute_plan(self, observation: EgoObservation) -> PlannerOutput:
         o = observation

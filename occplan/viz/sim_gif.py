@@ -1,9 +1,12 @@
 """GIF of a closed-loop episode (``occplan sim-viz``): world-frame BEV, one frame per 0.5 s.
 
-Each frame shows the drivable area (where the record has it), the other road users' boxes
-at that step (vehicles blue, people orange), the ego box, the ego's driven path so far,
-the expert's path (dashed), and the plan made at the latest replan (its six waypoints),
-in a window that follows the ego. Written with matplotlib's PillowWriter, atomically.
+Each frame shows the drivable area (where the record has it), the obstacles of the cost
+maps the latest replan was made on (where the planner returned cost maps: the MPC rows),
+coloured by the time of the first map that marks each cell (dark red: the observed frame,
+yellow: 3 s ahead), the other road users' boxes at that step (vehicles blue, people
+orange), the ego box, the ego's driven path so far, the expert's path (dashed), and the
+plan made at the latest replan (its six waypoints), in a window that follows the ego.
+Written with matplotlib's PillowWriter, atomically.
 """
 
 from __future__ import annotations
@@ -13,12 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+from matplotlib import colormaps
 from matplotlib.patches import Polygon
+from matplotlib.transforms import Affine2D
 
 from occplan.constants import LIDARSEG_HUMAN
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
-from occplan.metrics.episode import EpisodeTrace
+from occplan.metrics.episode import EpisodeTrace, ReplanObstacles
 from occplan.sim.records import load_trace
 from occplan.viz.animation import gif_writer
 from occplan.viz.figures import new_figure
@@ -31,6 +36,27 @@ def _box(ax, state, length, width, color, fill, z=3):
     corners = BoxState(*state[:3], length, width).corners()
     ax.add_patch(Polygon(corners, closed=True, fill=fill, facecolor=color, edgecolor=color,
                          alpha=0.8 if fill else 1.0, linewidth=1.0, zorder=z))
+
+
+def obstacle_image(obstacles: ReplanObstacles, replan: int) -> np.ndarray:
+    """(W, H, 4) RGBA image of one replan's cost-map obstacles, rows along the planning
+    frame's y and columns along its x (``imshow(..., origin="lower")``): transparent where
+    no map marks the cell, else the colour of the first map's time (``YlOrRd`` reversed)."""
+    first = np.asarray(obstacles.first[replan]).T
+    k = len(obstacles.times)
+    rgba = colormaps["YlOrRd_r"](np.clip((first.astype(np.float64) - 1) / max(k - 1, 1), 0, 1))
+    rgba[..., 3] = np.where(first > 0, 0.75, 0.0)
+    return rgba
+
+
+def _draw_obstacles(ax, obstacles: ReplanObstacles, replan: int) -> None:
+    h, w = obstacles.first.shape[1:]
+    x0, y0 = obstacles.origin
+    res = obstacles.resolution
+    px, py, yaw = obstacles.pose[replan]
+    place = Affine2D().rotate(yaw).translate(px, py) + ax.transData
+    ax.imshow(obstacle_image(obstacles, replan), origin="lower", interpolation="nearest",
+              extent=(x0, x0 + h * res, y0, y0 + w * res), transform=place, zorder=1)  # fmt: skip
 
 
 def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: int = 2) -> Path:
@@ -69,6 +95,8 @@ def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: in
             ax.plot(*trace.ego[: t + 1, :2].T, color="#202020", lw=1.5, zorder=4,
                     label="driven")  # fmt: skip
             made = np.flatnonzero(trace.plan_steps <= t)
+            if len(made) and trace.obstacles is not None:
+                _draw_obstacles(ax, trace.obstacles, int(made[-1]))
             if len(made):
                 plan = trace.plans[made[-1]]
                 ax.plot(*plan.T, "o-", color="#c02020", ms=2.5, lw=1.0, zorder=5,
