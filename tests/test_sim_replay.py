@@ -8,14 +8,19 @@ import numpy as np
 import pytest
 
 from occplan.data.formats import labels_path, load_infos, load_infos_file, load_labels
+from occplan.data.types import Trajectory
 from occplan.errors import DataError
-from occplan.planners import ConstantVelocityPlanner
+from occplan.metrics.closed_loop import score_episode
+from occplan.metrics.episode import DrivableRaster
+from occplan.planners import AbstractPlanner, ConstantVelocityPlanner, PlannerOutput
 from occplan.sim import SimConfig, run_episode
 from occplan.sim.frames import box_centre
+from occplan.sim.records import load_trace, write_record
 from occplan.sim.replay import LogReplayWorld
 from occplan.sim.runner import SimSettings, run_sim
 
 DURATION = 2.0  # [s]: the conftest scenes have 14 keyframes (2 s of history + up to 4.5 s)
+LONG = 4.0  # [s]: long enough to swerve off a multi-lane road
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +56,35 @@ def test_frames_rerendered_at_the_logged_pose_equal_the_log(world, synthetic_dat
 def test_a_planner_drives_the_log(world):
     trace = run_episode(world, ConstantVelocityPlanner(), SimConfig(DURATION))
     assert len(trace.plans) == 4 and np.all(np.isfinite(trace.ego))
-    assert trace.map.drivable is None and trace.kind == "log"
+    assert isinstance(trace.map.drivable, DrivableRaster) and trace.kind == "log"
+
+
+class _Verge(AbstractPlanner):
+    """Swerves 8 m to the right within 3 s: off any road lane."""
+
+    name = "verge"
+
+    def compute_plan(self, observation):
+        t = np.arange(1, 7) / 6.0
+        return PlannerOutput(Trajectory(np.stack([8.0 * t**2, 12.0 * t], axis=1)))
+
+
+def test_the_log_s_road_is_scored(synthetic_data, tmp_path):
+    """The drivable area of a log is the road it shows: the replayed expert complies, a
+    planner that swerves off the road does not, and the raster survives the record."""
+    scene = sorted(load_infos(synthetic_data.infos_path))[0]
+    world = LogReplayWorld(synthetic_data.data_root, synthetic_data.infos_path, scene,
+                           LONG)  # fmt: skip
+    road = world.drivable_raster()
+    assert 0.02 < road.mask.mean() < 0.9
+    expert = score_episode(run_episode(world, None, SimConfig(LONG)))
+    verge = run_episode(world, _Verge(), SimConfig(LONG))
+    assert expert.drivable_compliance == 1.0
+    assert score_episode(verge).drivable_compliance == 0.0
+    write_record(tmp_path, verge)
+    back = load_trace(tmp_path, verge.episode, verge.planner).map.drivable
+    assert isinstance(back, DrivableRaster) and np.array_equal(back.mask, road.mask)
+    assert back.origin == road.origin and back.resolution == road.resolution
 
 
 def test_a_dataset_without_agent_futures_is_refused(synthetic_data, tmp_path):

@@ -1,12 +1,12 @@
 """Per-episode records of a closed-loop run, on disk, and the simple facts of a trace.
 
 Layout under ``OUT``: ``records/<episode>__<row>.npz`` (the trace's arrays, the map's
-route, drivable area as WKB and speed limit, and the cost maps' obstacles per replan where
-the planner returned cost maps) and ``records/<episode>__<row>.json`` (its
-facts and its closed-loop scores, :func:`occplan.metrics.closed_loop.score_episode`
-on the full map, lanes included), each written atomically, the JSON last: a record
-exists complete or not at all, so an interrupted run resumes by skipping the records
-already there.
+route, drivable area (a polygon as WKB, or a raster) and speed limit, and the cost maps'
+obstacles per replan where the planner returned cost maps) and
+``records/<episode>__<row>.json`` (its facts and its closed-loop scores,
+:func:`occplan.metrics.closed_loop.score_episode` on the full map, lanes included), each
+written atomically, the JSON last: a record exists complete or not at all, so an
+interrupted run resumes by skipping the records already there.
 ``per_episode.jsonl``, ``metrics.json`` / ``table.md`` (the closed-loop summary) and
 ``facts.md`` are assembled from the records at the end, in episode then row order (so
 sharded runs equal a single process's).
@@ -25,7 +25,7 @@ from occplan.atomic import atomic_path, atomic_write_text
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
 from occplan.metrics.closed_loop import score_episode
-from occplan.metrics.episode import EpisodeMap, EpisodeTrace, ReplanObstacles
+from occplan.metrics.episode import DrivableRaster, EpisodeMap, EpisodeTrace, ReplanObstacles
 from occplan.sim.loop import Route
 
 RECORD_VERSION = 1
@@ -90,6 +90,9 @@ def write_record(out: Path, trace: EpisodeTrace) -> dict:
     arrays["route"] = np.asarray(m.route)
     if isinstance(m.drivable, shapely.Geometry):
         arrays["drivable_wkb"] = np.frombuffer(shapely.to_wkb(m.drivable), dtype=np.uint8)
+    elif isinstance(m.drivable, DrivableRaster):
+        arrays["drivable_mask"] = np.asarray(m.drivable.mask)
+        arrays["drivable_grid"] = np.array([*m.drivable.origin, m.drivable.resolution])
     if trace.obstacles is not None:
         o = trace.obstacles
         arrays.update(obstacles_first=o.first, obstacles_times=o.times, obstacles_pose=o.pose,
@@ -131,6 +134,9 @@ def load_trace(out: str | Path, episode: str, row: str) -> EpisodeTrace:
     with np.load(npz) as z:
         a = {k: z[k] for k in z.files}
     drivable = shapely.from_wkb(a["drivable_wkb"].tobytes()) if "drivable_wkb" in a else None
+    if "drivable_mask" in a:
+        g = a["drivable_grid"]
+        drivable = DrivableRaster(a["drivable_mask"], (float(g[0]), float(g[1])), float(g[2]))
     obstacles = None
     if "obstacles_first" in a:
         grid = a["obstacles_grid"]

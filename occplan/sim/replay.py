@@ -13,8 +13,11 @@
   column taken from the nearest logged column; columns the log did not cover are free),
   and the agent boxes at the current step painted on top by the synthetic renderer's
   :func:`occplan.data.synthetic.render.paint_boxes`.
-* The route is the logged ego path (rear axle), extended straight; the map has no
-  drivable polygon (``None``: drivable compliance is not scored) and no lanes.
+* The route is the logged ego path (rear axle), extended straight. The drivable area is
+  the road the log shows (:meth:`LogReplayWorld.drivable_raster`: every keyframe's
+  driveable-surface columns, the ground under its annotated vehicles and the logged ego's
+  own footprint, as a world raster), so drivable compliance is scored; the map has no
+  lanes (driving-direction compliance is not scored) and no speed limit.
 """
 
 from __future__ import annotations
@@ -30,7 +33,11 @@ from occplan.constants import (
     BUS,
     CAR,
     CONSTRUCTION_VEHICLE,
+    DRIVEABLE_SURFACE,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
     EGO_WHEELBASE,
+    EGO_WIDTH,
     FREE,
     GRID_MIN,
     GRID_SHAPE,
@@ -48,7 +55,7 @@ from occplan.data.synthetic.render import OBJECT_BOTTOM, paint_boxes
 from occplan.data.types import AgentSet, TrackedObjects
 from occplan.errors import ConfigError, DataError
 from occplan.geometry import invert_se3, pose_matrix, voxel_centers, wrap_angle
-from occplan.metrics.episode import EpisodeMap
+from occplan.metrics.episode import DrivableRaster, EpisodeMap
 from occplan.sim.world import World
 
 NAME_TO_CLASS = {"barrier": BARRIER, "bicycle": BICYCLE, "bus": BUS, "car": CAR,
@@ -60,6 +67,8 @@ REMOVE_MARGIN = 0.3  # [m] beyond a box, its voxels count as the agent's (remove
 TRACK_LINK = 1.0  # [m] largest distance from a box's predicted to its next position
 SUB = 5  # 0.1 s steps per keyframe
 FUTURE_KEYS = ("gt_agent_fut_trajs", "gt_agent_fut_masks", "gt_agent_fut_yaw")
+ROAD_VEHICLES = ("bus", "car", "construction_vehicle", "trailer", "truck")
+"""Box names whose ground is road (Occ3D leaves the ground under a car unlabelled)."""
 
 
 def _planar(T: np.ndarray) -> tuple[float, float, float]:
@@ -109,6 +118,7 @@ class LogReplayWorld(World):
             yaw = self.ego_log[0, 2]
             route = np.stack([route[0], route[0] + [math.cos(yaw), math.sin(yaw)]])
         self.route = route
+        self._drivable: DrivableRaster | None = None
         self.reset()
 
     # --- the log -------------------------------------------------------------------------
@@ -281,7 +291,50 @@ class LogReplayWorld(World):
                               self.types[valid].copy())  # fmt: skip
 
     def episode_map(self) -> EpisodeMap:
-        return EpisodeMap(route=self.route)
+        return EpisodeMap(route=self.route, drivable=self.drivable_raster())
+
+    def drivable_raster(self) -> DrivableRaster:
+        """The road the log shows, as a world raster at the voxel size (0.4 m): a cell is
+        drivable when, in some keyframe of the episode, its nearest logged column holds
+        driveable surface (any height) or lies under an annotated road vehicle's box
+        (:data:`ROAD_VEHICLES`), or the logged ego's box covers its centre at some 0.1 s
+        step (where the log drove is road, so the replayed expert complies by
+        construction). Computed once per world."""
+        if self._drivable is not None:
+            return self._drivable
+        res = VOXEL_SIZE
+        half = np.abs(np.asarray(GRID_MIN[:2], dtype=np.float64)).max() + res
+        lo = np.floor((self.ego_log[:, :2].min(axis=0) - half) / res) * res
+        hi = np.ceil((self.ego_log[:, :2].max(axis=0) + half) / res) * res
+        shape = tuple(np.round((hi - lo) / res).astype(np.int64))
+        gx, gy = np.meshgrid(lo[0] + res * (np.arange(shape[0]) + 0.5),
+                             lo[1] + res * (np.arange(shape[1]) + 0.5),
+                             indexing="ij")  # fmt: skip
+        mask = np.zeros(shape, dtype=bool)
+        ex, ey = np.meshgrid(self.cx, self.cy, indexing="ij")
+        for k, frame in enumerate(self.frames):
+            sem = load_labels(labels_path(self.data_root, self.name, frame["token"])).semantics
+            road = (sem == DRIVEABLE_SURFACE).any(axis=2)
+            a = self.agents[k]
+            l2e = self.lidar2ego[k]
+            xy = a.boxes[:, :2] @ l2e[:2, :2].T + l2e[:2, 3]
+            yaw = a.yaw_lidar + math.atan2(l2e[1, 0], l2e[0, 0])
+            for n in np.flatnonzero(np.isin(a.names, ROAD_VEHICLES)):
+                road |= _in_box(ex, ey, *xy[n], yaw[n], a.boxes[n, 4], a.boxes[n, 3])
+            T = invert_se3(np.asarray(self.T_ego[k]))
+            lx = T[0, 0] * gx + T[0, 1] * gy + T[0, 3]
+            ly = T[1, 0] * gx + T[1, 1] * gy + T[1, 3]
+            i = np.floor((lx - GRID_MIN[0]) / res).astype(np.int64)
+            j = np.floor((ly - GRID_MIN[1]) / res).astype(np.int64)
+            inside = (i >= 0) & (i < GRID_SHAPE[0]) & (j >= 0) & (j < GRID_SHAPE[1])
+            mask[inside] |= road[i[inside], j[inside]]
+        for step in range(self.num_steps + 1):
+            x, y, yaw = self.expert_state(step)[:3]
+            cx = x + EGO_REAR_AXLE_TO_CENTER * math.cos(yaw)
+            cy = y + EGO_REAR_AXLE_TO_CENTER * math.sin(yaw)
+            mask |= _in_box(gx, gy, cx, cy, yaw, EGO_LENGTH, EGO_WIDTH)
+        self._drivable = DrivableRaster(mask, (float(lo[0]), float(lo[1])), res)
+        return self._drivable
 
     def speed_limit(self) -> float | None:
         return None
@@ -298,6 +351,14 @@ class LogReplayWorld(World):
         finally:
             self.step_idx = here
         return np.stack(frames)
+
+
+def _in_box(px: np.ndarray, py: np.ndarray, bx: float, by: float, yaw: float,
+            length: float, width: float) -> np.ndarray:  # fmt: skip
+    """Whether the points (px, py) lie in the box of centre (bx, by), heading ``yaw``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    u, v = c * (px - bx) + s * (py - by), -s * (px - bx) + c * (py - by)
+    return (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2)
 
 
 def _se3(ego: np.ndarray) -> np.ndarray:

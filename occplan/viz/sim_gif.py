@@ -1,11 +1,12 @@
 """GIF of a closed-loop episode (``occplan sim-viz``): world-frame BEV, one frame per 0.5 s.
 
-Each frame shows the drivable area (where the record has it), the obstacles of the cost
-maps the latest replan was made on (where the planner returned cost maps: the MPC rows),
-coloured by the time of the first map that marks each cell (dark red: the observed frame,
-yellow: 3 s ahead), the other road users' boxes at that step (vehicles blue, people
-orange), the ego box, the ego's driven path so far, the expert's path (dashed), and the
-plan made at the latest replan (its six waypoints), in a window that follows the ego.
+Each frame shows the drivable area (where the record has it: a polygon, or a log's
+raster), the obstacles of the cost maps the latest replan was made on (where the planner
+returned cost maps: the MPC rows), coloured by the time of the first map that marks each
+cell (dark red: the observed frame, yellow: 3 s ahead), the other road users' boxes at
+that step (vehicles blue, people orange), the ego box, the ego's driven path so far, the
+expert's path (dashed), and the plan made at the latest replan (its six waypoints), in a
+window that follows the ego.
 Written with matplotlib's PillowWriter, atomically.
 """
 
@@ -23,7 +24,7 @@ from matplotlib.transforms import Affine2D
 from occplan.constants import LIDARSEG_HUMAN
 from occplan.errors import DataError
 from occplan.metrics.at_fault import BoxState
-from occplan.metrics.episode import EpisodeTrace, ReplanObstacles
+from occplan.metrics.episode import DrivableRaster, EpisodeTrace, ReplanObstacles
 from occplan.sim.records import load_trace
 from occplan.viz.animation import gif_writer
 from occplan.viz.figures import new_figure
@@ -67,6 +68,7 @@ def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: in
     every = max(1, int(round(FRAME_EVERY / trace.dt)))
     steps = list(range(0, len(trace.ego), every))
     drivable = trace.map.drivable if isinstance(trace.map.drivable, shapely.Geometry) else None
+    raster = trace.map.drivable if isinstance(trace.map.drivable, DrivableRaster) else None
     fig = new_figure(5.0, 5.2)
     with gif_writer(fig, out_path, fps, 80) as writer:
         for t in steps:
@@ -85,6 +87,13 @@ def render_episode_gif(trace: EpisodeTrace, out_path: str | os.PathLike, fps: in
                         ax.add_patch(Polygon(np.asarray(poly.exterior.coords), closed=True,
                                              facecolor="#dddddd", edgecolor="none",
                                              zorder=0))  # fmt: skip
+            if raster is not None:
+                h, w = raster.mask.shape
+                x0, y0 = raster.origin
+                ax.imshow(np.where(raster.mask.T, 0.87, 1.0), cmap="gray", vmin=0, vmax=1,
+                          origin="lower", interpolation="nearest", zorder=0,
+                          extent=(x0, x0 + h * raster.resolution, y0,
+                                  y0 + w * raster.resolution))  # fmt: skip
             for n in np.flatnonzero(trace.agent_valid[t]):
                 human = trace.agent_type[n] in LIDARSEG_HUMAN
                 _box(ax, trace.agents[t, n], *trace.agent_size[n],
