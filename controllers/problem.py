@@ -199,6 +199,9 @@ class MPCConfig:
     # also keep the published collision metric's axis-aligned ego box clear (hard
     # clearance only): controllers.vehicle.footprint_discs(protocol_box=True)
     protocol_box: bool = False
+    # [m] the protocol box's discs cover it widened by this much on each side (two rows
+    # shifted -+ margin sideways; 0: one row), against the metric's 0.5 m raster
+    protocol_margin: float = 0.0
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     casadi: CasadiOptions = field(default_factory=CasadiOptions)
 
@@ -216,6 +219,11 @@ class MPCConfig:
                 "MPCConfig: expected 0 <= safety_margin <= clearance_buffer, "
                 f"got {self.safety_margin}, {self.clearance_buffer}"
             )
+        if not (math.isfinite(self.protocol_margin)
+                and 0 <= self.protocol_margin < self.limits.width / 2):  # fmt: skip
+            raise ConfigError(f"MPCConfig.protocol_margin: expected 0 <= margin < "
+                              f"{self.limits.width / 2} m (half the width), got "
+                              f"{self.protocol_margin}")  # fmt: skip
         if not self.brake_above_slack >= 0:
             raise ConfigError(
                 f"MPCConfig.brake_above_slack: expected >= 0, got {self.brake_above_slack}"
@@ -591,4 +599,5 @@ def lateral_excess(problem: Problem, states: np.ndarray) -> np.ndarray:
 
 
 def default_footprint(config: MPCConfig) -> Footprint:
-    return footprint_discs(config.limits, protocol_box=config.protocol_box)
+    return footprint_discs(config.limits, protocol_box=config.protocol_box,
+                           protocol_margin=config.protocol_margin)  # fmt: skip

@@ -200,7 +200,8 @@ class Footprint:
 
 
 def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
-                    lidar_offset: float = LIDAR2EGO_TRANSLATION[0]) -> Footprint:  # fmt: skip
+                    lidar_offset: float = LIDAR2EGO_TRANSLATION[0],
+                    protocol_margin: float = 0.0) -> Footprint:  # fmt: skip
     """Cover the ``length x width`` box with ``num_discs`` equal discs.
 
     Derivation: cut the box along its length into D equal cells of size
@@ -219,6 +220,14 @@ def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
     origin is ``lidar_offset`` [m] ahead of the rear axle along the heading (nuScenes'
     LIDAR_TOP, 0.944 m; its lateral offset is 0). In a turn that box reaches where the
     car is not, and the metric counts a collision there although the car is clear.
+
+    ``protocol_margin`` [m] > 0 replaces that row of D discs by two, shifted sideways by
+    -+ ``protocol_margin`` along the planning frame's y: together they cover the box
+    widened by the margin on each side. Why: the metric tests the box as the cells of a
+    0.5 m raster at ``trunc(x / 0.5 + j)``, which lie up to 0.5 m beside the box, against
+    an agent raster whose outline cells reach past the agent's box, so a turned car beside
+    the ego "collides" while its box is 0.6 m clear. Lateral only: ahead and behind, the
+    hard clearance already keeps ``safety_margin`` plus the discs' bulge beyond the box.
     """
     d = limits.num_discs
     cell = limits.length / d
@@ -227,11 +236,18 @@ def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
     offsets = limits.rear_axle_to_center + along
     if not protocol_box:
         return Footprint(offsets=offsets, radius=radius)
-    shifts = np.zeros((2 * d, 2))
-    shifts[d:, 0] = METRIC_EGO_BOX_OFFSET + along
-    return Footprint(offsets=np.concatenate([offsets, np.full(d, float(lidar_offset))]),
+    if not (math.isfinite(protocol_margin) and 0.0 <= protocol_margin < limits.width / 2.0):
+        raise ConfigError(f"footprint_discs: protocol_margin must be in [0, {limits.width / 2.0}) "
+                          f"m (half the width), got {protocol_margin}")  # fmt: skip
+    sides = (0.0,) if protocol_margin == 0.0 else (-protocol_margin, protocol_margin)
+    shifts = np.zeros(((1 + len(sides)) * d, 2))
+    for row, side in enumerate(sides, start=1):
+        shifts[row * d:(row + 1) * d, 0] = METRIC_EGO_BOX_OFFSET + along
+        shifts[row * d:(row + 1) * d, 1] = side
+    n_box = len(sides) * d
+    return Footprint(offsets=np.concatenate([offsets, np.full(n_box, float(lidar_offset))]),
                      radius=radius, shifts=shifts,
-                     soft=np.concatenate([np.ones(d), np.zeros(d)]))  # fmt: skip
+                     soft=np.concatenate([np.ones(d), np.zeros(n_box)]))  # fmt: skip
 
 
 # --- dynamics ------------------------------------------------------------------------

@@ -52,6 +52,7 @@ from controllers.reference import (
 from controllers.vehicle import VehicleLimits, footprint_discs
 from occplan.constants import (
     CMD_STRAIGHT,
+    EGO_WIDTH,
     GRID_SHAPE,
     KEYFRAME_DT,
     NUM_FUTURE,
@@ -211,8 +212,35 @@ class PlannerConfig:
     road: RoadConfig = RoadConfig()
     """The road the off-road distance of every source's cost maps measures
     (:mod:`occplan.costmap.road`: the observed frame's road, eroded by a margin)."""
+    gt_x_range: tuple[float, float] | None = None
+    """[m] planning-frame x extent of the ``gt`` source's cost maps (None: ``costmap.x_range``,
+    as every other source). The GT future frames are real, so maps that reach past the
+    current frame's grid (120 m: what 40 m/s covers in 3 s) show the oracle what lies ahead
+    of where the ego will be; the forecast's far field is the world model's guess and
+    keeps ``costmap.x_range`` (docs/mpc.md, "Beyond the grid")."""
+    gt_protocol_margin: float | None = None
+    """[m] on the ``gt`` source the MPC refines with its protocol box widened by this much
+    on each side (``MPCConfig.protocol_margin`` of a copy of each controller; None: the
+    controller's own). The published metric tests its box as 0.5 m raster cells up to
+    0.58 m beside it against an agent raster reaching past the agent, which exact GT
+    occupancy does not show; on a forecast, whose own errors are larger, the wider box
+    cost more than it saved on the tuning splits (docs/mpc.md, "Protocol box")."""
+
+    def costmap_for(self, source: str) -> CostMapConfig:
+        """The cost-map configuration of occupancy ``source``: ``costmap``, with
+        ``gt_x_range`` for ``gt`` where set."""
+        if source == "gt" and self.gt_x_range is not None:
+            return dataclasses.replace(self.costmap, x_range=self.gt_x_range)
+        return self.costmap
 
     def __post_init__(self):
+        m = self.gt_protocol_margin
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
+                              or not 0 <= m < EGO_WIDTH / 2):  # fmt: skip
+            raise ConfigError(f"PlannerConfig.gt_protocol_margin: expected null or a number in "
+                              f"[0, {EGO_WIDTH / 2}) m, got {m!r}")  # fmt: skip
+        if self.gt_x_range is not None:
+            self.costmap_for("gt")  # CostMapConfig validates the range against its cells
         if self.trajectory_rule not in TRAJECTORY_RULES:
             raise ConfigError(f"PlannerConfig.trajectory_rule: {self.trajectory_rule!r} is not "
                               f"one of {TRAJECTORY_RULES}")
@@ -472,6 +500,7 @@ class Planner:
         self.footprint = footprint_discs(self.limits)
         self.lidar2ego = lidar2ego_matrix() if lidar2ego is None else np.asarray(lidar2ego)
         self.calibration = self._calibration_map()
+        self._gt_controllers: dict[int, tuple] = {}  # id -> (controller, its gt copy)
 
     def _calibration_map(self) -> CalibrationMap | None:
         """The sampled path's calibration map (``config.sampling.calibration``), loaded
@@ -710,8 +739,9 @@ class Planner:
                 t_ref = time.perf_counter() - t4
             for controller in controllers:
                 t4 = time.perf_counter()
-                optimized, poses, mpc = self.refine(ref, disp, costmaps, yaw_change,
-                                                    controller=controller)  # fmt: skip
+                optimized, poses, mpc = self.refine(
+                    ref, disp, costmaps, yaw_change,
+                    controller=self.source_controller(controller, source))  # fmt: skip
                 t_mpc = time.perf_counter() - t4
                 results[controller.backend] = self._flag_grid(PlanResult(
                     optimized_lidar=optimized, optimized_poses_ego=poses, mpc=mpc,
@@ -757,6 +787,23 @@ class Planner:
                                 0.0 if yaw_change is None else float(yaw_change), state.v,
                                 costmaps, footprint_discs(controller.config.limits),
                                 self.config.candidates)  # fmt: skip
+
+    def source_controller(self, controller, source: str):
+        """The controller that refines on ``source``: ``controller`` itself, or on ``gt``
+        with ``config.gt_protocol_margin`` set (and a protocol box to widen) a copy of it
+        with that ``protocol_margin``, built once per controller (results keep the
+        back end's name)."""
+        margin = self.config.gt_protocol_margin
+        cfg = controller.config
+        if source != "gt" or margin is None or not cfg.protocol_box or (
+                cfg.protocol_margin == margin):  # fmt: skip
+            return controller
+        held = self._gt_controllers.get(id(controller))
+        if held is None or held[0] is not controller:
+            copy = build_controller(dataclasses.replace(cfg, protocol_margin=float(margin)),
+                                    backend=controller.backend)  # fmt: skip
+            held = self._gt_controllers[id(controller)] = (controller, copy)
+        return held[1]
 
     def _flag_grid(self, result: PlanResult) -> PlanResult:
         """``result`` flagged (``beyond_grid``, a warning, status ``beyond_grid`` where it was
@@ -850,7 +897,7 @@ class Planner:
                                                  r_soft, obstacle_keep=keep,
                                                  calibration=self.calibration),
                              self.config.road)  # fmt: skip
-        return with_road(build_costmaps(occ, poses, self.config.costmap, times,
+        return with_road(build_costmaps(occ, poses, self.config.costmap_for(occupancy), times,
                                         obstacle_keep=keep), self.config.road)  # fmt: skip
 
     def clearance_radii(self, controllers: tuple = ()) -> tuple[float, float]:

@@ -1,7 +1,8 @@
 """Cost maps that reach past the current frame's +-40 m grid (PlannerConfig.costmap.x_range
 ahead to 120 m, the option configs/planner-ahead.yaml): a stopped car that only the future
 GT frames show, 52 m ahead of an ego at 20 m/s, is avoided by the MPC of both back ends
-(which drive into it on the default +-40 m maps); the forecast gate keeps what lies beyond
+(which drive into it on +-40 m maps); by default the gt source's maps alone reach that far
+(PlannerConfig.gt_x_range); the forecast gate keeps what lies beyond
 the observed area; the observed area is the current frame's grid."""
 
 import dataclasses
@@ -13,6 +14,7 @@ from shapely.geometry import Polygon, box
 from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, VOXEL_SIZE
 from occplan.costmap import CostMapConfig
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
+from occplan.errors import ConfigError
 from occplan.planner import Planner, default_mpc_config, default_planner_config, make_controller
 
 from .planner_fixtures import untimed
@@ -39,14 +41,16 @@ def frame(ego_x: float = 0.0) -> np.ndarray:
     return occ
 
 
-def plan_into_stopped_car(x_range):
+def plan_into_stopped_car(x_range, gt_x_range=None, gt_protocol_margin=None):
     history = np.stack([frame()] * 5)  # the car is 52 m ahead: beyond the current grid
     future = np.stack([frame(x) for x in GT_X])
     poses = np.tile(np.eye(4), (6, 1, 1))
     poses[:, 0, 3] = GT_X
     config = default_planner_config()
     config = dataclasses.replace(config, costmap=dataclasses.replace(config.costmap,
-                                                                     x_range=x_range))
+                                                                     x_range=x_range),
+                                 gt_x_range=gt_x_range,
+                                 gt_protocol_margin=gt_protocol_margin)  # fmt: skip
     ctrls = tuple(make_controller(b, untimed(default_mpc_config())) for b in ("osqp", "casadi"))
     straight = np.stack([np.zeros(6), SPEED * 0.5 * np.arange(1, 7)], -1)  # lidar: y forward
     disp = np.tile([0.0, 0.5 * SPEED], (5, 1))
@@ -80,6 +84,22 @@ def test_a_stopped_car_that_only_the_future_gt_frames_show_is_avoided_by_the_mpc
     assert default_planner_config().costmap.x_range == (-40.0, 40.0)
     for backend, res in plan_into_stopped_car((-40.0, 40.0)).items():
         assert clearance_to_car(res) == 0.0, backend
+
+
+def test_the_gt_source_alone_reaches_120_m_by_default():
+    # the default: +-40 m maps for every source but gt, whose real future frames fill
+    # them to 120 m (PlannerConfig.gt_x_range); the stopped car is avoided on them
+    config = default_planner_config()
+    assert config.costmap.x_range == (-40.0, 40.0) and config.gt_x_range == AHEAD
+    assert config.costmap_for("gt").x_range == AHEAD
+    assert config.costmap_for("forecast") == config.costmap == config.costmap_for("copy")
+    assert dataclasses.replace(config, gt_x_range=None).costmap_for("gt") == config.costmap
+    for backend, res in plan_into_stopped_car((-40.0, 40.0), AHEAD, 0.5).items():
+        assert res.costmaps.extent[:2] == AHEAD, backend
+        assert clearance_to_car(res) > 0.3, backend
+        assert res.mpc.slack_max < 0.01 and res.fallback is None, backend
+    with pytest.raises(ConfigError, match="x_range"):
+        dataclasses.replace(config, gt_x_range=(-40.0, 120.1))  # not whole 0.4 m cells
 
 
 def test_the_gate_keeps_forecast_obstacles_beyond_the_observed_area():

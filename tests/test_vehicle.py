@@ -97,6 +97,55 @@ def test_protocol_discs_cover_the_published_box(yaw):
     assert own > fp.radius + 0.1 if abs(yaw) > 0.3 else own <= fp.radius + 0.1
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.3, -0.7])
+def test_protocol_margin_puts_every_published_cell_inside_the_hard_clearance(yaw):
+    """The published metric tests its box as the 0.5 m raster cells at ``trunc(x / 0.5 + j)``
+    (occplan.metrics.planning.ego_cells_px), up to 0.58 m beside the box. With the rows
+    shifted -+ 0.5 m every corner of every such cell lies within the discs' hard clearance
+    radius (radius + the planner's 0.4 m safety margin), so an obstacle the cost maps show
+    in a tested cell violates the constraint; with one row (margin 0) it need not."""
+    from occplan.metrics.planning import ego_box_cells, ego_cells_px
+
+    safety = 0.4
+    rng = np.random.default_rng(0)
+    wps = np.column_stack([rng.uniform(-3.0, 3.0, 300), rng.uniform(2.0, 45.0, 300)])  # lidar
+    v, u = ego_cells_px(wps, ego_box_cells())  # (T, M) pixel rows / columns
+    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]]) * 0.5
+    lat = (-50.0 + 0.5 * u)[..., None] + corners[:, 0]  # (T, M, 4) lidar x of the corners
+    fwd = (50.0 - 0.5 * v)[..., None] - corners[:, 1]  # lidar y
+    heading = np.stack([np.cos(yaw), np.sin(yaw)])
+    rear = np.column_stack([wps[:, 1], -wps[:, 0]]) - LIDAR2EGO_TRANSLATION[0] * heading
+    states = np.column_stack([rear, np.full(len(wps), yaw)])
+    worst = {}
+    for margin in (0.0, 0.5):
+        fp = footprint_discs(LIM, protocol_box=True, protocol_margin=margin)
+        c = fp.centers(states)[:, fp.soft == 0]  # (T, D', 2) planning frame
+        d = np.hypot(fwd[..., None] - c[:, None, None, :, 0],
+                     -lat[..., None] - c[:, None, None, :, 1])  # fmt: skip
+        worst[margin] = d.min(axis=-1).max()
+    assert worst[0.5] <= footprint_discs(LIM).radius + safety
+    assert worst[0.0] > footprint_discs(LIM).radius + safety + 0.2
+
+
+def test_protocol_margin_rows_and_bounds():
+    d = LIM.num_discs
+    one = footprint_discs(LIM, protocol_box=True)
+    np.testing.assert_array_equal(footprint_discs(LIM, protocol_box=True,
+                                                  protocol_margin=0.0).shifts, one.shifts)
+    two = footprint_discs(LIM, protocol_box=True, protocol_margin=0.5)
+    assert two.offsets.shape == (3 * d,) and two.soft.tolist() == [1.0] * d + [0.0] * 2 * d
+    np.testing.assert_array_equal(two.shifts[d:2 * d, 0], one.shifts[d:, 0])
+    assert two.shifts[d:2 * d, 1].tolist() == [-0.5] * d
+    assert two.shifts[2 * d:, 1].tolist() == [0.5] * d
+    for bad in (-0.1, EGO_WIDTH / 2, math.nan):
+        with pytest.raises(ConfigError, match="protocol_margin"):
+            footprint_discs(LIM, protocol_box=True, protocol_margin=bad)
+    from controllers import MPCConfig
+
+    with pytest.raises(ConfigError, match="protocol_margin"):
+        MPCConfig(protocol_margin=-0.5)
+
+
 def test_footprint_rejects_bad_discs():
     with pytest.raises(ConfigError, match="shifts"):
         Footprint(offsets=np.zeros(3), radius=1.0, shifts=np.zeros((2, 2)))

@@ -30,6 +30,13 @@ planner:                  # occplan.planner.PlannerConfig
     sdf_clip: 3.0         # [m] SDF saturation: clears the MPC's hard (1.55 m) and soft (2.0 m) radii
     source_grid_min: [-40.0, -40.0, -1.0]  # input Occ3D grid
     source_voxel_size: 0.4
+  gt_x_range: [-40.0, 120.0]  # [m] x extent of the gt source's maps (null: costmap.x_range):
+                          # the GT future frames are real and show the oracle what lies
+                          # ahead up to 120 m; the forecast's far field is a guess, its maps
+                          # keep +-40 m (docs/mpc.md "Beyond the grid")
+  gt_protocol_margin: 0.5 # [m] on gt the MPC's protocol box is widened by one published
+                          # raster cell each side (its 0.5 m cells lie up to 0.58 m beside
+                          # the box); null: the MPC's own (docs/mpc.md "Protocol box")
   forecast_gate:          # occplan.costmap.gating.ForecastGateConfig (forecast source only)
     enabled: true         # drop forecast obstacles no observed object could reach
     shape_margin: 0.6     # [m] slack on an object's extent
@@ -60,6 +67,8 @@ mpc:                      # controllers.MPCConfig
   lookahead_time: 0.6     # [s] pure-pursuit look-ahead of the reference tracker
   min_lookahead: 2.0      # [m]
   protocol_box: true      # also keep the published metric's axis-aligned ego box clear
+  protocol_margin: 0.0    # [m] ... widened by this much each side (two disc rows shifted
+                          # sideways); the gt source's: planner.gt_protocol_margin
   limits:                 # controllers.VehicleLimits: the vehicle (geometry, steering rate,
                           # speeds) is occplan.constants'; the planner plans within tighter
                           # bounds so that a plan judged from its 0.5 s waypoints stays within
