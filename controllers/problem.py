@@ -199,8 +199,8 @@ class MPCConfig:
     # also keep the published collision metric's axis-aligned ego box clear (hard
     # clearance only): controllers.vehicle.footprint_discs(protocol_box=True)
     protocol_box: bool = False
-    # [m] the protocol box's discs cover it widened by this much on each side (two rows
-    # shifted -+ margin sideways; 0: one row), against the metric's 0.5 m raster
+    # [m] the protocol box's discs also cover it shifted this much to the left (a second
+    # row; 0: one row), where the metric's truncated 0.5 m cells overhang it
     protocol_margin: float = 0.0
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     casadi: CasadiOptions = field(default_factory=CasadiOptions)

@@ -221,13 +221,14 @@ def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
     LIDAR_TOP, 0.944 m; its lateral offset is 0). In a turn that box reaches where the
     car is not, and the metric counts a collision there although the car is clear.
 
-    ``protocol_margin`` [m] > 0 replaces that row of D discs by two, shifted sideways by
-    -+ ``protocol_margin`` along the planning frame's y: together they cover the box
-    widened by the margin on each side. Why: the metric tests the box as the cells of a
-    0.5 m raster at ``trunc(x / 0.5 + j)``, which lie up to 0.5 m beside the box, against
-    an agent raster whose outline cells reach past the agent's box, so a turned car beside
-    the ego "collides" while its box is 0.6 m clear. Lateral only: ahead and behind, the
-    hard clearance already keeps ``safety_margin`` plus the discs' bulge beyond the box.
+    ``protocol_margin`` [m] > 0 adds a second row of D discs, shifted ``protocol_margin``
+    to the left (planning frame +y, lidar -x): together they cover the box widened by the
+    margin on its left. Why that side: the metric tests the box as the cells of a 0.5 m
+    raster at ``trunc(x / 0.5 + j)``, which truncates towards lidar -x, so those cells lie
+    up to 0.58 m left of the box, 0.08 m right of it and 0.46 m behind it (never ahead),
+    against an agent raster whose outline cells reach past the agent's box: a turned car
+    on the left "collides" while its box is 0.6 m clear. The hard clearance
+    (``safety_margin``) covers the other sides' overhang.
     """
     d = limits.num_discs
     cell = limits.length / d
@@ -239,7 +240,7 @@ def footprint_discs(limits: VehicleLimits, protocol_box: bool = False,
     if not (math.isfinite(protocol_margin) and 0.0 <= protocol_margin < limits.width / 2.0):
         raise ConfigError(f"footprint_discs: protocol_margin must be in [0, {limits.width / 2.0}) "
                           f"m (half the width), got {protocol_margin}")  # fmt: skip
-    sides = (0.0,) if protocol_margin == 0.0 else (-protocol_margin, protocol_margin)
+    sides = (0.0,) if protocol_margin == 0.0 else (0.0, protocol_margin)  # left: +y
     shifts = np.zeros(((1 + len(sides)) * d, 2))
     for row, side in enumerate(sides, start=1):
         shifts[row * d:(row + 1) * d, 0] = METRIC_EGO_BOX_OFFSET + along

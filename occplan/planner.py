@@ -219,12 +219,12 @@ class PlannerConfig:
     of where the ego will be; the forecast's far field is the world model's guess and
     keeps ``costmap.x_range`` (docs/mpc.md, "Beyond the grid")."""
     gt_protocol_margin: float | None = None
-    """[m] on the ``gt`` source the MPC refines with its protocol box widened by this much
-    on each side (``MPCConfig.protocol_margin`` of a copy of each controller; None: the
+    """[m] on the ``gt`` source the MPC's protocol box also covers itself shifted this much
+    to the left (``MPCConfig.protocol_margin`` of a copy of each controller; None: the
     controller's own). The published metric tests its box as 0.5 m raster cells up to
-    0.58 m beside it against an agent raster reaching past the agent, which exact GT
-    occupancy does not show; on a forecast, whose own errors are larger, the wider box
-    cost more than it saved on the tuning splits (docs/mpc.md, "Protocol box")."""
+    0.58 m left of it against an agent raster reaching past the agent, which exact GT
+    occupancy does not show; on a forecast, whose own errors are larger, a wider box cost
+    more than it saved on the tuning splits (docs/mpc.md, "Protocol box")."""
 
     def costmap_for(self, source: str) -> CostMapConfig:
         """The cost-map configuration of occupancy ``source``: ``costmap``, with
@@ -790,7 +790,7 @@ class Planner:
 
     def source_controller(self, controller, source: str):
         """The controller that refines on ``source``: ``controller`` itself, or on ``gt``
-        with ``config.gt_protocol_margin`` set (and a protocol box to widen) a copy of it
+        with ``config.gt_protocol_margin`` set (and a protocol box to extend) a copy of it
         with that ``protocol_margin``, built once per controller (results keep the
         back end's name)."""
         margin = self.config.gt_protocol_margin

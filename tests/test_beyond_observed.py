@@ -94,7 +94,7 @@ def test_the_gt_source_alone_reaches_120_m_by_default():
     assert config.costmap_for("gt").x_range == AHEAD
     assert config.costmap_for("forecast") == config.costmap == config.costmap_for("copy")
     assert dataclasses.replace(config, gt_x_range=None).costmap_for("gt") == config.costmap
-    for backend, res in plan_into_stopped_car((-40.0, 40.0), AHEAD, 0.5).items():
+    for backend, res in plan_into_stopped_car((-40.0, 40.0), AHEAD, 0.35).items():
         assert res.costmaps.extent[:2] == AHEAD, backend
         assert clearance_to_car(res) > 0.3, backend
         assert res.mpc.slack_max < 0.01 and res.fallback is None, backend

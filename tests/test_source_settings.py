@@ -1,4 +1,4 @@
-"""Per-source planner settings: on the ``gt`` source the MPC's protocol box is widened by
+"""Per-source planner settings: on the ``gt`` source the MPC's protocol box is extended left by
 PlannerConfig.gt_protocol_margin (a copy of each controller, built once), every other
 source keeps the controller as given; bad margins are refused with one line."""
 
@@ -12,14 +12,14 @@ from occplan.planner import Planner, default_mpc_config, default_planner_config,
 from .planner_fixtures import untimed
 
 
-def test_the_gt_source_refines_with_the_widened_protocol_box():
+def test_the_gt_source_refines_with_the_extended_protocol_box():
     config = default_planner_config()
-    assert config.gt_protocol_margin == 0.5 and default_mpc_config().protocol_margin == 0.0
+    assert config.gt_protocol_margin == 0.35 and default_mpc_config().protocol_margin == 0.0
     osqp = make_controller("osqp", untimed(default_mpc_config()))
     planner = Planner(None, config=config)
     gt = planner.source_controller(osqp, "gt")
     assert gt is not osqp and gt.backend == osqp.backend
-    assert gt.config == dataclasses.replace(osqp.config, protocol_margin=0.5)
+    assert gt.config == dataclasses.replace(osqp.config, protocol_margin=0.35)
     assert gt.footprint.offsets.size == osqp.footprint.offsets.size + 3  # a second row
     assert planner.source_controller(osqp, "gt") is gt  # built once
     for source in ("forecast", "copy"):

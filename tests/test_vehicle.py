@@ -100,10 +100,11 @@ def test_protocol_discs_cover_the_published_box(yaw):
 @pytest.mark.parametrize("yaw", [0.0, 0.3, -0.7])
 def test_protocol_margin_puts_every_published_cell_inside_the_hard_clearance(yaw):
     """The published metric tests its box as the 0.5 m raster cells at ``trunc(x / 0.5 + j)``
-    (occplan.metrics.planning.ego_cells_px), up to 0.58 m beside the box. With the rows
-    shifted -+ 0.5 m every corner of every such cell lies within the discs' hard clearance
-    radius (radius + the planner's 0.4 m safety margin), so an obstacle the cost maps show
-    in a tested cell violates the constraint; with one row (margin 0) it need not."""
+    (occplan.metrics.planning.ego_cells_px), up to 0.58 m left of the box (planning +y).
+    With a second row 0.35 m to the left every corner of every such cell lies within 3 cm
+    of the discs' hard clearance radius (radius + the planner's 0.4 m safety margin; the
+    worst is a rear-left corner), so an obstacle the cost maps show in a tested cell
+    violates the constraint; with one row (margin 0) corners lie 0.29 m and more beyond."""
     from occplan.metrics.planning import ego_box_cells, ego_cells_px
 
     safety = 0.4
@@ -117,14 +118,14 @@ def test_protocol_margin_puts_every_published_cell_inside_the_hard_clearance(yaw
     rear = np.column_stack([wps[:, 1], -wps[:, 0]]) - LIDAR2EGO_TRANSLATION[0] * heading
     states = np.column_stack([rear, np.full(len(wps), yaw)])
     worst = {}
-    for margin in (0.0, 0.5):
+    for margin in (0.0, 0.35):
         fp = footprint_discs(LIM, protocol_box=True, protocol_margin=margin)
         c = fp.centers(states)[:, fp.soft == 0]  # (T, D', 2) planning frame
         d = np.hypot(fwd[..., None] - c[:, None, None, :, 0],
                      -lat[..., None] - c[:, None, None, :, 1])  # fmt: skip
         worst[margin] = d.min(axis=-1).max()
-    assert worst[0.5] <= footprint_discs(LIM).radius + safety
-    assert worst[0.0] > footprint_discs(LIM).radius + safety + 0.2
+    assert worst[0.35] <= footprint_discs(LIM).radius + safety + 0.03
+    assert worst[0.0] > footprint_discs(LIM).radius + safety + 0.25
 
 
 def test_protocol_margin_rows_and_bounds():
@@ -132,11 +133,11 @@ def test_protocol_margin_rows_and_bounds():
     one = footprint_discs(LIM, protocol_box=True)
     np.testing.assert_array_equal(footprint_discs(LIM, protocol_box=True,
                                                   protocol_margin=0.0).shifts, one.shifts)
-    two = footprint_discs(LIM, protocol_box=True, protocol_margin=0.5)
+    two = footprint_discs(LIM, protocol_box=True, protocol_margin=0.35)
     assert two.offsets.shape == (3 * d,) and two.soft.tolist() == [1.0] * d + [0.0] * 2 * d
     np.testing.assert_array_equal(two.shifts[d:2 * d, 0], one.shifts[d:, 0])
-    assert two.shifts[d:2 * d, 1].tolist() == [-0.5] * d
-    assert two.shifts[2 * d:, 1].tolist() == [0.5] * d
+    assert two.shifts[d:2 * d, 1].tolist() == [0.0] * d  # the box itself
+    assert two.shifts[2 * d:, 1].tolist() == [0.35] * d  # and shifted left (+y)
     for bad in (-0.1, EGO_WIDTH / 2, math.nan):
         with pytest.raises(ConfigError, match="protocol_margin"):
             footprint_discs(LIM, protocol_box=True, protocol_margin=bad)

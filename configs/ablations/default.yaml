@@ -57,7 +57,7 @@ variants:
     controllers: [learned, osqp, casadi]
     occupancy: [forecast]
     planner: {sampling: {enabled: true, num_samples: 4}, forecast_gate: {enabled: false}}
-  - name: maps-ahead-120        # cost maps 120 m ahead (configs/planner-ahead.yaml)
+  - name: maps-ahead-120        # every source's cost maps 120 m ahead (configs/planner-ahead.yaml)
     controllers: [learned, osqp, casadi]
     occupancy: [forecast, gt]
     planner: {costmap: {x_range: [-40.0, 120.0]}}

@@ -34,9 +34,10 @@ planner:                  # occplan.planner.PlannerConfig
                           # the GT future frames are real and show the oracle what lies
                           # ahead up to 120 m; the forecast's far field is a guess, its maps
                           # keep +-40 m (docs/mpc.md "Beyond the grid")
-  gt_protocol_margin: 0.5 # [m] on gt the MPC's protocol box is widened by one published
-                          # raster cell each side (its 0.5 m cells lie up to 0.58 m beside
-                          # the box); null: the MPC's own (docs/mpc.md "Protocol box")
+  gt_protocol_margin: 0.35  # [m] on gt the MPC's protocol box also covers itself shifted
+                          # this much left, where the metric's 0.5 m cells overhang it by up
+                          # to 0.58 m; more would conflict with a truck in the next lane
+                          # (null: the MPC's own; docs/mpc.md "Protocol box")
   forecast_gate:          # occplan.costmap.gating.ForecastGateConfig (forecast source only)
     enabled: true         # drop forecast obstacles no observed object could reach
     shape_margin: 0.6     # [m] slack on an object's extent
@@ -67,8 +68,8 @@ mpc:                      # controllers.MPCConfig
   lookahead_time: 0.6     # [s] pure-pursuit look-ahead of the reference tracker
   min_lookahead: 2.0      # [m]
   protocol_box: true      # also keep the published metric's axis-aligned ego box clear
-  protocol_margin: 0.0    # [m] ... widened by this much each side (two disc rows shifted
-                          # sideways); the gt source's: planner.gt_protocol_margin
+  protocol_margin: 0.0    # [m] ... and that box shifted this much left (a second disc row);
+                          # the gt source's: planner.gt_protocol_margin
   limits:                 # controllers.VehicleLimits: the vehicle (geometry, steering rate,
                           # speeds) is occplan.constants'; the planner plans within tighter
                           # bounds so that a plan judged from its 0.5 s waypoints stays within
