@@ -262,24 +262,27 @@ def test_learned_rows_drive(tmp_path):
 
 def _check_replan_obstacles(trace, tmp_path):
     """The MPC row's cost-map obstacles are recorded per replan in its planning frame
-    (every road user on the grid stands on a cell the observed map marks), survive the
-    record, and the GIF draws them (opaque exactly where a map marks a cell)."""
+    (every road user on the observed grid stands on a cell the observed map marks), survive
+    the record, and the GIF draws them (opaque exactly where a map marks a cell)."""
+    from occplan.planner import default_planner_config
     from occplan.sim.frames import to_frame, world_ego
     from occplan.sim.records import write_record
     from occplan.viz.sim_gif import obstacle_image, render_episode_gif
 
     obs = trace.obstacles
-    assert obs is not None and obs.first.shape == (1, 200, 200) and len(obs.times) == 7
+    maps = default_planner_config().costmap_for("gt")  # the oracle's: 120 m ahead
+    shape, (i0, i1, j0, j1) = maps.shape, maps.observed_cells()  # observed: +-40 m
+    assert obs is not None and obs.first.shape == (1, *shape) and len(obs.times) == 7
     cells = (to_frame(world_ego(*obs.pose[0]), trace.agents[0, trace.agent_valid[0], :2])
              - np.array(obs.origin)) // obs.resolution  # fmt: skip
-    on_grid = cells[np.all((cells >= 0) & (cells < 200), axis=1)].astype(int)
+    on_grid = cells[np.all((cells >= (i0, j0)) & (cells < (i1, j1)), axis=1)].astype(int)
     assert len(on_grid) >= 3 and np.all(obs.first[0][on_grid[:, 0], on_grid[:, 1]] == 1)
     write_record(tmp_path, trace)
     back = load_trace(tmp_path, trace.episode, trace.planner).obstacles
     assert np.array_equal(back.first, obs.first) and np.array_equal(back.pose, obs.pose)
     assert back.origin == obs.origin and back.resolution == obs.resolution
     image = obstacle_image(back, 0)
-    assert image.shape == (200, 200, 4)
+    assert image.shape == (shape[1], shape[0], 4)
     assert np.array_equal(image[..., 3] > 0, obs.first[0].T > 0)
     gif = render_episode_gif(load_trace(tmp_path, trace.episode, trace.planner),
                              tmp_path / "ep.gif")  # fmt: skip
