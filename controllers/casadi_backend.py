@@ -175,7 +175,12 @@ class CasadiController:
         xs, us, rs = ca.SX.sym("x", STATE_DIM), ca.SX.sym("u", CONTROL_DIM), ca.SX.sym("r", 4)
         f_dyn = ca.Function("f", [xs, us], [bicycle_step_casadi(xs, us, dt, lim.wheelbase)])
         lat = xs[IV] ** 2 * ca.tan(xs[ISTEER]) / lim.wheelbase
-        stage = dt * (w.position * ((xs[IX] - rs[0]) ** 2 + (xs[IY] - rs[1]) ** 2)
+        def split(ex, ey, yaw_ref):  # the split position error (controllers.problem)
+            along = ca.cos(yaw_ref) * ex + ca.sin(yaw_ref) * ey
+            cross = ca.cos(yaw_ref) * ey - ca.sin(yaw_ref) * ex
+            return w.along_scale * along**2 + cross**2
+
+        stage = dt * (w.position * split(xs[IX] - rs[0], xs[IY] - rs[1], rs[2])
                       + w.yaw * (xs[IYAW] - rs[2]) ** 2 + w.speed * (xs[IV] - rs[3]) ** 2
                       + w.lateral * (ca.fmax(0, lat - lim.max_lateral_accel) ** 2
                                      + ca.fmax(0, -lat - lim.max_lateral_accel) ** 2))  # fmt: skip
@@ -192,7 +197,8 @@ class CasadiController:
 
         dyn = f_dyn.expand().map(n)(X[:, :n], U)
         J = ca.sum2(f_stage.expand().map(n)(X[:, 1:], P_ref))
-        J += w.terminal * ((X[IX, n] - P_ref[0, n - 1]) ** 2 + (X[IY, n] - P_ref[1, n - 1]) ** 2)
+        J += w.terminal * split(X[IX, n] - P_ref[0, n - 1], X[IY, n] - P_ref[1, n - 1],
+                                P_ref[2, n - 1])  # fmt: skip
         J += dt * (w.accel * ca.sumsqr(U[0, :]) + w.steer_rate * ca.sumsqr(U[1, :]))
         J += (w.jerk / dt) * ca.sumsqr(U[0, 1:] - U[0, :-1])
         J += (w.steer_accel / dt) * ca.sumsqr(U[1, 1:] - U[1, :-1])

@@ -46,7 +46,8 @@ _JIT = {"cache": cache_available(lambda: None), "nogil": True}  # occplan/jitcac
  L_STEER_RATE_SPEED) = range(8)  # fmt: skip
 # Indices into ``weights`` (MPCWeights declaration order).
 (W_POSITION, W_YAW, W_SPEED, W_TERMINAL, W_ACCEL, W_STEER_RATE, W_JERK, W_STEER_ACCEL, W_LATERAL,
- W_CLEARANCE, W_OFFROAD, W_SLACK) = range(12)  # fmt: skip
+ W_CLEARANCE, W_OFFROAD, W_SLACK, W_ALONG) = range(13)  # fmt: skip
+NUM_WEIGHTS = 13
 # Order of the cost terms written by :func:`plan_cost`.
 COST_TERMS = ("tracking", "effort", "smoothness", "lateral", "clearance", "offroad", "slack")
 
@@ -59,11 +60,30 @@ def limits_vector(limits) -> np.ndarray:
 
 
 def weights_vector(weights) -> np.ndarray:
-    """``weights`` (12,) of a :class:`controllers.problem.MPCWeights`."""
+    """``weights`` (13,) of a :class:`controllers.problem.MPCWeights`."""
     vec = np.array([getattr(weights, f.name) for f in dataclasses.fields(weights)], np.float64)
-    if vec.shape != (12,):
-        raise ValueError(f"weights_vector: expected 12 MPCWeights fields, got {vec.shape[0]}")
+    if vec.shape != (NUM_WEIGHTS,):
+        raise ValueError(f"weights_vector: expected {NUM_WEIGHTS} MPCWeights fields, got "
+                         f"{vec.shape[0]}")  # fmt: skip
     return vec
+
+
+@njit(inline="always", **_JIT)
+def track_error(ex, ey, yaw_ref, along_scale):
+    """Squared position error (ex, ey) [m] split at the reference heading yaw_ref [rad]:
+    ``along_scale * along^2 + cross^2`` (:mod:`controllers.problem`, tracking term)."""
+    c, s = math.cos(yaw_ref), math.sin(yaw_ref)
+    along = c * ex + s * ey
+    cross = c * ey - s * ex
+    return along_scale * along * along + cross * cross
+
+
+def track_matrices(yaw_ref: np.ndarray, along_scale: float) -> np.ndarray:
+    """(N, 3) the entries (m_xx, m_xy, m_yy) of the symmetric matrix M_k with
+    ``e' M_k e`` = :func:`track_error` at each reference heading yaw_ref (N,) [rad]."""
+    c, s = np.cos(yaw_ref), np.sin(yaw_ref)
+    return np.stack([along_scale * c * c + s * s, (along_scale - 1.0) * c * s,
+                     along_scale * s * s + c * c], -1)  # fmt: skip
 
 
 # --- cost-map lookup -------------------------------------------------------------------
@@ -200,7 +220,7 @@ def shifted_costs(states, ref, shifts, ramp, offsets, fixed, soft, base0, base1,
             shift = shifts[c] * ramp[k]
             x, y = states[k, 0] - shift * sn, states[k, 1] + shift * cs
             ex, ey = x - ref[k - 1, 0], y - ref[k - 1, 1]
-            last = ex * ex + ey * ey
+            last = track_error(ex, ey, ref[k - 1, 2], weights[W_ALONG])
             pos += last
             for j in range(d):
                 m = (k - 1) * d + j
@@ -346,7 +366,7 @@ def plan_cost(states, controls, ref, fields, soft, dt, weights, wheelbase, max_l
     lat_sum = 0.0
     for k in range(n):
         ex, ey = states[k + 1, 0] - ref[k, 0], states[k + 1, 1] - ref[k, 1]
-        pos_err = ex * ex + ey * ey
+        pos_err = track_error(ex, ey, ref[k, 2], wt[W_ALONG])
         dyaw = states[k + 1, 2] - ref[k, 2]
         dv = states[k + 1, 3] - ref[k, 3]
         track += wt[W_POSITION] * pos_err + wt[W_YAW] * dyaw * dyaw + wt[W_SPEED] * dv * dv
@@ -526,7 +546,8 @@ def osqp_linearise(xbar, ubar, fields, offsets, soft, dt, weights, wheelbase, ma
         pv[p_diag[k, 2]] += h22
         pv[p_diag[k, 3]] += wl * lv * lv
         pv[p_diag[k, 4]] += wl * ls * ls
-        pv[p_off[k, 0]], pv[p_off[k, 1]], pv[p_off[k, 2]] = h01, h02, h12
+        pv[p_off[k, 0]] += h01  # p_base holds the split position tracking's x-y coupling
+        pv[p_off[k, 1]], pv[p_off[k, 2]] = h02, h12
         pv[p_off[k, 3]] = wl * lv * ls
         qs = 5 * (k + 1)
         q[qs] += q0

@@ -51,7 +51,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from controllers.kernels import osqp_linearise, warm_up
+from controllers.kernels import osqp_linearise, track_matrices, warm_up
 from controllers.problem import (
     SLACK_TOLERANCE,
     STATUS_INFEASIBLE_START,
@@ -156,9 +156,7 @@ class OSQPController:
         # of each state (clearance buffer, off-road) and (v, steer) (lateral excess).
         diag = np.zeros(nz)
         xs = np.arange(1, n + 1) * STATE_DIM
-        diag[xs + IX] = diag[xs + IY] = 2 * dt * w.position
-        diag[xs[-1] + IX] += 2 * w.terminal
-        diag[xs[-1] + IY] += 2 * w.terminal
+        # the position tracking's x, y entries depend on the reference (_p_tracking)
         diag[xs + IYAW] = 2 * dt * w.yaw
         diag[xs + IV] = 2 * dt * w.speed
         ua = self.ix_u + np.arange(n) * CONTROL_DIM + IACCEL
@@ -282,6 +280,24 @@ class OSQPController:
         self._clear_pad = self.footprint.radius + cfg.safety_margin + _QP_MARGIN_PAD
         self._buf_pad = self.footprint.radius + cfg.clearance_buffer
 
+    def _p_tracking(self, pb: Problem) -> np.ndarray:
+        """P's constant values (COO order) for this reference: the setup's plus the
+        position tracking ``dt w_position M_k`` (and ``w_terminal M_N``) with M_k the
+        split at the reference heading (:func:`controllers.kernels.track_matrices`; 2 M
+        for the 1/2 z'Pz form), the x-y coupling in the Gauss-Newton slot."""
+        w, dt = self.config.weights, self.config.dt
+        m = track_matrices(pb.ref[:, 2], w.along_scale)  # (N, 3)
+        scale = np.full(self.n, 2 * dt * w.position)
+        scale_t = 2 * w.terminal
+        p = self._p_base.copy()
+        p[self._p_diag[:, 0]] += scale * m[:, 0]
+        p[self._p_diag[:, 1]] += scale * m[:, 2]
+        p[self._p_off[:, 0]] += scale * m[:, 1]
+        p[self._p_diag[-1, 0]] += scale_t * m[-1, 0]
+        p[self._p_diag[-1, 1]] += scale_t * m[-1, 2]
+        p[self._p_off[-1, 0]] += scale_t * m[-1, 1]
+        return p
+
     def _linearise(self, pb: Problem, xbar: np.ndarray, ubar: np.ndarray, trust: tuple,
                    q_ref: np.ndarray):  # fmt: skip
         """P values, A values (CSC order), q, l, u of the QP around the iterate.
@@ -301,7 +317,7 @@ class OSQPController:
         fp = self.footprint
         osqp_linearise(xbar, ubar, fld, fp.offsets, fp.soft, cfg.dt, pb.weights, lim.wheelbase,
                        lim.max_lateral_accel, self._buf_pad, self._clear_pad, trust[0],
-                       trust[1], self._p_base, self._p_diag, self._p_off,
+                       trust[1], self._p_tracking(pb), self._p_diag, self._p_off,
                        self._P_perm, q_ref, self._lo0, self._hi0, self.row_id + STATE_DIM,
                        self.row_clear, sl["A"].start, sl["B"].start, sl["clear"].start,
                        self.row_lat, sl["lat"].start, pb.lat_bound, self._vals,
@@ -339,10 +355,13 @@ class OSQPController:
         q = self.q0.copy()
         xs = np.arange(1, n + 1) * STATE_DIM
         ref = pb.ref
-        q[xs + IX] = -2 * dt * w.position * ref[:, 0]
-        q[xs + IY] = -2 * dt * w.position * ref[:, 1]
-        q[xs[-1] + IX] -= 2 * w.terminal * ref[-1, 0]
-        q[xs[-1] + IY] -= 2 * w.terminal * ref[-1, 1]
+        m = track_matrices(ref[:, 2], w.along_scale)  # gradient -2 M r of e' M e
+        mx = m[:, 0] * ref[:, 0] + m[:, 1] * ref[:, 1]
+        my = m[:, 1] * ref[:, 0] + m[:, 2] * ref[:, 1]
+        q[xs + IX] = -2 * dt * w.position * mx
+        q[xs + IY] = -2 * dt * w.position * my
+        q[xs[-1] + IX] -= 2 * w.terminal * mx[-1]
+        q[xs[-1] + IY] -= 2 * w.terminal * my[-1]
         q[xs + IYAW] = -2 * dt * w.yaw * ref[:, 2]
         q[xs + IV] = -2 * dt * w.speed * ref[:, 3]
         return q

@@ -7,8 +7,12 @@ Cost (running terms are integrals: each step's value is multiplied by ``dt``,
 so the weights do not depend on the step size), summed over k = 1..N for
 states and k = 0..N-1 for controls:
 
-* ``tracking``: ``w_position |p_k - p_ref_k|^2 + w_yaw (yaw_k - yaw_ref_k)^2
-  + w_speed (v_k - v_ref_k)^2``, plus ``w_terminal |p_N - p_ref_N|^2`` (not dt-scaled);
+* ``tracking``: ``w_position |p_k - p_ref_k|_A^2 + w_yaw (yaw_k - yaw_ref_k)^2
+  + w_speed (v_k - v_ref_k)^2``, plus ``w_terminal |p_N - p_ref_N|_A^2`` (not dt-scaled),
+  where ``|e|_A^2 = along_scale (t . e)^2 + (n . e)^2`` splits the position error into
+  its part along the reference's heading t = (cos yaw_ref, sin yaw_ref) and across it
+  (n = (-sin yaw_ref, cos yaw_ref)); ``along_scale`` 1 is the plain squared distance, below
+  1 lagging behind (or running ahead of) the reference costs less than leaving its line;
 * ``effort``: ``w_accel a^2 + w_steer_rate r^2``;
 * ``smoothness``: ``w_jerk ((a_k - a_{k-1}) / dt)^2 + w_steer_accel ((r_k - r_{k-1}) / dt)^2``;
 * ``lateral``: ``w_lateral max(0, |v^2 tan(steer) / L| - max_lateral_accel)^2`` (the soft
@@ -127,6 +131,7 @@ class MPCWeights:
     clearance: float = 20.0  # [1/(m^2 s)] clearance below radius + buffer
     offroad: float = 10.0  # [1/(m^2 s)] disc centre outside the drivable area
     slack: float = 200.0  # [1/m] L1 weight of the clearance-constraint slack
+    along_scale: float = 1.0  # [1] factor on the along-reference part of position tracking
 
     def __post_init__(self):
         for name, value in vars(self).items():

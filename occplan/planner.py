@@ -68,7 +68,7 @@ from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.proposals import REFERENCE_RULES, CandidateConfig, choose_reference
 from occplan.static_world import StaticWorldConfig, carry_static_world
-from occplan.validate import class_ids, float_array
+from occplan.validate import class_ids, float_array, polyline
 from worldmodel import Forecaster, SamplingConfig, load_checkpoint
 from worldmodel.checkpoint import resolve_checkpoint
 
@@ -649,7 +649,7 @@ class Planner:
                      future_occ: np.ndarray | None = None,
                      future_poses: np.ndarray | None = None, yaw_change: float | None = None,
                      controllers: tuple | None = None, reference_lidar: np.ndarray | None = None,
-                     speed_limit: float | None = None
+                     speed_limit: float | None = None, route_lidar: np.ndarray | None = None
                      ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
         """One forecast, planned on several occupancy sources with several controllers.
 
@@ -671,6 +671,11 @@ class Planner:
         the selected learned plan, hence the learned result and the MPC's reference, is
         held to it (:func:`cap_plan_speed`); None (open-loop logs): the plan as the model
         made it.
+
+        route_lidar: (M, 2) [m] the route centreline ahead in the current lidar frame where
+        the caller knows it (closed loop): ``reference: candidates`` then adds proposals
+        along it (``candidates.paths`` holding "route"), their target speeds fractions of
+        ``speed_limit``; None: no route proposals.
         """
         t0 = time.perf_counter()
         occ_hist, disp, cmd_hist, flags = _check_history(
@@ -684,6 +689,8 @@ class Planner:
         if controllers is None:
             controllers = () if self.controller is None else (self.controller,)
         _check_speed_limit(speed_limit)
+        if route_lidar is not None:
+            route_lidar = polyline("route_lidar", route_lidar)
         reference = None if reference_lidar is None else check_plan(reference_lidar,
                                                                      "reference_lidar")
         forecast_occ = modes = samples = None
@@ -735,7 +742,8 @@ class Planner:
             if controllers and reference is None and self.config.reference == "candidates":
                 t4 = time.perf_counter()
                 ref, ref_name = self.candidate_reference(learned, modes, mode, disp, yaw_change,
-                                                         costmaps, controllers[0])  # fmt: skip
+                                                         costmaps, controllers[0], route_lidar,
+                                                         speed_limit)  # fmt: skip
                 t_ref = time.perf_counter() - t4
             for controller in controllers:
                 t4 = time.perf_counter()
@@ -775,7 +783,9 @@ class Planner:
     # --- parts ------------------------------------------------------------------------
     def candidate_reference(self, learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
                             selected_mode: int | None, history_disp: np.ndarray,
-                            yaw_change: float | None, costmaps: CostMaps, controller
+                            yaw_change: float | None, costmaps: CostMaps, controller,
+                            route_lidar: np.ndarray | None = None,
+                            speed_limit: float | None = None
                             ) -> tuple[np.ndarray, str]:  # fmt: skip
         """The MPC reference (6, 2) [m] of ``reference: candidates`` and its name: the best
         of the candidate set on these cost maps (:func:`occplan.proposals.choose_reference`,
@@ -786,7 +796,8 @@ class Planner:
                                 constant_velocity_lidar(history_disp), history_disp,
                                 0.0 if yaw_change is None else float(yaw_change), state.v,
                                 costmaps, footprint_discs(controller.config.limits),
-                                self.config.candidates)  # fmt: skip
+                                self.config.candidates, route_lidar=route_lidar,
+                                speed_limit=speed_limit)  # fmt: skip
 
     def source_controller(self, controller, source: str):
         """The controller that refines on ``source``: ``controller`` itself, or on ``gt``

@@ -643,7 +643,10 @@ def current_speed(history_disp: np.ndarray) -> float:
 REFERENCE_RULES: tuple[str, ...] = ("learned", "candidates")
 """``PlannerConfig.reference``: the MPC starts from the learned plan, or from the best of a
 candidate set (:func:`choose_reference`)."""
-CANDIDATE_PATHS: tuple[str, ...] = ("learned", "cv")
+CANDIDATE_PATHS: tuple[str, ...] = ("learned", "cv", "route")
+"""Paths the candidate proposals follow: the selected learned plan's, the constant-velocity
+one, and the route's centreline where the caller knows the route (closed loop; without
+one that path is skipped)."""
 
 
 @dataclass(frozen=True)
@@ -657,7 +660,9 @@ class CandidateConfig:
     speed_scales: tuple[float, ...]
     """[1] target speeds as fractions of the current speed; 0 brakes to a stop."""
     paths: tuple[str, ...]
-    """Paths the proposals follow: "learned" (the selected learned plan's), "cv"."""
+    """Paths the proposals follow (:data:`CANDIDATE_PATHS`): "learned" (the selected
+    learned plan's), "cv", "route" (the route centreline, target speeds fractions of the
+    speed limit; only where a route is given)."""
     switch_margin: float
     """[1] the learned plan stays the reference unless the best candidate outscores it by
     more than this (scores in [0, 1]): an alternative must be clearly better, not merely
@@ -700,7 +705,8 @@ def candidate_family(name: str) -> str:
 def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
                      selected_mode: int | None, cv_lidar: np.ndarray, history_disp: np.ndarray,
                      yaw_change: float, speed0: float, costmaps, footprint,
-                     cfg: CandidateConfig, scoring: ScoreConfig | None = None
+                     cfg: CandidateConfig, scoring: ScoreConfig | None = None,
+                     route_lidar: np.ndarray | None = None, speed_limit: float | None = None
                      ) -> tuple[np.ndarray, str]:  # fmt: skip
     """The MPC's reference (6, 2) [m] (lidar frame) and its name: the best of the learned
     plan (``"learned"``), the other learned modes (``"mode k"``), constant velocity
@@ -708,7 +714,12 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
     along each of ``cfg.paths``, behind :class:`CostMapLeaders`), scored by
     :func:`score_trajectories` with :class:`CostMapJudge` on ``costmaps`` (current ego
     frame) with the MPC's ``footprint``; the learned plan is kept unless beaten by more than
-    ``cfg.switch_margin``. speed0 [m/s]: the ego's speed now."""
+    ``cfg.switch_margin``. speed0 [m/s]: the ego's speed now.
+
+    route_lidar: (M, 2) [m] the route centreline ahead (current lidar frame) for the
+    ``"route"`` path (``"route-path v1 y+0"``, ...), whose target speeds are fractions of
+    ``speed_limit`` [m/s] (of speed0 where None); the learned and constant-velocity paths
+    keep speed0 as their target. Without a route the ``"route"`` path is skipped."""
     scoring = scoring or ScoreConfig()
     plans, names = [np.asarray(learned_lidar, np.float64)], ["learned"]
     if modes_lidar is not None:
@@ -721,9 +732,17 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
     parts = [trajectories_from_waypoints(np.stack(plans), speed0, tuple(names))]
     leaders = CostMapLeaders(costmaps)
     for which in cfg.paths:
-        path = plan_path(learned_lidar) if which == "learned" else constant_velocity_path(
-            history_disp, yaw_change)  # fmt: skip
-        parts.append(generate_proposals(path, speed0, speed0, leaders, cfg.proposals,
+        target = speed0
+        if which == "route":
+            if route_lidar is None:
+                continue
+            path = Path.from_points(np.asarray(route_lidar, np.float64), np.zeros(2))
+            target = speed0 if speed_limit is None else float(speed_limit)
+        elif which == "learned":
+            path = plan_path(learned_lidar)
+        else:
+            path = constant_velocity_path(history_disp, yaw_change)
+        parts.append(generate_proposals(path, speed0, target, leaders, cfg.proposals,
                                         f"{which}-path"))  # fmt: skip
     traj = Trajectories.concat(parts)
     scores = score_trajectories(traj, CostMapJudge(costmaps, footprint)(traj, scoring), scoring)

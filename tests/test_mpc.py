@@ -533,21 +533,27 @@ def test_protocol_box_keeps_the_published_box_clear_in_a_turn(backend):
     assert gap[True] > 0.02  # clear (the margin is to the voxelised car, cells of 0.4 m)
 
 
-def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point():
+@pytest.mark.parametrize("along_scale", [1.0, 0.2])
+def test_osqp_qp_model_has_the_true_cost_gradient_at_its_linearisation_point(along_scale):
     """The QP objective (exact quadratics + Gauss-Newton hinges) is tangent to the true cost
-    at the iterate: checks every P / q index, factor and sign, with the lateral hinge active.
+    at the iterate: checks every P / q index, factor and sign, with the lateral hinge active
+    and the position tracking split along / across headings that turn (along_scale 0.2).
     (A wide road and no obstacles: the map-based hinges use the maps' gradient fields,
     which finite differences of the bilinear maps match only to a few per cent.)"""
     from controllers.problem import evaluate_cost, make_problem
 
-    ctrl = build_controller(CFG, "osqp")
+    cfg = dataclasses.replace(CFG, weights=dataclasses.replace(CFG.weights,
+                                                               along_scale=along_scale))
+    ctrl = build_controller(cfg, "osqp")
     free_maps = make_maps(road=(-45.0, 45.0))
     x0 = VehicleState(v=12.0, steer=0.2)  # 12^2 tan(0.2) / 2.588 = 11.3 m/s^2: hinge active
-    pb = make_problem(CFG, ctrl.footprint, x0, straight_reference(12.0, 1.0), free_maps)
+    ref = straight_reference(12.0, 1.0)
+    ref[:, 2] = np.linspace(0.1, 0.5, len(ref))
+    pb = make_problem(cfg, ctrl.footprint, x0, ref, free_maps)
     ctrl._bounds_template(pb)
     rng = np.random.default_rng(0)
     u = np.column_stack([rng.uniform(-1, 1, ctrl.n), rng.uniform(-0.1, 0.1, ctrl.n)])
-    x = simulate(x0, u, CFG.dt)
+    x = simulate(x0, u, cfg.dt)
     px, _, q, _, _ = ctrl._linearise(pb, x, u, (3.0, 0.5), ctrl._q(pb))
     assert ctrl._active[2].any()  # the lateral hinge is part of the model
     upper = ctrl._P_template.copy()
@@ -643,3 +649,35 @@ def test_highway_speed_lane_change_keeps_speed_and_the_speed_dependent_limits(ba
     reach_bound = steering_rate_bounds(x0.as_array(), (np.zeros((30, 2)), np.full((30, 2), v)),
                                        CFG.limits)  # fmt: skip
     np.testing.assert_allclose(reach_bound, 0.6 * (20.0 / v) ** 2)
+
+
+def test_split_tracking_keeps_the_line_of_a_reference_too_fast_to_follow():
+    """A reference on a left arc at 16 m/s from a start at 6 m/s (2.5 m/s^2 cannot keep up):
+    with the plain position tracking both back ends cut the arc's inside towards the
+    reference points ahead; with the along / across split (along_scale 0.1) lagging is
+    cheap and the plan stays nearer the arc; the back ends agree on it."""
+    radius, v_ref = 40.0, 16.0
+    t = 0.5 * np.arange(1, 7)
+    ang = v_ref * t / radius
+    ref = np.stack([radius * np.sin(ang), radius * (1 - np.cos(ang)), ang], -1)
+    maps = make_maps(road=(-45.0, 45.0))
+    x0 = VehicleState(v=6.0)
+
+    def off_arc(res):  # [m] largest distance of the plan's waypoints from the arc
+        xy = res.waypoints[:, :2]
+        return float(np.max(np.abs(np.hypot(xy[:, 0], xy[:, 1] - radius) - radius)))
+
+    gaps = {}
+    for scale in (1.0, 0.1):
+        cfg = dataclasses.replace(CFG, weights=dataclasses.replace(CFG.weights,
+                                                                   along_scale=scale))
+        res = {b: build_controller(cfg, b).solve(x0, ref, maps) for b in BACKENDS}
+        for r in res.values():
+            check_plan(r, x0)
+            assert r.success
+        gaps[scale] = {b: off_arc(r) for b, r in res.items()}
+        if scale < 1:
+            gap = np.abs(res["osqp"].waypoints[:, :2] - res["casadi"].waypoints[:, :2]).max()
+            assert gap < 0.3
+    for b in BACKENDS:
+        assert gaps[0.1][b] < 0.8 * gaps[1.0][b], gaps  # measured 3.2 against 4.4 m

@@ -43,6 +43,14 @@ from .planner_fixtures import untimed
 from .test_mpc import make_maps, straight_reference
 
 CFG = untimed(MPCConfig())
+SPLIT = replace(CFG, weights=replace(CFG.weights, along_scale=0.3))  # along / across tracking
+
+
+def split_error(err: np.ndarray, yaw_ref: np.ndarray, along_scale: float) -> np.ndarray:
+    """(N,) squared position errors err (N, 2) split at the reference headings (N,)."""
+    t = np.stack([np.cos(yaw_ref), np.sin(yaw_ref)], -1)
+    n = np.stack([-np.sin(yaw_ref), np.cos(yaw_ref)], -1)
+    return along_scale * np.sum(err * t, -1) ** 2 + np.sum(err * n, -1) ** 2
 LIM = VehicleLimits()
 
 
@@ -121,7 +129,7 @@ def plan_cost_reference(pb, states, controls):
     cfg, w, fp = pb.config, pb.config.weights, pb.footprint
     dt, lim = cfg.dt, cfg.limits
     x, ref = states[1:], pb.ref
-    pos_err = np.sum((x[:, :2] - ref[:, :2]) ** 2, axis=1)
+    pos_err = split_error(x[:, :2] - ref[:, :2], ref[:, 2], w.along_scale)
     centers = fp.centers(x).reshape(-1, 2)
     sdf, _ = pb.costmaps.lookup(pb.disc_times, centers)
     offd, _ = pb.costmaps.offroad_lookup(pb.disc_times, centers)
@@ -152,7 +160,7 @@ def shifted_costs_reference(pb, states, shifts, ramp):
     for shift in shifts:
         cand = states.copy()
         cand[:, :2] += (shift * ramp)[:, None] * normal
-        pos_err = np.sum((cand[1:, :2] - pb.ref[:, :2]) ** 2, axis=-1)
+        pos_err = split_error(cand[1:, :2] - pb.ref[:, :2], pb.ref[:, 2], w.along_scale)
         centers = fp.centers(cand[1:]).reshape(-1, 2)
         sdf, _ = pb.costmaps.lookup(pb.disc_times, centers)
         offd, _ = pb.costmaps.offroad_lookup(pb.disc_times, centers)
@@ -204,12 +212,20 @@ def linearise_reference(ctrl, pb, xbar, ubar, trust, q_ref):
     c_lat = sign * l_aff + lim.max_lateral_accel
     pv = ctrl._p_base.copy()
     diag, po = ctrl._p_diag, ctrl._p_off
-    pv[diag[:, IX]] += h3[:, 0, 0]
-    pv[diag[:, IY]] += h3[:, 1, 1]
+    # position tracking: 2 dt w_position M_k (+ 2 w_terminal M_N), M_k = a t t' + n n'
+    t = np.stack([np.cos(pb.ref[:, 2]), np.sin(pb.ref[:, 2])], -1)
+    nrm = np.stack([-np.sin(pb.ref[:, 2]), np.cos(pb.ref[:, 2])], -1)
+    m = w.along_scale * np.einsum("ki,kj->kij", t, t) + np.einsum("ki,kj->kij", nrm, nrm)
+    wk = np.full(n, 2 * dt * w.position)
+    wk[-1] += 2 * w.terminal
+    m = wk[:, None, None] * m
+    pv[diag[:, IX]] += h3[:, 0, 0] + m[:, 0, 0]
+    pv[diag[:, IY]] += h3[:, 1, 1] + m[:, 1, 1]
     pv[diag[:, IYAW]] += h3[:, 2, 2]
     pv[diag[:, IV]] += wl * lv * lv
     pv[diag[:, ISTEER]] += wl * ls * ls
-    pv[po[:, 0]], pv[po[:, 1]], pv[po[:, 2]] = h3[:, 0, 1], h3[:, 0, 2], h3[:, 1, 2]
+    pv[po[:, 0]] = h3[:, 0, 1] + m[:, 0, 1]
+    pv[po[:, 1]], pv[po[:, 2]] = h3[:, 0, 2], h3[:, 1, 2]
     pv[po[:, 3]] = wl * lv * ls
     q = q_ref.copy()
     qx = q[STATE_DIM : (n + 1) * STATE_DIM].reshape(n, STATE_DIM)
@@ -273,9 +289,11 @@ def test_plan_cost_matches_numpy(time_rule, seed, protocol_box):
     rng = np.random.default_rng(seed)
     maps = make_maps([(10, 14, -1, 1), (20, 23, 1, 3)], road=(-0.5, 1.0),
                      time_rule=time_rule)  # fmt: skip
-    cfg = replace(CFG, protocol_box=protocol_box)
+    cfg = replace(SPLIT if seed == 2 else CFG, protocol_box=protocol_box)
     ctrl = build_controller(cfg, "osqp")
-    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
+    ref = straight_reference(8.0)
+    ref[:, 2] += 0.2 * np.sin(np.arange(len(ref)) + seed)  # headings that tilt the split
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), ref, maps)
     u, x = random_plan(rng)
     terms, slack = evaluate_cost(pb, x, u)
     terms_ref, slack_ref = plan_cost_reference(pb, x, u)
@@ -291,10 +309,11 @@ def test_plan_cost_matches_numpy(time_rule, seed, protocol_box):
 def test_osqp_linearisation_matches_numpy(seed, protocol_box):
     rng = np.random.default_rng(seed)
     maps = make_maps([(12, 15, -1.5, 0.5), (9, 13, 2.5, 5.0)], road=(-0.5, 1.0))
-    cfg = replace(CFG, protocol_box=protocol_box)
+    cfg = replace(SPLIT, protocol_box=protocol_box)
     ctrl = build_controller(cfg, "osqp")
-    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=11.0, steer=0.15),
-                      straight_reference(11.0), maps)  # fmt: skip
+    ref = straight_reference(11.0)
+    ref[:, 2] += 0.2 * rng.uniform(-1, 1, len(ref))  # headings that couple x and y
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=11.0, steer=0.15), ref, maps)
     ctrl._bounds_template(pb)
     u, x = random_plan(rng, v0=11.0, steer0=0.12)
     trust, q_ref = (rng.uniform(0.5, 3), rng.uniform(0.1, 0.5)), ctrl._q(pb)
@@ -312,9 +331,11 @@ def test_osqp_linearisation_matches_numpy(seed, protocol_box):
 @pytest.mark.parametrize("time_rule", ["nearest", "union"])
 def test_shifted_costs_match_numpy(time_rule, protocol_box):
     maps = make_maps([(14, 18, -1.0, 1.0)], road=(-4, 4), time_rule=time_rule)
-    cfg = replace(CFG, protocol_box=protocol_box)
+    cfg = replace(SPLIT if protocol_box else CFG, protocol_box=protocol_box)
     ctrl = build_controller(cfg, "osqp")
-    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), straight_reference(8.0), maps)
+    ref = straight_reference(8.0)
+    ref[:, 2] = np.linspace(0.0, 0.3, len(ref))  # a bending heading: the split turns with it
+    pb = make_problem(cfg, ctrl.footprint, VehicleState(v=8.0), ref, maps)
     _, x = random_plan(np.random.default_rng(1))
     shifts = np.array([0.0, -3.0, -1.5, 1.5, 3.0])
     ramp = np.minimum(CFG.dt * np.arange(x.shape[0]) / 1.0, 1.0)

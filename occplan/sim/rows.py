@@ -45,6 +45,7 @@ from occplan.planners import (
     EgoObservation,
     PlannerOutput,
 )
+from occplan.proposals import CandidateConfig
 from occplan.sim.loop import EXPERT, PrivilegedPlanner
 from worldmodel import Forecaster, load_checkpoint
 from worldmodel.checkpoint import resolve_checkpoint
@@ -58,6 +59,19 @@ CLOSED_LOOP_ROAD = RoadConfig(observed=True, margin=1.0)
 """The road the closed-loop MPC keeps the car on: the observed frame's, eroded by 1 m."""
 CLOSED_LOOP_OFFROAD_WEIGHT = 200.0
 """``MPCWeights.offroad`` in closed loop (the open-loop default is the planner YAML's)."""
+CLOSED_LOOP_ALONG_SCALE = 0.2
+"""``MPCWeights.along_scale`` in closed loop: lagging behind the reference along its path
+costs a fifth of leaving its line by as much, so the MPC brakes behind what it meets
+instead of swerving around it to keep up (docs/sim.md)."""
+CLOSED_LOOP_CANDIDATES = CandidateConfig(lateral_offsets=(-1.0, 0.0, 1.0),
+                                         speed_scales=(0.0, 0.4, 0.7, 1.0),
+                                         paths=("learned", "route"), switch_margin=0.05)
+"""The MPC's reference in closed loop (``PlannerConfig.reference: candidates``): the
+learned plan, its other modes, constant velocity, and IDM proposals along the learned
+plan's path (target: the current speed) and along the route (target: the speed limit),
+each behind the first point the cost maps block, all scored on the same cost maps (the
+forecast's, for ``learned+osqp``); a candidate replaces the learned plan when it scores
+0.05 more."""
 
 
 def closed_loop_configs(mpc_config: MPCConfig | None = None
@@ -73,11 +87,13 @@ def closed_loop_configs(mpc_config: MPCConfig | None = None
     defaults, and the README's tables, stay as they were measured."""
     from dataclasses import replace
 
-    pcfg = replace(default_planner_config(), road=CLOSED_LOOP_ROAD)
+    pcfg = replace(default_planner_config(), road=CLOSED_LOOP_ROAD, reference="candidates",
+                   candidates=CLOSED_LOOP_CANDIDATES)
     if mpc_config is None:
         base = default_mpc_config()
         mpc_config = replace(base, weights=replace(base.weights,
-                                                   offroad=CLOSED_LOOP_OFFROAD_WEIGHT))
+                                                   offroad=CLOSED_LOOP_OFFROAD_WEIGHT,
+                                                   along_scale=CLOSED_LOOP_ALONG_SCALE))
     return pcfg, mpc_config
 
 
@@ -95,7 +111,8 @@ class ForecastPlanner(AbstractPlanner):
         plans = self.planner.plan_sources(
             o.history_occ, o.history_disp, o.command, history_command=o.history_command,
             sources=(source,), yaw_change=o.yaw_change, speed_limit=o.speed_limit,
-            controllers=() if self.controller is None else (self.controller,), **kw)
+            controllers=() if self.controller is None else (self.controller,),
+            route_lidar=o.route, **kw)
         key = LEARNED if self.controller is None else self.controller.backend
         return plans[source][key]
 
