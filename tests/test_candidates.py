@@ -109,3 +109,25 @@ def test_a_plan_beyond_the_grid_is_flagged(speed, flagged):
     assert (res.status == STATUS_BEYOND_GRID) is flagged
     sideways = np.stack([np.linspace(-7, -42, 6), np.linspace(1, 6, 6)], -1)
     assert plan_beyond_grid(sideways, extent)  # past the grid's side edge, too
+
+
+def test_route_candidates_change_lanes_past_a_stopped_car_where_the_route_does():
+    # the closed-loop candidate set: the learned plan stops behind a stopped car in the
+    # ego's lane; the route moves one lane (3.5 m) left from 5 m on; its proposal at the
+    # speed limit passes the car and becomes the reference. Without a route it is skipped.
+    from occplan.sim.rows import CLOSED_LOOP_CANDIDATES
+
+    v, limit = 6.0, 10.0
+    disp = np.tile([0.0, 0.5 * v], (5, 1))
+    blocked = maps([(18.0, 22.5, -1.0, 1.0)])
+    s = np.arange(0.0, 80.0, 1.0)
+    u = np.clip((s - 5.0) / 15.0, 0.0, 1.0)
+    route = np.stack([-3.5 * u * u * (3 - 2 * u), s], -1)  # lidar frame: x right, y forward
+    learned = np.stack([np.zeros(6), np.minimum(v * 0.5 * np.arange(1, 7), 12.0)], -1)
+    ref, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, blocked, FP,
+                                 CLOSED_LOOP_CANDIDATES, route_lidar=route, speed_limit=limit)
+    assert name.startswith("route-path") and candidate_family(name) in CANDIDATE_FAMILIES
+    assert ref[-1, 0] < -2.5 and ref[-1, 1] > 15.0  # in the left lane, beside the car
+    _, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, blocked, FP,
+                               CLOSED_LOOP_CANDIDATES, speed_limit=limit)
+    assert not name.startswith("route-path")
