@@ -31,7 +31,7 @@ maps are in the current EGO frame (:func:`lidar_to_rear_axle` converts).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -667,8 +667,15 @@ class CandidateConfig:
     """[1] the learned plan stays the reference unless the best candidate outscores it by
     more than this (scores in [0, 1]): an alternative must be clearly better, not merely
     faster, so the refinement keeps the learned plan wherever it is safe."""
+    offroad_tolerance: float | None = None
+    """[m] disc centres this far off the cost maps' drivable area fail a candidate (None:
+    :class:`ScoreConfig`'s 0.5 m); 0 with the closed loop's eroded road keeps the car's
+    body on the road."""
 
     def __post_init__(self):
+        if self.offroad_tolerance is not None and not self.offroad_tolerance >= 0:
+            raise ConfigError(f"CandidateConfig.offroad_tolerance: expected >= 0 or null, got "
+                              f"{self.offroad_tolerance}")  # fmt: skip
         bad = [p for p in self.paths if p not in CANDIDATE_PATHS]
         if bad:
             raise ConfigError(f"CandidateConfig.paths: {bad} not in {CANDIDATE_PATHS}")
@@ -721,6 +728,8 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
     ``speed_limit`` [m/s] (of speed0 where None); the learned and constant-velocity paths
     keep speed0 as their target. Without a route the ``"route"`` path is skipped."""
     scoring = scoring or ScoreConfig()
+    if cfg.offroad_tolerance is not None:
+        scoring = replace(scoring, offroad_tolerance=cfg.offroad_tolerance)
     plans, names = [np.asarray(learned_lidar, np.float64)], ["learned"]
     if modes_lidar is not None:
         for k, m in enumerate(modes_lidar):

@@ -65,13 +65,16 @@ costs a fifth of leaving its line by as much, so the MPC brakes behind what it m
 instead of swerving around it to keep up (docs/sim.md)."""
 CLOSED_LOOP_CANDIDATES = CandidateConfig(lateral_offsets=(-1.0, 0.0, 1.0),
                                          speed_scales=(0.0, 0.4, 0.7, 1.0),
-                                         paths=("learned", "route"), switch_margin=0.05)
+                                         paths=("learned", "route"), switch_margin=0.2,
+                                         offroad_tolerance=0.0)
 """The MPC's reference in closed loop (``PlannerConfig.reference: candidates``): the
 learned plan, its other modes, constant velocity, and IDM proposals along the learned
 plan's path (target: the current speed) and along the route (target: the speed limit),
 each behind the first point the cost maps block, all scored on the same cost maps (the
 forecast's, for ``learned+osqp``); a candidate replaces the learned plan when it scores
-0.05 more."""
+0.2 more (about half the progress weight: a learned plan that slows for what it sees is
+kept, one that stands behind nothing is replaced), and no candidate's disc centre may
+leave the eroded road (the body stays on it)."""
 
 
 def closed_loop_configs(mpc_config: MPCConfig | None = None
