@@ -325,6 +325,16 @@ def test_closed_loop_rows_keep_the_observed_road_the_open_loop_default_does_not(
     assert rows["learned"].planner.config.road == CLOSED_LOOP_ROAD
     assert not default_planner_config().road.observed
     assert default_mpc_config().weights.offroad != CLOSED_LOOP_OFFROAD_WEIGHT
+    # the route candidates and the split tracking are closed-loop settings too
+    from occplan.sim.rows import CLOSED_LOOP_ALONG_SCALE, CLOSED_LOOP_CANDIDATES
+
+    for name in ("learned+osqp", "oracle-mpc"):
+        assert rows[name].planner.config.reference == "candidates"
+        assert rows[name].planner.config.candidates == CLOSED_LOOP_CANDIDATES
+        assert "route" in CLOSED_LOOP_CANDIDATES.paths
+        assert rows[name].controller.config.weights.along_scale == CLOSED_LOOP_ALONG_SCALE
+    assert default_planner_config().reference == "learned"
+    assert default_mpc_config().weights.along_scale == 1.0
 
 
 def test_replan_obstacles_are_validated():
