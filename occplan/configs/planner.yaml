@@ -93,6 +93,7 @@ mpc:                      # controllers.MPCConfig
     clearance: 20.0       # clearance below radius + clearance_buffer, squared
     offroad: 10.0         # disc centre outside the drivable area [m], squared
     slack: 200.0          # [1/m] L1 weight of the hard-clearance slack
+    along_scale: 1.0      # [1] factor on the along-path part of position tracking (sim: 0.2)
   osqp:                   # SQP on OSQP
     max_iterations: 12    # QP solves at most (the stiff lateral weight needs more than 8)
     trust_position: 3.0   # [m] initial trust radius on x, y
