@@ -1,4 +1,4 @@
-"""L2 at t per command and per scenario kind in the evaluation's rows."""
+"""L2 and box collision at t per command and per scenario kind in the evaluation's rows."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from occplan.data.dataset import WindowDataset
 from occplan.eval.records import SampleRecord
 from occplan.eval.runner import RowScorerSet, baseline_rows
 from occplan.eval.scoring import (
+    BREAKDOWN_COL,
     breakdown_count_key,
     breakdown_key,
     breakdown_markdown,
@@ -41,6 +42,7 @@ def test_groups_are_the_mean_of_their_windows(windows):
     results = score(samples, records, ds.scene_kinds)
     cv = next(r for r in results.rows if r.controller == "cv")
     per_window: dict[str, list[float]] = {}  # independent: one accumulator per window
+    per_window_col: dict[str, list[float]] = {}
     for s in samples:
         acc = PlanningMetricAccumulator()
         if not acc.add_sample(constant_velocity(s), s).scored:
@@ -49,15 +51,20 @@ def test_groups_are_the_mean_of_their_windows(windows):
         for g in (f"command.{COMMAND_NAMES[int(np.argmax(s.command))]}",
                   f"kind.{ds.scene_kinds[s.scene]}"):
             per_window.setdefault(g, []).append(v)
+            per_window_col.setdefault(g, []).append(acc.summary()["plan.col_box_at_t.avg"])
     assert {k for k in cv.metrics if k.endswith(".plan.l2_at_t.avg")} == {
         breakdown_key(g) for g in per_window}
     for g, values in per_window.items():
         assert cv.metrics[breakdown_key(g)] == pytest.approx(np.mean(values), abs=1e-9)
         assert cv.counts[breakdown_count_key(g)] == len(values)
+        col = cv.metrics[breakdown_key(g, family=BREAKDOWN_COL)]
+        assert col == pytest.approx(np.mean(per_window_col[g]), abs=1e-9)
+    assert any(v > 0 for vs in per_window_col.values() for v in vs)  # cv collides somewhere
     n_cmd = sum(v for k, v in cv.counts.items() if k.startswith("breakdown.command."))
     n_kind = sum(v for k, v in cv.counts.items() if k.startswith("breakdown.kind."))
     assert n_cmd == n_kind == cv.counts["plan.num_samples"]
     table = breakdown_markdown(results)
+    assert "L2 at t avg (m) per command" in table and "Col. box at t avg (%) per command" in table
     for g, values in per_window.items():
         assert f"{g.partition('.')[2]} (n={len(values)})" in table
 

@@ -7,11 +7,12 @@ future occupancy warped into the current frame, feasibility, comfort,
 progress), plus the solver outcomes of MPC rows. Scorers of disjoint shards
 merge exactly.
 
-Each row also breaks its L2 at t down by group (:func:`sample_groups`): the window's
-driving command (``command.right`` / ``command.left`` / ``command.straight``, from the
-sample's one-hot command) and, where the info pickle records it (synthetic data), the
-scene's scenario kind (``kind.highway``, ...). The keys are
-``breakdown.<group>.plan.l2_at_t.<horizon>`` [m] with the group's scored windows in
+Each row also breaks its L2 at t and its published box collision at t down by group
+(:func:`sample_groups`): the window's driving command (``command.right`` /
+``command.left`` / ``command.straight``, from the sample's one-hot command) and, where the
+info pickle records it (synthetic data), the scene's scenario kind (``kind.highway``,
+...). The keys are ``breakdown.<group>.plan.l2_at_t.<horizon>`` [m] and
+``breakdown.<group>.plan.col_box_at_t.<horizon>`` [%] with the group's scored windows in
 ``breakdown.<group>.plan.num_samples``; real data has no kind, so only the command groups
 and the row's own (all-window) value exist there.
 """
@@ -50,7 +51,8 @@ hold only the future frames' occupancy there)."""
 BREAKDOWN = "breakdown"
 """Key prefix of the per-group metrics (module docstring)."""
 BREAKDOWN_L2 = "plan.l2_at_t"
-"""The metric family broken down by group."""
+"""The metric families broken down by group: L2 [m] and published box collision [%]."""
+BREAKDOWN_COL = "plan.col_box_at_t"
 
 
 def sample_groups(sample, scene_kinds: dict[str, str]) -> tuple[str, ...]:
@@ -63,9 +65,10 @@ def sample_groups(sample, scene_kinds: dict[str, str]) -> tuple[str, ...]:
     return tuple(groups)
 
 
-def breakdown_key(group: str, horizon: str = AVG) -> str:
-    """Flat key of a group's L2 at t, e.g. ``breakdown.command.left.plan.l2_at_t.avg``."""
-    return f"{BREAKDOWN}.{group}.{BREAKDOWN_L2}.{horizon}"
+def breakdown_key(group: str, horizon: str = AVG, family: str = BREAKDOWN_L2) -> str:
+    """Flat key of a group's L2 at t (``family`` :data:`BREAKDOWN_COL`: box collision at
+    t), e.g. ``breakdown.command.left.plan.l2_at_t.avg``."""
+    return f"{BREAKDOWN}.{group}.{family}.{horizon}"
 
 
 def breakdown_count_key(group: str) -> str:
@@ -77,6 +80,7 @@ class RowScorer:
     def __init__(self, name: str):
         self.name = name
         self.group_l2: dict[str, np.ndarray] = {}  # group -> (6,) summed L2 [m] per step
+        self.group_col: dict[str, np.ndarray] = {}  # group -> (6,) colliding windows per step
         self.group_count: dict[str, int] = {}  # group -> scored windows
         self.planning = PlanningMetricAccumulator()
         self.quality = QualityAccumulator()
@@ -110,6 +114,8 @@ class RowScorer:
             for g in groups:
                 l2 = np.asarray(published.l2, dtype=np.float64)
                 self.group_l2[g] = self.group_l2.get(g, 0.0) + l2
+                self.group_col[g] = self.group_col.get(g, 0.0) + np.asarray(
+                    published.collision, dtype=np.float64)
                 self.group_count[g] = self.group_count.get(g, 0) + 1
         quality = self.quality.add_sample(row.traj_lidar, sample, gt_maps,
                                           heading_ego=row.heading_ego)
@@ -142,6 +148,8 @@ class RowScorer:
         for g, total in sorted(self.group_l2.items()):
             per_step = at_t(total / self.group_count[g])
             out |= {breakdown_key(g, h): per_step[h] for h in HORIZON_KEYS}
+            col = at_t(100.0 * self.group_col[g] / self.group_count[g])
+            out |= {breakdown_key(g, h, BREAKDOWN_COL): col[h] for h in HORIZON_KEYS}
         return out
 
     def counts(self) -> dict[str, int]:
@@ -166,6 +174,7 @@ def merge_scorers(a: RowScorer, b: RowScorer) -> RowScorer:
         a.references[family] = a.references.get(family, 0) + n
     for g, total in b.group_l2.items():
         a.group_l2[g] = a.group_l2.get(g, 0.0) + total
+        a.group_col[g] = a.group_col.get(g, 0.0) + b.group_col[g]
         a.group_count[g] = a.group_count.get(g, 0) + b.group_count[g]
     return a
 
@@ -201,7 +210,8 @@ def summarize(scorers, settings=None, metadata: dict | None = None) -> EvalResul
 
 def table_markdown(results: EvalResults, families=None) -> str:
     """table.md: the metric table (``families`` as in ``EvalResults.to_markdown``), then
-    the paired changes against the learned plan, then L2 at t avg per command and kind."""
+    the paired changes against the learned plan, then L2 and box collision at t avg per
+    command and kind."""
     paired = paired_markdown(results.metadata.get("paired_vs_learned") or {})
     won = reference_markdown(results.metadata.get("reference_candidates") or {})
     breakdown = breakdown_markdown(results)
@@ -237,8 +247,9 @@ def breakdown_groups(results: EvalResults) -> list[str]:
 
 
 def breakdown_markdown(results: EvalResults, digits: int = 2) -> str:
-    """L2 at t avg (m) of every row per command and scenario kind (windows per group in
-    the header); empty when no row has a breakdown."""
+    """L2 at t avg (m), then published box collision at t avg (%), of every row per
+    command and scenario kind (windows per group in the header); empty when no row has a
+    breakdown."""
     groups = breakdown_groups(results)
     if not groups:
         return ""
@@ -249,10 +260,14 @@ def breakdown_markdown(results: EvalResults, digits: int = 2) -> str:
 
     header = ["Controller", "Occupancy", "all"] + [
         f"{g.partition('.')[2]} (n={count(g)})" for g in groups]
-    body = [[r.controller, r.occupancy_source,
-             format_cell(r.metrics.get(f"{BREAKDOWN_L2}.{AVG}"), digits)]
-            + [format_cell(r.metrics.get(breakdown_key(g)), digits) for g in groups]
-            for r in results.rows]  # fmt: skip
-    title = ("L2 at t avg (m) per command (the window's driving command) and per scenario "
-             "kind (synthetic data):\n\n")
-    return title + markdown_table(header, body, labels=2)
+    tables = []
+    for family, what in ((BREAKDOWN_L2, "L2 at t avg (m)"),
+                         (BREAKDOWN_COL, "Col. box at t avg (%)")):  # fmt: skip
+        body = [[r.controller, r.occupancy_source,
+                 format_cell(r.metrics.get(f"{family}.{AVG}"), digits)]
+                + [format_cell(r.metrics.get(breakdown_key(g, AVG, family)), digits)
+                   for g in groups]
+                for r in results.rows]  # fmt: skip
+        tables.append(f"{what} per command (the window's driving command) and per scenario "
+                      f"kind (synthetic data):\n\n" + markdown_table(header, body, labels=2))
+    return "\n\n".join(tables)
