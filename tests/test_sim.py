@@ -257,20 +257,18 @@ def test_learned_rows_drive(tmp_path):
         assert planner.control_dt == pytest.approx(0.1)
         assert planner.last.occupancy == "gt" and planner.last.mpc is not None
         assert np.all(np.isfinite(trace.ego))
-    _check_replan_obstacles(trace, tmp_path)
+    _check_replan_obstacles(trace, planner.planner.config.costmap_for("gt"), tmp_path)
 
 
-def _check_replan_obstacles(trace, tmp_path):
+def _check_replan_obstacles(trace, maps, tmp_path):
     """The MPC row's cost-map obstacles are recorded per replan in its planning frame
     (every road user on the observed grid stands on a cell the observed map marks), survive
     the record, and the GIF draws them (opaque exactly where a map marks a cell)."""
-    from occplan.planner import default_planner_config
     from occplan.sim.frames import to_frame, world_ego
     from occplan.sim.records import write_record
     from occplan.viz.sim_gif import obstacle_image, render_episode_gif
 
     obs = trace.obstacles
-    maps = default_planner_config().costmap_for("gt")  # the oracle's: 120 m ahead
     shape, (i0, i1, j0, j1) = maps.shape, maps.observed_cells()  # observed: +-40 m
     assert obs is not None and obs.first.shape == (1, *shape) and len(obs.times) == 7
     cells = (to_frame(world_ego(*obs.pose[0]), trace.agents[0, trace.agent_valid[0], :2])
@@ -335,6 +333,13 @@ def test_closed_loop_rows_keep_the_observed_road_the_open_loop_default_does_not(
         assert rows[name].controller.config.weights.along_scale == CLOSED_LOOP_ALONG_SCALE
     assert default_planner_config().reference == "learned"
     assert default_mpc_config().weights.along_scale == 1.0
+    # the gt source's open-loop settings (120 m maps, the protocol box's left row) answer
+    # the published metric's raster; the closed-loop oracle plans without them
+    oracle = rows["oracle-mpc"].planner.config
+    assert oracle.gt_x_range is None and oracle.gt_protocol_margin is None
+    assert oracle.costmap_for("gt") == oracle.costmap
+    assert default_planner_config().gt_x_range is not None
+    assert default_planner_config().gt_protocol_margin is not None
 
 
 def test_replan_obstacles_are_validated():

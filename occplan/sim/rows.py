@@ -80,8 +80,14 @@ leave the eroded road (the body stays on it)."""
 def closed_loop_configs(mpc_config: MPCConfig | None = None
                         ) -> tuple[PlannerConfig, MPCConfig]:  # fmt: skip
     """(PlannerConfig, MPCConfig) of the closed-loop MPC rows: the shipped defaults with
-    :data:`CLOSED_LOOP_ROAD` and, unless ``mpc_config`` is given, the off-road weight
-    :data:`CLOSED_LOOP_OFFROAD_WEIGHT`.
+    :data:`CLOSED_LOOP_ROAD`, the candidate reference :data:`CLOSED_LOOP_CANDIDATES`, the
+    gt source's open-loop settings off (its 120 m maps and the protocol box's left row) and,
+    unless ``mpc_config`` is given, :data:`CLOSED_LOOP_OFFROAD_WEIGHT` and
+    :data:`CLOSED_LOOP_ALONG_SCALE`.
+
+    The protocol box's left row answers the published open-loop metric's raster, which the
+    closed-loop scores do not use; the oracle row's 120 m maps are not measured in closed
+    loop, so it plans on the +-40 m maps its measured table was made with.
 
     Why only here: driven, the car must stay on its road for seconds, and with the
     open-loop road term the MPC rows left it in most episodes (docs/sim.md, "Leaving the
@@ -91,7 +97,7 @@ def closed_loop_configs(mpc_config: MPCConfig | None = None
     from dataclasses import replace
 
     pcfg = replace(default_planner_config(), road=CLOSED_LOOP_ROAD, reference="candidates",
-                   candidates=CLOSED_LOOP_CANDIDATES)
+                   candidates=CLOSED_LOOP_CANDIDATES, gt_x_range=None, gt_protocol_margin=None)
     if mpc_config is None:
         base = default_mpc_config()
         mpc_config = replace(base, weights=replace(base.weights,
