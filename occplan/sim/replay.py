@@ -182,21 +182,22 @@ class LogReplayWorld(World):
             self.types[t] = self.agents[k0].lidarseg_type[j0]
         self.classes = np.array([NAME_TO_CLASS.get(nm, 0) for nm in self.names], dtype=np.uint8)
 
+    def _boxes_ego_frame(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame k's annotated boxes in its ego frame: centres (N, 2) [m], yaws (N,) [rad]."""
+        l2e = self.lidar2ego[k]
+        xy = self.agents[k].boxes[:, :2] @ l2e[:2, :2].T + l2e[:2, 3]
+        return xy, self.agents[k].yaw_lidar + math.atan2(l2e[1, 0], l2e[0, 0])
+
     def _static_frame(self, k: int) -> np.ndarray:
         """Frame k's logged semantics with the annotated agents' voxels removed (ego frame)."""
         if self._static[k] is None:
             sem = load_labels(labels_path(self.data_root, self.name,
                                           self.frames[k]["token"])).semantics.copy()
-            a = self.agents[k]
-            l2e = self.lidar2ego[k]
-            xy = a.boxes[:, :2] @ l2e[:2, :2].T + l2e[:2, 3]
-            yaw = a.yaw_lidar + math.atan2(l2e[1, 0], l2e[0, 0])
+            xy, yaw = self._boxes_ego_frame(k)
             ex, ey = np.meshgrid(self.cx, self.cy, indexing="ij")
-            for (bx, by), byaw, (w, ln) in zip(xy, yaw, a.boxes[:, 3:5], strict=True):
-                c, s = math.cos(byaw), math.sin(byaw)
-                u, v = c * (ex - bx) + s * (ey - by), -s * (ex - bx) + c * (ey - by)
-                inside = (np.abs(u) <= ln / 2 + REMOVE_MARGIN) & (np.abs(v) <= w / 2
-                                                                  + REMOVE_MARGIN)
+            for (bx, by), byaw, (w, ln) in zip(xy, yaw, self.agents[k].boxes[:, 3:5],
+                                               strict=True):  # fmt: skip
+                inside = _in_box(ex, ey, bx, by, byaw, ln, w, margin=REMOVE_MARGIN)
                 sem[inside, OBJECT_BOTTOM:] = FREE
             self._static[k] = sem
         return self._static[k]
@@ -316,9 +317,7 @@ class LogReplayWorld(World):
             sem = load_labels(labels_path(self.data_root, self.name, frame["token"])).semantics
             road = (sem == DRIVEABLE_SURFACE).any(axis=2)
             a = self.agents[k]
-            l2e = self.lidar2ego[k]
-            xy = a.boxes[:, :2] @ l2e[:2, :2].T + l2e[:2, 3]
-            yaw = a.yaw_lidar + math.atan2(l2e[1, 0], l2e[0, 0])
+            xy, yaw = self._boxes_ego_frame(k)
             for n in np.flatnonzero(np.isin(a.names, ROAD_VEHICLES)):
                 road |= _in_box(ex, ey, *xy[n], yaw[n], a.boxes[n, 4], a.boxes[n, 3])
             T = invert_se3(np.asarray(self.T_ego[k]))
@@ -354,11 +353,12 @@ class LogReplayWorld(World):
 
 
 def _in_box(px: np.ndarray, py: np.ndarray, bx: float, by: float, yaw: float,
-            length: float, width: float) -> np.ndarray:  # fmt: skip
-    """Whether the points (px, py) lie in the box of centre (bx, by), heading ``yaw``."""
+            length: float, width: float, margin: float = 0.0) -> np.ndarray:  # fmt: skip
+    """Whether the points (px, py) lie in the box of centre (bx, by), heading ``yaw``,
+    grown by ``margin`` [m] on every side."""
     c, s = math.cos(yaw), math.sin(yaw)
     u, v = c * (px - bx) + s * (py - by), -s * (px - bx) + c * (py - by)
-    return (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2)
+    return (np.abs(u) <= length / 2 + margin) & (np.abs(v) <= width / 2 + margin)
 
 
 def _se3(ego: np.ndarray) -> np.ndarray:
