@@ -7,7 +7,9 @@ folder that holds something else must never be overwritten by accident.
 
 :func:`fingerprint` is cheap and stable: SHA-256 of the info pickle's bytes, a
 digest of the labels files it names (scene, token, file size: a stat per file,
-not a read), SHA-256 of the checkpoint file, and the settings. It is written to
+not a read), SHA-256 of the checkpoint file, the settings, and the resolved
+configurations the run plans with (planner, MPC, simulator: their defaults live in code
+and YAML, so equal command-line settings do not imply equal plans). It is written to
 ``FINGERPRINT_FILE`` in the output folder; :func:`guard_output_dir` compares it
 on every later run and refuses a difference with one line naming what differs.
 """
@@ -61,11 +63,15 @@ def labels_digest(data_root: str | os.PathLike, infos: dict[str, list[dict]]) ->
 
 def fingerprint(settings: dict[str, Any], infos_path: str | os.PathLike | None = None,
                 data_root: str | os.PathLike | None = None,
-                checkpoints: Iterable[str | os.PathLike] = ()) -> dict[str, Any]:
+                checkpoints: Iterable[str | os.PathLike] = (),
+                configs: dict[str, Any] | None = None) -> dict[str, Any]:
     """The fingerprint dict of an output: ``settings`` (JSON-able), and where given the info
-    pickle's SHA-256, the labels digest of ``data_root`` and each checkpoint's SHA-256."""
+    pickle's SHA-256, the labels digest of ``data_root``, each checkpoint's SHA-256 and
+    ``configs`` (the resolved configurations, JSON-able: ``occplan.config.to_dict``)."""
     out: dict[str, Any] = {"version": FINGERPRINT_VERSION,
                            "settings": json.loads(json.dumps(settings, default=str))}
+    if configs is not None:
+        out["configs"] = json.loads(json.dumps(configs, default=str))
     if infos_path is not None:
         from occplan.data.formats import load_infos
 
@@ -91,7 +97,8 @@ def differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
 
 
 _WHAT = {"infos_sha256": "the info pickle", "labels_digest": "the labels files",
-         "checkpoint_sha256": "the checkpoint"}
+         "checkpoint_sha256": "the checkpoint",
+         "configs": "the planner / MPC / simulator configuration"}
 
 
 def guard_output_dir(path: str | os.PathLike, current: dict[str, Any], kind: str,

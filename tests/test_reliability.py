@@ -3,6 +3,7 @@ gets one line. One test (or a few) per case of the issue, on tiny data."""
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import os
@@ -165,6 +166,21 @@ def test_resume_with_other_data_or_checkpoint_is_refused(eval_inputs):
     guard_results_dir(settings, out, force=True)  # --force starts afresh
     write_micro_checkpoint(settings.checkpoint, seed=1)  # another checkpoint, same path
     with pytest.raises(DataError, match="the checkpoint differ"):
+        guard_results_dir(settings, out)
+
+
+def test_resume_with_other_resolved_configs_is_refused(eval_inputs, monkeypatch):
+    """The same settings with another default MPC config (code or YAML changed) must not
+    resume: the fingerprint holds the resolved planner and MPC configs."""
+    import occplan.eval.runner as runner
+
+    settings, tmp = eval_inputs
+    out = tmp / "out"
+    guard_results_dir(settings, out)
+    base = runner.default_mpc_config()
+    other = dataclasses.replace(base, safety_margin=base.safety_margin + 0.05)
+    monkeypatch.setattr(runner, "default_mpc_config", lambda: other)
+    with pytest.raises(DataError, match="planner / MPC / simulator configuration differ"):
         guard_results_dir(settings, out)
 
 

@@ -235,6 +235,32 @@ def test_other_settings_are_refused(full_run):
                 progress=False)  # fmt: skip
 
 
+def test_a_folder_of_other_planner_configs_or_checkpoint_is_refused(tmp_path, monkeypatch):
+    """Equal command-line settings are not enough to resume: records made with other
+    closed-loop configs (a changed code default) or another checkpoint file at the same
+    path are refused; rows without the world model do not hash the checkpoint."""
+    import occplan.sim.rows as rows
+    from occplan.errors import DataError
+    from occplan.sim.runner import _guard
+
+    ckpt = write_micro_checkpoint(tmp_path / "micro.safetensors", seed=0)
+    settings = SimSettings(scenes=1, duration=1.0, rows=("expert", "learned+osqp"),
+                           checkpoint=str(ckpt))  # fmt: skip
+    out = tmp_path / "out"
+    _guard(settings, out, force=False)
+    _guard(settings, out, force=False)  # the same: resumes
+    monkeypatch.setattr(rows, "CLOSED_LOOP_ALONG_SCALE", 0.3)
+    with pytest.raises(DataError, match="planner / MPC / simulator configuration differ"):
+        _guard(settings, out, force=False)
+    monkeypatch.undo()
+    write_micro_checkpoint(ckpt, seed=1)  # another checkpoint at the same path
+    with pytest.raises(DataError, match="the checkpoint differ"):
+        _guard(settings, out, force=False)
+    plain = SimSettings(scenes=1, duration=1.0, rows=("expert", "cv"),
+                        checkpoint=str(tmp_path / "absent.safetensors"))  # fmt: skip
+    _guard(plain, tmp_path / "plain", force=False)  # no world-model row: no checkpoint read
+
+
 def test_record_round_trip(full_run):
     name = json.loads((full_run / "per_episode.jsonl").read_text().splitlines()[1])["episode"]
     trace = load_trace(full_run, name, "cv")

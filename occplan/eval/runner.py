@@ -421,11 +421,15 @@ RESULTS_FILES = ("records", "per_sample.jsonl", "metrics.json", "table.md", "set
 def guard_results_dir(settings: EvalSettings, results_dir: Path, force: bool = False) -> None:
     """Refuse a results folder that holds anything but this evaluation: its fingerprint
     (settings but ``max_samples``, SHA-256 of the info pickle, the labels digest, SHA-256 of
-    the checkpoint; :mod:`occplan.fingerprint`) must match ``fingerprint.json`` there."""
+    the checkpoint, the resolved planner and MPC configs of :func:`configs_of`, which the
+    settings' overrides alone do not fix; :mod:`occplan.fingerprint`) must match
+    ``fingerprint.json`` there."""
+    pcfg, mcfg = configs_of(settings)
     current = dataclasses.asdict(settings)
     current.pop("max_samples")  # resuming with more samples is fine
     fp = fingerprint(current, settings.infos, settings.data_root,
-                     [resolve_checkpoint(settings.checkpoint)])
+                     [resolve_checkpoint(settings.checkpoint)],
+                     configs={"planner": to_dict(pcfg), "mpc": to_dict(mcfg)})
     guard_output_dir(results_dir, fp, "results folder", RESULTS_FILES, force)
     _check_settings_file(results_dir, settings)
 

@@ -19,6 +19,7 @@ under the car). Users drop their own planner in as an ``AbstractPlanner``
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import importlib.util
 from pathlib import Path
@@ -194,6 +195,25 @@ def build_rows(names: tuple[str, ...], checkpoint: str | Path = "occworld-tiny-s
             out[n] = OracleMPCPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl)
         else:
             out[n] = _rule_planner(n)
+    return out
+
+
+def row_configs(names: tuple[str, ...]) -> dict[str, dict]:
+    """The configuration the rows ``names`` drive with, as plain dicts: the closed-loop
+    planner and MPC (:func:`closed_loop_configs`) where a world-model row runs, and each
+    rule-based row's own config dataclasses. The sim fingerprint holds it, so that a
+    folder resumes only records made by the same planners."""
+    from occplan.config import to_dict
+
+    out: dict[str, dict] = {}
+    if any(n in LEARNED_ROWS for n in names):
+        pcfg, mcfg = closed_loop_configs()
+        out["planner"], out["mpc"] = to_dict(pcfg), to_dict(mcfg)
+    for n in names:
+        if n in RULE_ROWS and rule_planners_available():
+            planner = _rule_planner(n)
+            out[n] = {k: to_dict(v) for k, v in vars(planner).items()
+                      if dataclasses.is_dataclass(v)}  # fmt: skip
     return out
 
 

@@ -5,12 +5,12 @@ Episodes are the reactive synthetic scenes ``0 .. scenes-1`` of (``seed``, ``spl
 draw them for the episode's length, or, with ``data``, the first ``scenes`` scenes (by
 name) of a real-format dataset in log replay (:mod:`occplan.sim.replay`). Each
 (episode, row) is one record (:mod:`occplan.sim.records`); a rerun with the same
-settings resumes (skips the finished records), other settings are refused
-(``fingerprint.json``) unless ``force``. With ``workers`` K > 1, episode i goes to
-worker i mod K; under ``torchrun`` (WORLD_SIZE > 1 in the environment) to rank i mod
-WORLD_SIZE, rank 0 checking the folder first and assembling last. Every record depends
-only on its episode and row, so the records, and what is assembled from them, equal a
-single process's.
+settings, planner configurations and checkpoint resumes (skips the finished records);
+anything else is refused (``fingerprint.json``, :func:`sim_fingerprint`) unless
+``force``. With ``workers`` K > 1, episode i goes to worker i mod K; under ``torchrun``
+(WORLD_SIZE > 1 in the environment) to rank i mod WORLD_SIZE, rank 0 checking the folder
+first and assembling last. Every record depends only on its episode and row, so the
+records, and what is assembled from them, equal a single process's.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from occplan.metrics.closed_loop import EpisodeScores, write_results
 from occplan.metrics.paired import REFERENCE_ROW
 from occplan.sim.loop import SimConfig, run_episode
 from occplan.sim.records import facts_table, read_facts, write_record
-from occplan.sim.rows import DEFAULT_ROWS, ROWS, build_rows
+from occplan.sim.rows import DEFAULT_ROWS, LEARNED_ROWS, ROWS, build_rows, row_configs
 from occplan.sim.synthetic import ReactiveSynthWorld
 
 OWNED = ("records", "per_episode.jsonl", "table.md", "metrics.json", "facts.md")
@@ -160,13 +160,28 @@ def run_sim(settings: SimSettings, out: str | Path, workers: int = 1, force: boo
     return assemble(settings, out)
 
 
-def _guard(settings: SimSettings, out: Path, force: bool) -> None:
-    """Refuse (or with ``force`` clear) a folder holding a run of other settings."""
+def sim_fingerprint(settings: SimSettings) -> dict:
+    """What a sim folder's records were made of: the settings, the simulator's and the
+    rows' resolved configurations (:func:`occplan.sim.rows.row_configs`), the checkpoint's
+    SHA-256 where a world-model row runs, and in log replay the dataset's digests."""
+    from occplan.config import to_dict
+    from worldmodel.checkpoint import resolve_checkpoint
+
     log = settings.data is not None
-    current = fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"},
-                          infos_path=_infos_path(settings) if log else None,
-                          data_root=settings.data if log else None)  # fmt: skip
-    guard_output_dir(out, current, "sim results folder", OWNED, force=force)
+    learned = any(r in LEARNED_ROWS for r in settings.rows)
+    configs = {"sim": to_dict(SimConfig(duration=settings.duration)),
+               **row_configs(settings.rows)}  # fmt: skip
+    return fingerprint({**dataclasses.asdict(settings), "kind": "occplan-sim"},
+                       infos_path=_infos_path(settings) if log else None,
+                       data_root=settings.data if log else None,
+                       checkpoints=[resolve_checkpoint(settings.checkpoint)] if learned else (),
+                       configs=configs)  # fmt: skip
+
+
+def _guard(settings: SimSettings, out: Path, force: bool) -> None:
+    """Refuse (or with ``force`` clear) a folder holding a run of other settings, planner
+    configurations or checkpoint (:func:`sim_fingerprint`)."""
+    guard_output_dir(out, sim_fingerprint(settings), "sim results folder", OWNED, force=force)
 
 
 def _run_distributed(settings: SimSettings, out: Path, force: bool,
