@@ -10,6 +10,9 @@
 # command; the displacement term is a pseudo-Huber of the L2 (smooth at zero error) and
 # weighs 1.0 instead of 0.1, so the ego head's residual on the constant-acceleration prior
 # learns corrections that depend on the scene (the plain norm kept it at the prior).
+# The windows are drawn command-balanced (command_shares: right 25 %, left 25 %, straight
+# 50 % of each epoch by the current frame's command; the split holds 5 % / 8 % / 87 %), so
+# the right and left modes see turning windows often enough in 300 steps.
 # Exact commands and measured numbers: MODEL_CARD.md.
 seed: 1
 tokenizer:
@@ -40,11 +43,12 @@ worldmodel:
   disp_all_modes: false       # each mode learns from its command's windows only
   disp_smooth: 0.5            # [m] pseudo-Huber: the plain norm's unit gradient at ~0 error kept the head at its prior
   max_train_scenes: 0         # every scene of the split
+  command_shares: [0.25, 0.25, 0.5]  # right, left, straight share of each epoch's windows
   loop:
-    max_steps: 100
+    max_steps: 300
     batch_size: 1
     log_every: 5
-    checkpoint_every: 10
+    checkpoint_every: 20
     keep_checkpoints: 2
     val_every: 0
     max_val_samples: 11       # val windows spread evenly over the split (CPU time)

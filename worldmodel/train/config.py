@@ -17,6 +17,7 @@ from typing import Literal
 
 from occplan.config import from_dict, load_yaml
 from occplan.errors import ConfigError
+from worldmodel.config import NUM_COMMANDS
 
 AmpMode = Literal["auto", "off", "bf16", "fp16"]
 
@@ -121,11 +122,22 @@ class WorldModelStageConfig:
     # norm): smooth at zero error, so a residual ego head learns corrections (losses.py)
     disp_smooth: float = 0.0
     max_train_scenes: int = 0  # train on the first N scenes of the split only (0 = all)
+    # Shares [right, left, straight] of each epoch's training windows by the command of the
+    # window's current frame (index num_history - 1, the command the planner passes):
+    # turning windows are a few percent of a split, so a mode trained on its command's
+    # windows only sees few of them; () = the split's own mix (uniform over windows)
+    command_shares: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("code_weight", "disp_weight", "disp_smooth", "max_train_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        shares = self.command_shares
+        if shares and (len(shares) != NUM_COMMANDS or any(s < 0 for s in shares)
+                       or abs(sum(shares) - 1.0) > 1e-6):
+            raise ValueError(f"command_shares must be {NUM_COMMANDS} numbers >= 0 [right, left, "
+                             f"straight] that sum to 1 (or [] for the split's own mix), "
+                             f"got {list(shares)}")
 
 
 @dataclass(frozen=True)

@@ -151,3 +151,57 @@ class ResumableDistributedSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return self.per_rank - self.start
+
+
+def share_counts(shares: tuple[float, ...], total: int) -> list[int]:
+    """Split ``total`` draws over classes by ``shares`` (largest remainder, ties to the
+    lower class index), so the counts sum to ``total`` exactly."""
+    raw = [s * total for s in shares]
+    counts = [int(r) for r in raw]
+    by_remainder = sorted(range(len(raw)), key=lambda c: (-(raw[c] - counts[c]), c))
+    for c in by_remainder[: total - sum(counts)]:
+        counts[c] += 1
+    return counts
+
+
+class ClassBalancedSampler(ResumableDistributedSampler):
+    """:class:`ResumableDistributedSampler` whose epoch draws each class a set share.
+
+    Sample ``i`` belongs to class ``labels[i]``. An epoch still holds ``len(labels)``
+    draws; class ``c`` gets ``shares[c]`` of them (:func:`share_counts`). A class's draws
+    walk through a permutation of its samples, permuted anew each time it is used up, so
+    a rare class is repeated and a common one subsampled, and within an epoch no sample is
+    drawn more than once more often than another of its class. The epoch's draws are then shuffled, padded and dealt to
+    the ranks exactly as the uniform sampler's (same generator seeding per epoch), so
+    ``set_epoch(e, start=k)`` resumes mid-epoch and the shards are disjoint.
+    """
+
+    def __init__(self, labels: list[int], shares: tuple[float, ...], rank: int,
+                 world_size: int, seed: int) -> None:
+        super().__init__(len(labels), rank, world_size, seed, shuffle=True)
+        if any(s < 0 for s in shares) or abs(sum(shares) - 1.0) > 1e-6:
+            raise ValueError(f"ClassBalancedSampler: shares {shares} must be >= 0 and sum to 1")
+        members: list[list[int]] = [[] for _ in shares]
+        for i, c in enumerate(labels):
+            if not 0 <= c < len(shares):
+                raise ValueError(f"ClassBalancedSampler: label {c} of sample {i} is not in "
+                                 f"0 .. {len(shares) - 1}")
+            members[c].append(i)
+        empty = [c for c, s in enumerate(shares) if s > 0 and not members[c]]
+        if empty:
+            raise ValueError(f"ClassBalancedSampler: classes {empty} have a share but no sample")
+        self.members = members
+        self.counts = share_counts(tuple(shares), self.num_samples)
+
+    def indices(self) -> list[int]:
+        gen = torch.Generator().manual_seed(self.seed + self.epoch)
+        draws: list[int] = []
+        for members, count in zip(self.members, self.counts, strict=True):
+            while count > 0:
+                perm = torch.randperm(len(members), generator=gen)[:count].tolist()
+                draws.extend(members[j] for j in perm)
+                count -= len(perm)
+        order = [draws[j] for j in torch.randperm(len(draws), generator=gen).tolist()]
+        total = self.per_rank * self.world_size
+        order = (order * (-(-total // len(order))))[:total]
+        return order[self.rank::self.world_size]

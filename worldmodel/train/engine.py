@@ -236,6 +236,10 @@ class Engine:
         show_progress: draw a tqdm bar on rank 0.
         fingerprint: identities of the inputs (e.g. data and frozen-tokenizer hashes),
             stored in every checkpoint; a resume with different inputs is refused.
+        sampler: ``sampler(num_samples, rank, world_size, seed)`` builds the training
+            order (a :class:`ResumableDistributedSampler` or a subclass, which
+            ``set_epoch(e, start=k)`` positions for an exact resume); default the
+            uniform one.
     """
 
     def __init__(
@@ -249,8 +253,10 @@ class Engine:
         collate_fn: Callable[[list[Any]], Any] | None = None,
         show_progress: bool = True,
         fingerprint: dict[str, str] | None = None,
+        sampler: Callable[[int, int, int, int], ResumableDistributedSampler] | None = None,
     ) -> None:
         self.loop = loop
+        self.make_sampler = sampler or ResumableDistributedSampler
         self.fingerprint = dict(fingerprint or {})
         self.run_dir = Path(run_dir)
         self.ctx = ctx
@@ -377,9 +383,7 @@ class Engine:
 
     def _batches(self, dataset: Dataset) -> Iterable[Any]:
         """Batches from the current (epoch, position) on, forever, advancing epochs."""
-        sampler = ResumableDistributedSampler(
-            len(dataset), self.ctx.rank, self.ctx.world_size, self.seed
-        )
+        sampler = self.make_sampler(len(dataset), self.ctx.rank, self.ctx.world_size, self.seed)
         while True:
             sampler.set_epoch(self.epoch, start=self.epoch_pos * self.loop.batch_size)
             loader = DataLoader(

@@ -22,10 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from occplan.atomic import atomic_write_text
 from occplan.config import to_dict
+from occplan.constants import COMMAND_NAMES
 from occplan.data.formats import load_infos
 from occplan.errors import CheckpointError, ConfigError, DataError
 from occplan.fingerprint import claim_dir, fingerprint, record_fingerprint
@@ -35,7 +37,12 @@ from worldmodel.checkpoint import load_checkpoint, save_checkpoint
 from worldmodel.config import OccWorldConfig, load_occworld_config
 from worldmodel.model import build_occworld, count_parameters
 from worldmodel.train.config import TrainConfig, load_train_config
-from worldmodel.train.distributed import DistContext, init_distributed, shutdown_distributed
+from worldmodel.train.distributed import (
+    ClassBalancedSampler,
+    DistContext,
+    init_distributed,
+    shutdown_distributed,
+)
 from worldmodel.train.engine import CHECKPOINT_DIR, METRICS_FILE, Engine, seed_everything
 from worldmodel.train.frames import FrameDataset, check_frames_match, list_frames
 from worldmodel.train.losses import enet_class_weights
@@ -47,6 +54,7 @@ from worldmodel.train.tokenizer_stage import (
     evaluate_tokenizer,
 )
 from worldmodel.train.worldmodel_stage import (
+    Window,
     WindowOcc,
     WindowTokens,
     WorldModelObjective,
@@ -221,6 +229,10 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
                   if f.scene in infos]
         keys = [f.key for f in frames]
         windows = build_windows(infos, args.data_root, n_hist, n_fut, stage.protocol)
+        labels = window_commands(windows, n_hist)
+        sampler = None
+        if stage.command_shares:
+            sampler = command_balanced_sampler(labels, stage.command_shares)
         t_cache = time.perf_counter()
         data_sha = data_fingerprint(args.infos, [f.path for f in frames], keys)
         if ctx.is_main:
@@ -237,9 +249,11 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
             val_set = WindowOcc(build_windows(load_infos(args.val_infos), val_root, n_hist,
                                               n_fut, stage.protocol))
         objective = WorldModelObjective(model, stage)
+        inputs = {"data_sha256": data_sha, "tokenizer_sha256": cache.tokenizer_sha256}
+        if stage.command_shares:
+            inputs["command_shares"] = json.dumps(list(stage.command_shares))
         engine = Engine(objective, stage.loop, out, ctx, seed, "worldmodel",
-                        show_progress=args.progress, fingerprint={
-                            "data_sha256": data_sha, "tokenizer_sha256": cache.tokenizer_sha256})
+                        show_progress=args.progress, fingerprint=inputs, sampler=sampler)
 
         def validate(step: int) -> dict[str, float]:
             return evaluate_worldmodel(model, val_set, ctx, stage.loop.max_val_samples,
@@ -251,6 +265,9 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
         info = {"stage": "worldmodel", "steps": engine.step, "wall_s": wall,
                 "max_steps": stage.loop.max_steps,
                 "train_windows": len(train_set), "train_scenes": len(infos),
+                "train_window_commands": dict(zip(COMMAND_NAMES, np.bincount(
+                    labels, minlength=len(COMMAND_NAMES)).tolist(), strict=True)),
+                "command_shares": list(stage.command_shares),
                 "train_frames": len(frames), "token_cache_rebuilt": rebuilt,
                 "token_cache_s": cache_s, "val": metrics,
                 "tokenizer_stage": {k: stage1.get(k) for k in (
@@ -270,6 +287,32 @@ def train_worldmodel(args: RunArgs) -> dict[str, float]:
 RUN_OWNED = (CHECKPOINT_DIR, METRICS_FILE, RUN_FILE, TOKENIZER_FILE, WORLDMODEL_FILE,
              TOKEN_CACHE_FILE, "tensorboard")
 """What a training run writes into its run directory (``--force`` deletes these only)."""
+
+
+def window_commands(windows: list[Window], num_history: int) -> list[int]:
+    """Command index (0 right, 1 left, 2 straight) of each window's current frame
+    (index ``num_history - 1``: the command the planner passes for that window)."""
+    return [int(np.argmax(w.command[num_history - 1])) for w in windows]
+
+
+def command_balanced_sampler(labels: list[int], shares: tuple[float, ...]):
+    """Sampler factory for :class:`Engine`: each epoch draws windows of each command at
+    ``shares`` [right, left, straight] (:class:`ClassBalancedSampler`); a command with a
+    share but no window in the split is a ConfigError."""
+    counts = np.bincount(labels, minlength=len(COMMAND_NAMES))
+    missing = [COMMAND_NAMES[c] for c, s in enumerate(shares) if s > 0 and counts[c] == 0]
+    if missing:
+        raise ConfigError(f"command_shares gives {missing} a share but the training split has "
+                          f"no window with that command (windows per command: "
+                          f"{dict(zip(COMMAND_NAMES, counts.tolist(), strict=True))})")
+
+    def build(num_samples: int, rank: int, world_size: int, seed: int) -> ClassBalancedSampler:
+        if num_samples != len(labels):
+            raise ConfigError(f"command_shares: {len(labels)} window commands for a dataset "
+                              f"of {num_samples} windows")
+        return ClassBalancedSampler(labels, tuple(shares), rank, world_size, seed)
+
+    return build
 
 
 def _fingerprint(args: RunArgs, stage: str, data_sha: str, model_cfg: OccWorldConfig,
