@@ -170,10 +170,10 @@ class ClassBalancedSampler(ResumableDistributedSampler):
     Sample ``i`` belongs to class ``labels[i]``. An epoch still holds ``len(labels)``
     draws; class ``c`` gets ``shares[c]`` of them (:func:`share_counts`). A class's draws
     walk through a permutation of its samples, permuted anew each time it is used up, so
-    a rare class is repeated and a common one subsampled, and within an epoch no sample is
-    drawn more than once more often than another of its class. The epoch's draws are then shuffled, padded and dealt to
-    the ranks exactly as the uniform sampler's (same generator seeding per epoch), so
-    ``set_epoch(e, start=k)`` resumes mid-epoch and the shards are disjoint.
+    a rare class is repeated and a common one subsampled (within an epoch every sample of
+    a class is drawn k or k + 1 times). The epoch's draws are then shuffled, padded and
+    dealt to the ranks exactly as the uniform sampler's (same generator seeding per
+    epoch), so ``set_epoch(e, start=k)`` resumes mid-epoch and the shards are disjoint.
     """
 
     def __init__(self, labels: list[int], shares: tuple[float, ...], rank: int,
