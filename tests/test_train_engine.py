@@ -280,7 +280,7 @@ def test_train_recipes_parse_and_the_previous_recipe_differs_in_two_budgets_only
 def test_mixed_recipe_keeps_the_tokenizer_and_changes_the_ego_loss():
     # MODEL_CARD.md: tiny-synth-mixed.yaml retrains stage 2 only, on the shipped tokenizer
     # (its stage 1 is tiny-synth.yaml's); stage 2 trains each mode on its command's windows
-    # with the smooth displacement loss
+    # with the smooth displacement loss, drawing the windows command-balanced
     import dataclasses
     from pathlib import Path
 
@@ -293,8 +293,10 @@ def test_mixed_recipe_keeps_the_tokenizer_and_changes_the_ego_loss():
     wm = mixed.worldmodel
     assert (wm.disp_all_modes, wm.disp_smooth, wm.disp_weight) == (False, 0.5, 1.0)
     assert (urban.worldmodel.disp_all_modes, urban.worldmodel.disp_smooth) == (True, 0.0)
+    assert wm.command_shares == (0.25, 0.25, 0.5) and urban.worldmodel.command_shares == ()
     same_loop = dataclasses.replace(urban.worldmodel.loop, max_steps=wm.loop.max_steps,
-                                    max_val_samples=wm.loop.max_val_samples)
+                                    max_val_samples=wm.loop.max_val_samples,
+                                    checkpoint_every=wm.loop.checkpoint_every)
     assert wm.loop == same_loop
 
 
