@@ -42,8 +42,10 @@ def test_torchrun_ranks_shard_the_episodes_and_equal_one_process(tmp_path):
 
 
 def test_torchrun_ranks_all_stop_on_rank_zeros_refusal(tmp_path):
-    """A foreign --out: rank 0 checks it (occplan.fingerprint.guard_on_rank_zero), every
-    rank ends with the same one line, and nothing is written there."""
+    """A foreign --out: rank 0 checks it (occplan.fingerprint.guard_on_rank_zero), the
+    ranks end with the same one line, and nothing is written there. torchrun terminates
+    the other ranks as soon as one exits with an error, so on a loaded machine the slower
+    rank may be stopped before it prints: one or two identical lines."""
     out = tmp_path / "foreign"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
@@ -55,5 +57,5 @@ def test_torchrun_ranks_all_stop_on_rank_zeros_refusal(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode != 0
     lines = [x for x in proc.stderr.splitlines() if x.startswith("occplan sim: error:")]
-    assert len(lines) == 2 and lines[0] == lines[1] and "not empty" in lines[0]
+    assert 1 <= len(lines) <= 2 and len(set(lines)) == 1 and "not empty" in lines[0]
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
