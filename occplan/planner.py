@@ -53,6 +53,7 @@ from controllers.vehicle import VehicleLimits, footprint_discs
 from occplan.constants import (
     CMD_STRAIGHT,
     EGO_WIDTH,
+    FREE,
     GRID_SHAPE,
     KEYFRAME_DT,
     NUM_FUTURE,
@@ -64,6 +65,12 @@ from occplan.costmap.calibration import CalibrationMap, load_calibration
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.costmap.risk import build_risk_costmaps
 from occplan.costmap.road import RoadConfig, with_road
+from occplan.dynamic_carry import (
+    DynamicCarryConfig,
+    carried_only,
+    carry_dynamic_objects,
+    observed_objects,
+)
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
 from occplan.proposals import REFERENCE_RULES, CandidateConfig, choose_reference
@@ -225,6 +232,10 @@ class PlannerConfig:
     0.58 m left of it against an agent raster reaching past the agent, which exact GT
     occupancy does not show; on a forecast, whose own errors are larger, a wider box cost
     more than it saved on the tuning splits (docs/mpc.md, "Protocol box")."""
+    dynamic_carry: DynamicCarryConfig = DynamicCarryConfig()
+    """Carry the moving objects of the last two history frames into the forecast at their
+    observed velocity, placed by the world model's plan (:mod:`occplan.dynamic_carry`);
+    the carried cells pass the forecast gate."""
 
     def costmap_for(self, source: str) -> CostMapConfig:
         """The cost-map configuration of occupancy ``source``: ``costmap``, with
@@ -528,15 +539,19 @@ class Planner:
 
     # --- planning ---------------------------------------------------------------------
     def forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                 history_command: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+                 history_command: np.ndarray | None, yaw_change: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 (the decoded forecast with
-        the static world carried in, unless ``config.static_world`` is off) and mode plans
-        (3, 6, 2), current lidar frame [m]."""
+        the static world carried in, unless ``config.static_world`` is off, and the observed
+        moving objects, if ``config.dynamic_carry`` is on: ``yaw_change`` [rad] is the last
+        history step's heading change, None: 0) and mode plans (3, 6, 2), current lidar
+        frame [m]."""
         layers = planning_layers(self.config.costmap) if self.config.forecast_decode == "band" \
             else None  # fmt: skip
         occ, modes, mode = self.decoded_forecast(history_occ, history_disp, history_command,
                                                  layers)  # fmt: skip
-        return self.carry_static(occ, np.asarray(history_occ)[-1], modes[mode]), modes
+        occ = self.carry_static(occ, np.asarray(history_occ)[-1], modes[mode])
+        return self.carry_dynamic(occ, history_occ, history_disp, yaw_change, modes[mode]), modes
 
     def decoded_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
@@ -581,12 +596,15 @@ class Planner:
 
     def sampled_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
-                         sampling: SamplingConfig | None = None
+                         sampling: SamplingConfig | None = None,
+                         yaw_change: float | None = None
                          ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
         """K sampled futures of one window (``sampling``; default: ``config.sampling``'s,
         sample 0 the argmax rollout): occupancy (K, 6, X, Y, Z) uint8, each sample with
-        the static world carried along its own plan (unless ``config.static_world`` is
-        off), mode plans (K, 3, 6, 2) [m] current lidar frame, and the mode fed back.
+        the static world (unless ``config.static_world`` is off) and the observed moving
+        objects (if ``config.dynamic_carry`` is on; ``yaw_change`` as :meth:`forecast`'s)
+        carried along its own plan, mode plans (K, 3, 6, 2) [m] current lidar frame, and
+        the mode fed back.
         Decoded as :meth:`forecast` decodes (``config.forecast_decode``)."""
         if self.forecaster is None:
             raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
@@ -604,8 +622,9 @@ class Planner:
         modes = chain_displacements(modes, self.config.trajectory_rule)
         mode = int(out.mode[0])
         current = np.asarray(history_occ)[-1]
-        occ = np.stack([self.carry_static(o, current, m[mode]) for o, m in zip(occ, modes,
-                                                                                strict=True)])
+        occ = np.stack([self.carry_dynamic(self.carry_static(o, current, m[mode]), history_occ,
+                                           history_disp, yaw_change, m[mode])
+                        for o, m in zip(occ, modes, strict=True)])  # fmt: skip
         return occ, modes, mode
 
     def carry_static(self, forecast_occ: np.ndarray, current_occ: np.ndarray,
@@ -618,6 +637,40 @@ class Planner:
             return forecast_occ
         poses = poses_from_waypoints(plan_lidar, self.lidar2ego)
         return carry_static_world(forecast_occ, current_occ, poses, cfg.classes)
+
+    def carry_dynamic(self, forecast_occ: np.ndarray, history_occ: np.ndarray,
+                      history_disp: np.ndarray, yaw_change: float | None,
+                      plan_lidar: np.ndarray) -> np.ndarray:  # fmt: skip
+        """The forecast (6, X, Y, Z) with the moving objects of the last two history frames
+        (history_occ (T, X, Y, Z), history_disp (T, 2) [m], the last step's heading change
+        ``yaw_change`` [rad], None: 0) carried in along ``plan_lidar`` (6, 2) [m]
+        (:mod:`occplan.dynamic_carry`); unchanged while ``config.dynamic_carry`` is off."""
+        return self._dynamic_carry(forecast_occ, history_occ, history_disp, yaw_change,
+                                   plan_lidar)[0]
+
+    def carried_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                          yaw_change: float | None, plan_lidar: np.ndarray
+                          ) -> np.ndarray | None:  # fmt: skip
+        """(6, X, Y, Z) uint8: the carried moving objects alone (FREE elsewhere), placed
+        along ``plan_lidar`` (6, 2) [m] as :meth:`carry_dynamic` places them: the cells the
+        forecast gate keeps (:meth:`costmaps_for`); None while ``config.dynamic_carry`` is
+        off."""
+        if not self.config.dynamic_carry.enabled:
+            return None
+        empty = np.full((NUM_FUTURE, *GRID_SHAPE), FREE, dtype=np.uint8)
+        occ, carried = self._dynamic_carry(empty, history_occ, history_disp, yaw_change,
+                                           plan_lidar)  # fmt: skip
+        return carried_only(carried, occ)
+
+    def _dynamic_carry(self, forecast_occ, history_occ, history_disp, yaw_change, plan_lidar):
+        cfg = self.config.dynamic_carry
+        if not cfg.enabled:
+            return forecast_occ, None
+        history_occ = np.asarray(history_occ)
+        prev_occ, prev_pose = self.previous_frame(history_occ, history_disp, yaw_change)
+        objects = observed_objects(history_occ[-1], prev_occ, prev_pose, cfg)
+        poses = poses_from_waypoints(plan_lidar, self.lidar2ego)
+        return carry_dynamic_objects(forecast_occ, history_occ[-1], objects, poses, cfg)
 
     def plan(self, history_occ: np.ndarray, history_disp: np.ndarray,
              command: np.ndarray | None = None, *, history_command: np.ndarray | None = None,
@@ -695,11 +748,12 @@ class Planner:
                                                                      "reference_lidar")
         forecast_occ = modes = samples = None
         if "forecast" in sources and self.config.sampling.enabled:
-            sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist)
+            sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist,
+                                                                yaw_change=yaw_change)
             forecast_occ, modes = sample_occ[0], sample_modes[0]  # sample 0: the argmax
             samples = (sample_occ, sample_modes)
         elif "forecast" in sources:
-            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist)
+            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist, yaw_change)
         elif reference is None:  # the other sources need the learned plans, not the occupancy
             _, modes, _ = self.decoded_forecast(occ_hist, disp, cmd_hist, decode=False)
         t_forecast = time.perf_counter() - t0
@@ -708,6 +762,9 @@ class Planner:
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
         warp_plan = None if modes is None else modes[default_mode]
         previous = self.previous_frame(occ_hist, disp, yaw_change)
+        carried = None
+        if "forecast" in sources and self.config.forecast_gate.enabled:
+            carried = self.carried_obstacles(occ_hist, disp, yaw_change, warp_plan)
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
             t1 = time.perf_counter()
@@ -717,7 +774,7 @@ class Planner:
                     controllers))
             costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ, warp_plan,
                                          future_occ, future_poses, previous=previous,
-                                         samples=risk)  # fmt: skip
+                                         samples=risk, carried=carried)  # fmt: skip
             t2 = time.perf_counter()
             if reference is not None:
                 mode, selection = None, "given"
@@ -853,8 +910,8 @@ class Planner:
                      forecast_occ: np.ndarray | None, warp_plan_lidar: np.ndarray | None,
                      future_occ: np.ndarray | None, future_poses: np.ndarray | None,
                      previous: tuple[np.ndarray, np.ndarray] | None = None,
-                     samples: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None
-                     ) -> CostMaps:  # fmt: skip
+                     samples: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None,
+                     carried: np.ndarray | None = None) -> CostMaps:  # fmt: skip
         """Cost maps of one occupancy source in the planning frame: the observed current
         frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
 
@@ -871,6 +928,10 @@ class Planner:
         [m]) of K sampled futures (``forecast`` only): risk-aware maps
         (:func:`occplan.costmap.risk.build_risk_costmaps`, each sample placed along its own
         plan, ``config.sampling.threshold``) instead of the maps of ``forecast_occ``.
+
+        carried: (6, X, Y, Z) uint8 the carried moving objects alone (:meth:`carried_obstacles`,
+        placed along ``warp_plan_lidar``; ``forecast`` only): the forecast gate keeps their
+        obstacle cells, which move as observed, not at the gate's bound for unknown motion.
         """
         times = KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1)
         if occupancy == "forecast":
@@ -896,6 +957,11 @@ class Planner:
         keep = None
         if occupancy == "forecast" and self.config.forecast_gate.enabled:
             keep = self.forecast_keep(current_occ, previous, times)
+            if carried is not None:
+                cfg = self.config.costmap
+                codes = padded_bev_codes(np.asarray(carried), cfg)
+                obstacle, _ = warp_bev(codes, poses[1:], cfg)  # (6, H, W) planning frame
+                keep[1:] |= obstacle
         if occupancy == "forecast" and samples is not None:
             sample_occ, plans, (r_hard, r_soft) = samples
             k = len(sample_occ)

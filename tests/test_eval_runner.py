@@ -264,7 +264,8 @@ def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micr
     assert rc == 0
     assert "Per-class IoU" in capsys.readouterr().out
     res = EvalResults.from_json(out / "forecast_metrics.json")
-    assert [r.controller for r in res.rows] == ["world model", "world model, decoded only",
+    assert [r.controller for r in res.rows] == ["world model", "world model, dynamic carry",
+                                                "world model, decoded only",
                                                 "current frame moved by the plan",
                                                 "copy & paste"]  # fmt: skip
     table = (out / "forecast_table.md").read_text()
@@ -307,7 +308,7 @@ def test_eval_forecast_cli_scores_both_rows_and_every_class(synthetic_data, micr
                 assert value == pytest.approx(ious[-1], abs=1e-4)
             wm = got["world model"][CLASS_NAMES[c]][h]
             assert wm is None or 0.0 <= wm <= 100.0
-        copy_row = res.rows[3].metrics
+        copy_row = res.rows[4].metrics
         assert copy_row[f"occ.miou.{h}"] == pytest.approx(np.mean(ious), abs=1e-9)
 
 

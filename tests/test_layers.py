@@ -19,7 +19,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
               "occplan.config", "occplan.geometry", "occplan.machine", "occplan.data")),
     ("metrics", ("occplan.metrics",)),
     ("worldmodel", ("worldmodel",)),
-    ("costmap", ("occplan.costmap", "occplan.static_world")),
+    ("costmap", ("occplan.costmap", "occplan.static_world", "occplan.dynamic_carry")),
     ("controllers", ("controllers",)),
     ("planner", ("occplan.planner", "occplan.planners", "occplan.proposals",
                  "occplan.rule_planners")),

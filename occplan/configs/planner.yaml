@@ -58,6 +58,17 @@ planner:                  # occplan.planner.PlannerConfig
   static_world:           # occplan.static_world.StaticWorldConfig
     enabled: true         # carry the current frame's static classes into the forecast
     classes: [1, 8, 15, 16]  # barrier, traffic_cone, manmade, vegetation
+  dynamic_carry:          # occplan.dynamic_carry.DynamicCarryConfig (forecast source only)
+    enabled: false        # carry the moving objects of the last two history frames in
+    groups: [vehicle, pedestrian, two_wheeler]  # class groups carried
+    vehicle_max_speed: 40.0     # [m/s] matching gate: the fastest plausible vehicle
+    pedestrian_max_speed: 4.0   # [m/s] ... pedestrian
+    two_wheeler_max_speed: 15.0 # [m/s] ... bicycle / motorcycle
+    match_margin: 1.0     # [m] slack on the gate (a centroid moves as the visible part does)
+    still_speed: 0.5      # [m/s] slower matched objects are still
+    unmatched_hold: 3.0   # [s] unmatched objects stay where they are this long (0: dropped)
+    z_min: -1.0           # [m] height band of the columns that define objects
+    z_max: 2.0
 mpc:                      # controllers.MPCConfig
   horizon: 3.0            # [s] the 6 learned waypoints at 0.5 s
   dt: 0.1                 # [s] internal step

@@ -8,7 +8,10 @@ scored on the same windows: the baseline a world model must beat. Beside them:
 the world model's decoded occupancy alone (before :mod:`occplan.static_world`
 carries the current frame's static classes in; the row "world model" is the
 forecast the planner uses) and the current frame moved along the world model's
-plan with nothing learned about the scene (what the ego motion alone is worth).
+plan with nothing learned about the scene (what the ego motion alone is worth). The row
+"world model, dynamic carry" also carries the moving objects of the last two history
+frames in at their observed velocity (:mod:`occplan.dynamic_carry`, on whatever the
+planner's default; the "world model" row carries them where that default is on).
 Per-class IoU
 at 1 / 2 / 3 s (default convention) of both rows goes into the metadata
 (``class_iou``) and a second table: the mIoU alone does not say which objects a
@@ -47,10 +50,10 @@ from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_for
 from occplan.metrics.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
 from worldmodel import SamplingConfig
 
-ROWS = ("world model", "world model, decoded only", "current frame moved by the plan",
-        "copy & paste")
-ROW_SOURCES = ("forecast, static world carried", "forecast", "current frame, ego plan",
-               "current frame")
+ROWS = ("world model", "world model, dynamic carry", "world model, decoded only",
+        "current frame moved by the plan", "copy & paste")
+ROW_SOURCES = ("forecast, static world carried", "forecast, static world and moving objects "
+               "carried", "forecast", "current frame, ego plan", "current frame")
 
 
 def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str = "clean",
@@ -68,6 +71,7 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     from occplan.planner import (
         Planner,
         history_commands,
+        history_yaw_change,
         poses_from_waypoints,
     )
     from worldmodel import Forecaster, load_checkpoint
@@ -76,6 +80,8 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     dataset = WindowDataset(data_root, infos, protocol=protocol, load_future_occ=True)
     model, _, _ = load_checkpoint(resolve_checkpoint(checkpoint), map_location=device)
     planner = Planner(Forecaster(model.to(device)))
+    carry_on = dataclasses.replace(planner.config.dynamic_carry, enabled=True)
+    carrier = Planner(None, config=dataclasses.replace(planner.config, dynamic_carry=carry_on))
     n = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     accs = {row: OccupancyMetricAccumulator() for row in ROWS}
     cost_cfg = planner.config.costmap
@@ -97,14 +103,17 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
                                                         np.asarray(s.history_disp), hist_cmd)
         poses = poses_from_waypoints(modes[mode], planner.lidar2ego)  # (6, 4, 4) T_now <- ego_k
         moved = np.stack([warp_occupancy(history_occ[-1], pose) for pose in poses])
-        preds = (planner.carry_static(decoded, history_occ[-1], modes[mode]), decoded, moved,
-                 copy_paste_forecast(history_occ[-1]))  # fmt: skip
+        yaw = history_yaw_change(s)
+        static = planner.carry_static(decoded, history_occ[-1], modes[mode])
+        carried = carrier.carry_dynamic(static, history_occ, s.history_disp, yaw, modes[mode])
+        used = planner.carry_dynamic(static, history_occ, s.history_disp, yaw, modes[mode])
+        preds = (used, carried, decoded, moved, copy_paste_forecast(history_occ[-1]))
         for row, pred in zip(ROWS, preds, strict=True):
             accs[row].add(pred, s.future_occ)
         if sampling is not None:
             gt_occupied, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
             samples, _, _ = planner.sampled_forecast(history_occ, np.asarray(s.history_disp),
-                                                     hist_cmd, sampling)  # fmt: skip
+                                                     hist_cmd, sampling, yaw)  # fmt: skip
             for name, occ in zip(list(calib)[:2], (preds[0][None], samples), strict=True):
                 masks = sample_obstacle_masks(occ, cost_cfg)  # (K, S, X, Y)
                 share = masks.mean(axis=0)

@@ -1,0 +1,207 @@
+"""The dynamic carry: observed moving objects carried into the forecast at their velocity."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from occplan.constants import CAR, DRIVEABLE_SURFACE, FREE, GRID_MIN, GRID_SHAPE, PEDESTRIAN
+from occplan.dynamic_carry import (
+    DynamicCarryConfig,
+    carry_dynamic_objects,
+    match_components,
+    observed_objects,
+)
+from occplan.errors import ConfigError, DataError
+
+ON = DynamicCarryConfig(enabled=True)
+
+
+def cell(x: float) -> int:
+    """Index of the grid line at x [m] (either axis: the grid is square; x on a line)."""
+    return int(round((x - GRID_MIN[0]) / 0.4))
+
+
+def frame(*boxes) -> np.ndarray:
+    """(X, Y, Z) ground with boxes (class, x0, x1, y0, y1) [m] ego frame, layers 2-5."""
+    occ = np.full(GRID_SHAPE, FREE, dtype=np.uint8)
+    occ[..., 1] = DRIVEABLE_SURFACE
+    for cls, x0, x1, y0, y1 in boxes:
+        occ[cell(x0):cell(x1), cell(y0):cell(y1), 2:6] = cls
+    return occ
+
+
+def shift_pose(dx: float, dy: float = 0.0) -> np.ndarray:
+    """(4, 4) pure translation [m]."""
+    pose = np.eye(4)
+    pose[:2, 3] = dx, dy
+    return pose
+
+
+def cells_of(occ2d_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.nonzero(occ2d_mask)
+    return i, j
+
+
+def test_moving_box_appears_at_its_extrapolated_place():
+    """A car 4.4 m long at 10.4 m/s along x (ego still): in forecast step k it lies
+    5.2 (k + 1) m further, every one of its cells, and nowhere else (off the grid at 3 s);
+    the ground stays the forecast's."""
+    prev = frame((CAR, 7.6, 12.0, -1.2, 0.8))
+    now = frame((CAR, 12.8, 17.2, -1.2, 0.8))
+    (obj,) = observed_objects(now, prev, np.eye(4), ON)
+    assert obj.matched and obj.group == "vehicle"
+    np.testing.assert_allclose(obj.velocity, [10.4, 0.0], atol=1e-9)
+    forecast = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    forecast[..., 1] = DRIVEABLE_SURFACE
+    still = np.tile(np.eye(4), (6, 1, 1))
+    out, carried = carry_dynamic_objects(forecast, now, [obj], still, ON)
+    for k in range(6):
+        d = 5.2 * (k + 1)
+        want = frame((CAR, 12.8 + d, 17.2 + d, -1.2, 0.8))
+        np.testing.assert_array_equal(out[k], want)
+        assert carried[k].sum() == (want == CAR).sum()
+    assert carried[0].any() and not carried[5].any()  # at 3 s the car has left the grid
+    assert not np.shares_memory(out, forecast)
+
+
+def test_still_box_stays_in_the_world_while_the_ego_moves():
+    """A parked car seen from an ego driving 5.2 m per step: still (ground-fixed velocity
+    0), and in frame k (ego 5.2 (k + 1) m further) 5.2 (k + 1) m nearer."""
+    prev = frame((CAR, 15.2, 19.6, 3.2, 4.8))  # the previous ego frame, 5.2 m behind
+    now = frame((CAR, 10.0, 14.4, 3.2, 4.8))
+    (obj,) = observed_objects(now, prev, shift_pose(-5.2), ON)
+    assert obj.matched and np.all(obj.velocity == 0)
+    poses = np.stack([shift_pose(5.2 * (k + 1)) for k in range(6)])  # T_now <- ego_k
+    empty = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    out, _ = carry_dynamic_objects(empty, now, [obj], poses, ON)
+    for k in range(6):
+        i, _ = cells_of((out[k] == CAR).any(-1))
+        d = 5.2 * (k + 1)
+        assert (i.min(), i.max()) == (cell(10.0 - d), cell(14.4 - d) - 1)
+
+
+def test_implausible_jump_is_not_matched():
+    """A pedestrian 'moving' 6 m in 0.5 s is no match (gate 4 m/s * 0.5 s + 1 m): it stays
+    still for unmatched_hold seconds; with a hold of 0 it is not carried at all."""
+    prev = frame((PEDESTRIAN, 4.8, 5.6, 4.0, 4.8))
+    now = frame((PEDESTRIAN, 4.8, 5.6, 10.0, 10.8))
+    (obj,) = observed_objects(now, prev, np.eye(4), ON)
+    assert not obj.matched and np.all(obj.velocity == 0)
+    near = frame((PEDESTRIAN, 4.8, 5.6, 5.2, 6.0))  # 1.2 m in 0.5 s: a walk
+    (walk,) = observed_objects(near, prev, np.eye(4), ON)
+    assert walk.matched and walk.velocity[1] == pytest.approx(2.4)
+    empty = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    still = np.tile(np.eye(4), (6, 1, 1))
+    for hold, steps in ((3.0, 6), (1.0, 2), (0.0, 0)):
+        out, _ = carry_dynamic_objects(empty, now, [obj], still,
+                                       replace(ON, unmatched_hold=hold))  # fmt: skip
+        assert [(o == PEDESTRIAN).any() for o in out] == [k < steps for k in range(6)]
+
+
+def test_cars_in_adjacent_lanes_match_along_their_lanes():
+    """Fast traffic in two lanes (21.6 m/s), where the nearest previous car of the front car
+    is the one a lane over: the lateral gate and the joint assignment keep each car in its
+    lane."""
+    prev = frame((CAR, -3.2, 1.2, 2.0, 4.0), (CAR, -1.2, 3.2, 5.6, 7.6),
+                 (CAR, -19.2, -14.8, 2.0, 4.0))  # fmt: skip
+    now = frame((CAR, 7.6, 12.0, 2.0, 4.0), (CAR, 9.6, 14.0, 5.6, 7.6),
+                (CAR, -8.4, -4.0, 2.0, 4.0))  # fmt: skip
+    objs = observed_objects(now, prev, np.eye(4), ON)
+    assert len(objs) == 3 and all(o.matched for o in objs)
+    for o in objs:
+        np.testing.assert_allclose(o.velocity, [21.6, 0.0], atol=1e-9)
+
+
+def test_match_components_is_a_unique_assignment():
+    """Each previous component serves one current one at most; a pair outside the gate is
+    never made even when nothing else is left."""
+    c_now = np.array([[0.0, 0.0], [1.0, 0.0], [50.0, 0.0]])
+    c_prev = np.array([[0.5, 0.0]])
+    m = match_components(c_now, np.zeros((3, 2)), c_prev, gate=3.0, lateral_gate=1.0)
+    assert sorted(m.tolist()) == [-1, -1, 0]
+    assert m[2] == -1
+
+
+def test_config_and_inputs_are_validated():
+    with pytest.raises(ConfigError, match="groups"):
+        DynamicCarryConfig(groups=("truck",))
+    with pytest.raises(ConfigError, match="pedestrian_max_speed"):
+        DynamicCarryConfig(pedestrian_max_speed=-1.0)
+    with pytest.raises(ConfigError, match="height band"):
+        DynamicCarryConfig(z_min=3.0, z_max=2.0)
+    with pytest.raises(ConfigError, match="enabled"):
+        DynamicCarryConfig(enabled="yes")
+    good = frame()
+    with pytest.raises(DataError, match="current_occ"):
+        observed_objects(good[:10], good, np.eye(4), ON)
+    with pytest.raises(DataError, match="previous_pose"):
+        observed_objects(good, good, np.full((4, 4), np.nan), ON)
+    with pytest.raises(DataError, match="poses"):
+        carry_dynamic_objects(np.stack([good] * 6), good, [], np.eye(4), ON)
+
+
+@pytest.fixture(scope="module")
+def micro_planner(tmp_path_factory):
+    from occplan.planner import Planner
+
+    from .planner_fixtures import write_micro_checkpoint
+
+    path = write_micro_checkpoint(tmp_path_factory.mktemp("ckpt") / "micro.safetensors")
+    return Planner.from_pretrained(path, controller="none")
+
+
+def test_disabled_is_the_forecast_without_the_carry(micro_planner, synthetic_data):
+    """Off (the open-loop default): the forecast is the decoded one with the static world
+    carried, bit for bit, and the gate gets nothing to keep; on, it differs only by voxels
+    of the moving classes, and the carried cells alone are exactly those."""
+    from occplan.data.dataset import WindowDataset
+    from occplan.dynamic_carry import MOVING_CLASS_GROUPS
+    from occplan.planner import Planner, history_commands, history_yaw_change, planning_layers
+
+    p = micro_planner
+    assert not p.config.dynamic_carry.enabled
+    s = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
+    hist, disp, yaw = np.asarray(s.history_occ), np.asarray(s.history_disp), history_yaw_change(s)
+    cmd = history_commands(s.command, s.history_command)
+    occ, modes = p.forecast(hist, disp, cmd, yaw)
+    layers = planning_layers(p.config.costmap) if p.config.forecast_decode == "band" else None
+    decoded, _, mode = p.decoded_forecast(hist, disp, cmd, layers)
+    np.testing.assert_array_equal(occ, p.carry_static(decoded, hist[-1], modes[mode]))
+    assert p.carried_obstacles(hist, disp, yaw, modes[mode]) is None
+
+    on = Planner(p.forecaster, config=replace(p.config, dynamic_carry=ON))
+    occ_on, _ = on.forecast(hist, disp, cmd, yaw)
+    moving = np.isin(occ_on, sum(MOVING_CLASS_GROUPS.values(), ()))
+    assert np.all(moving[occ_on != occ])
+    alone = on.carried_obstacles(hist, disp, yaw, modes[mode])
+    np.testing.assert_array_equal(occ_on[alone != FREE], alone[alone != FREE])
+
+
+def test_forecast_gate_keeps_the_carried_cells():
+    """A car at 30 m/s, faster than the gate's 15 m/s bound for cells of unknown motion:
+    its carried cells at 0.5 s lie beyond the gate's reach of the current car and stay
+    only because they are carried."""
+    from occplan.planner import Planner, constant_velocity_lidar, default_planner_config
+
+    config = replace(default_planner_config(), dynamic_carry=ON)
+    p = Planner(None, config=config)
+    prev = frame((CAR, -29.2, -24.8, -1.2, 0.8))
+    now = frame((CAR, -14.0, -9.6, -1.2, 0.8))  # 15.2 m in 0.5 s
+    history = np.stack([prev] * 4 + [now])
+    disp = np.zeros((5, 2))
+    plan = constant_velocity_lidar(disp)  # the ego stands
+    empty = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    forecast = p.carry_dynamic(empty, history, disp, 0.0, plan)
+    carried = p.carried_obstacles(history, disp, 0.0, plan)
+    previous = p.previous_frame(history, disp, 0.0)
+    maps = {c is None: p.costmaps_for("forecast", now, forecast, plan, None, None, previous,
+                                      carried=c)
+            for c in (carried, None)}  # fmt: skip
+    i, j = cell(3.0), cell(0.0)  # the car's middle at 0.5 s: x 1.2 .. 5.6 m
+    cfg = config.costmap  # the map cell of (3, 0) m
+    mi, mj = int((3.0 - cfg.x_range[0]) / cfg.resolution), int(-cfg.y_range[0] / cfg.resolution)
+    assert forecast[0, i, j].tolist().count(CAR) > 0
+    assert maps[False].obstacle[1, mi, mj] and not maps[True].obstacle[1, mi, mj]
