@@ -8,18 +8,22 @@ and its displacement over the last history step. Each forecast frame k (at
 t_k = 0.5 (k + 1) s) therefore also receives every observed moving object, moved at
 its observed velocity, united with the decoded forecast:
 
-1. **Objects.** The BEV columns of the moving classes (:data:`MOVING_CLASS_GROUPS`:
-   vehicles, pedestrians, two-wheelers) in the cost maps' height band, per class
-   group, labelled into 8-connected components (``scipy.ndimage.label``), in the
-   current and in the previous history frame.
-2. **Matching.** Both frames' component centroids in the current ego frame (the
-   previous frame's moved by T_now <- ego_prev, the forecast gate's pose from
-   ``history_disp`` and ``yaw_change``); a current component is matched to the
-   previous one of the same group nearest to it, if each is the other's nearest
-   (unique) and the displacement is no more than the group's plausible speed times
-   0.5 s plus ``match_margin`` (a pedestrian does not jump 5 m). Components touching
-   the grid edge in either frame are not matched: their centroid moves as they enter
-   or leave the view, not as they drive.
+1. **Objects.** The BEV columns of each moving class (:data:`MOVING_CLASS_GROUPS`:
+   vehicles, pedestrians, two-wheelers) in the cost maps' height band, labelled into
+   8-connected components per class (``scipy.ndimage.label``; a truck and the car
+   behind it that touch stay two objects), in the current and in the previous history
+   frame.
+2. **Matching.** Both frames' components in the current ego frame (the previous
+   frame's moved by T_now <- ego_prev, the forecast gate's pose from ``history_disp``
+   and ``yaw_change``). A pair's displacement is its centroids' (per axis: where one
+   touches the grid edge, that of the end inside the view, since the centroid of an
+   object entering or leaving moves as the view cuts it, not as it drives). Pairs of
+   one class are possible if the displacement is at most the group's plausible speed
+   times 0.5 s plus ``match_margin`` (a pedestrian does not jump 5 m) and, for an
+   elongated object, at most ``lateral_speed`` times 0.5 s plus the margin across its
+   long axis (cars drive along their length: the one a lane over is another car); the
+   matches are the unique assignment of least summed squared displacement
+   (:func:`match_components`).
 3. **Velocity.** A matched object moves at its centroid displacement / 0.5 s in the
    current ego frame (ground-fixed: the ego motion is taken out); below
    ``still_speed`` it is still (the warp's rounding moves a parked car's centroid by
@@ -161,69 +165,101 @@ class CarriedObject:
     ``unmatched_hold``)."""
 
 
-def _group_columns(occ: np.ndarray, groups: tuple[str, ...], band: tuple[int, int]
+def _class_columns(occ: np.ndarray, classes: tuple[int, ...], band: tuple[int, int]
                    ) -> np.ndarray:  # fmt: skip
-    """(X, Y) uint8: bit g set where the column holds a class of ``groups[g]`` in the
-    layers ``band``."""
+    """(X, Y) uint8: bit b set where the column holds class ``classes[b]`` (at most 8) in
+    the layers ``band``."""
     lut = np.zeros(256, dtype=np.uint8)
-    for g, group in enumerate(groups):
-        lut[list(MOVING_CLASS_GROUPS[group])] |= np.uint8(1 << g)
+    for b, c in enumerate(classes):
+        lut[c] = np.uint8(1 << b)
     return np.bitwise_or.reduce(lut[occ[..., band[0]:band[1]]], axis=-1)
 
 
-def _components(columns: np.ndarray, g: int) -> tuple[np.ndarray, int]:
-    """Label (X, Y) int32 of the 8-connected BEV components of group bit ``g`` of
-    :func:`_group_columns`, and their count."""
-    return ndimage.label(columns & np.uint8(1 << g), structure=_EIGHT)
+@dataclass(frozen=True)
+class _Components:
+    """The 8-connected BEV components 1..n of one class in one frame, described in the
+    current ego frame [m]."""
+
+    labels: np.ndarray  # (X, Y) int32, the frame's own grid
+    centroid: np.ndarray  # (n, 2) [m]
+    axis: np.ndarray  # (n, 2) unit long axis (zero: not elongated)
+    lo: np.ndarray  # (n, 2) [m] smallest x, y of its cell centres
+    hi: np.ndarray  # (n, 2) [m] largest
+    edge_lo: np.ndarray  # (n, 2) bool: touches the grid's low x / y edge (own frame)
+    edge_hi: np.ndarray  # (n, 2) bool: ... the high edge
+
+    @property
+    def n(self) -> int:
+        return len(self.centroid)
 
 
-def _centroids(labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Of components 1..n of ``labels`` (X, Y) (ego frame of ``labels``): centroids (n, 2)
-    [m], unit long axes (n, 2) (zero where a component is not elongated, its long-axis
-    variance under ``_ELONGATION`` times the short one's) and (n,) bool, the component
-    touches the grid edge."""
+def _components(mask: np.ndarray, pose: np.ndarray) -> _Components:
+    """The components of ``mask`` (X, Y) bool, whose frame is ``pose`` (4, 4)
+    T_ego_now <- ego_frame, described in the current ego frame."""
+    labels, n = ndimage.label(mask, structure=_EIGHT)
     i, j = np.nonzero(labels)
     lab = labels[i, j] - 1
+    xy = np.asarray(GRID_MIN[:2]) + VOXEL_SIZE * (np.stack([i, j], axis=1) + 0.5)
+    xy = xy @ pose[:2, :2].T + pose[:2, 3]  # (N, 2) [m] current ego frame
     count = np.bincount(lab, minlength=n).astype(np.float64)
-    ci = np.bincount(lab, weights=i, minlength=n) / count
-    cj = np.bincount(lab, weights=j, minlength=n) / count
-    di, dj = i - ci[lab], j - cj[lab]
-    sii = np.bincount(lab, weights=di * di, minlength=n) / count  # cell-unit covariances
-    sjj = np.bincount(lab, weights=dj * dj, minlength=n) / count
-    sij = np.bincount(lab, weights=di * dj, minlength=n) / count
-    half_gap = np.sqrt(0.25 * (sii - sjj) ** 2 + sij * sij)
-    big, small = 0.5 * (sii + sjj) + half_gap, 0.5 * (sii + sjj) - half_gap
-    angle = 0.5 * np.arctan2(2 * sij, sii - sjj)  # of the long axis, from +x
+    centroid = np.stack([np.bincount(lab, weights=xy[:, a], minlength=n) / count
+                         for a in range(2)], axis=1)  # fmt: skip
+    dx, dy = (xy - centroid[lab]).T
+    sxx = np.bincount(lab, weights=dx * dx, minlength=n) / count
+    syy = np.bincount(lab, weights=dy * dy, minlength=n) / count
+    sxy = np.bincount(lab, weights=dx * dy, minlength=n) / count
+    half_gap = np.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+    big, small = 0.5 * (sxx + syy) + half_gap, 0.5 * (sxx + syy) - half_gap
+    angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # of the long axis, from +x
     axis = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     axis[big < _ELONGATION * np.maximum(small, 1e-9)] = 0.0
-    centroid = np.stack([GRID_MIN[0] + VOXEL_SIZE * (ci + 0.5),
-                         GRID_MIN[1] + VOXEL_SIZE * (cj + 0.5)], axis=1)  # fmt: skip
-    border = np.zeros(n, dtype=bool)
-    edge = (i == 0) | (j == 0) | (i == labels.shape[0] - 1) | (j == labels.shape[1] - 1)
-    border[np.unique(lab[edge])] = True
-    return centroid, axis, border
+    lo, hi = np.full((n, 2), np.inf), np.full((n, 2), -np.inf)
+    np.minimum.at(lo, lab, xy)
+    np.maximum.at(hi, lab, xy)
+    edge_lo, edge_hi = np.zeros((n, 2), dtype=bool), np.zeros((n, 2), dtype=bool)
+    for a, idx in enumerate((i, j)):
+        edge_lo[np.unique(lab[idx == 0]), a] = True
+        edge_hi[np.unique(lab[idx == mask.shape[a] - 1]), a] = True
+    return _Components(labels, centroid, axis, lo, hi, edge_lo, edge_hi)
 
 
-def match_components(c_now: np.ndarray, axis_now: np.ndarray, c_prev: np.ndarray,
-                     gate: float, lateral_gate: float) -> np.ndarray:
+def displacements(now: _Components, prev: _Components) -> tuple[np.ndarray, np.ndarray]:
+    """(n_now, n_prev, 2) [m] the displacement of each pair, current ego frame, and
+    (n_now, n_prev) bool where it can be told. Per axis: the centroids' where neither
+    component touches the grid edge on that axis; where one touches the high edge the
+    smallest coordinates' (the end inside the view; the centroid moves as the object
+    enters or leaves, not as it drives), at the low edge the largest coordinates'; where
+    the pair touches both edges of an axis, nothing can be told."""
+    hi = now.edge_hi[:, None] | prev.edge_hi[None]  # (n_now, n_prev, 2)
+    lo = now.edge_lo[:, None] | prev.edge_lo[None]
+    d = np.where(hi, now.lo[:, None] - prev.lo[None],
+                 np.where(lo, now.hi[:, None] - prev.hi[None],
+                          now.centroid[:, None] - prev.centroid[None]))  # fmt: skip
+    return d, ~(hi & lo).any(-1)
+
+
+def match_components(d: np.ndarray, axis_now: np.ndarray, gate: float, lateral_gate: float,
+                     valid: np.ndarray | None = None) -> np.ndarray:
     """(n_now,) int: the previous component matched to each current one, -1 for none.
 
-    c_now (n_now, 2), c_prev (n_prev, 2): centroids [m] in one frame (the current ego
-    frame); axis_now (n_now, 2): each current component's unit long axis (zero: no axis).
-    A pair is possible if the displacement is at most ``gate`` [m] and, for a component
-    with an axis, its part across the axis at most ``lateral_gate`` [m] (a car drives
-    along its length: one a lane over is another car). The matches minimise the summed
-    squared displacement over all pairs at once (``linear_sum_assignment``, a component
-    left unmatched costing ``gate`` squared), so one car cannot take its follower's
-    predecessor because that lies nearer to it than its own."""
-    n_now, n_prev = len(c_now), len(c_prev)
+    d (n_now, n_prev, 2): [m] the pairs' displacements (:func:`displacements`), ``valid``
+    (n_now, n_prev) bool where they can be told (None: all); axis_now (n_now, 2): each
+    current component's unit long axis (zero: no axis). A pair is possible if the
+    displacement is at most ``gate`` [m] and, for a component with an axis, its part
+    across the axis at most ``lateral_gate`` [m] (a car drives along its length: one a
+    lane over is another car). The matches minimise the summed squared displacement over
+    all pairs at once (``linear_sum_assignment``, a component left unmatched costing
+    ``gate`` squared), so one car cannot take its follower's predecessor because that
+    lies nearer to it than its own."""
+    n_now, n_prev = d.shape[:2]
     match = np.full(n_now, -1, dtype=np.int64)
     if n_now == 0 or n_prev == 0:
         return match
-    d = c_now[:, None] - c_prev[None]  # (n_now, n_prev, 2) [m]
     cost = (d * d).sum(-1)
     across = np.abs(d[..., 0] * axis_now[:, None, 1] - d[..., 1] * axis_now[:, None, 0])
     possible = (cost <= gate * gate) & (across <= lateral_gate)
+    if valid is not None:
+        possible &= valid
     big = 4.0 * gate * gate + 1.0  # above any possible pair, or being unmatched
     full = np.full((n_now, n_prev + n_now), big)
     full[:, :n_prev] = np.where(possible, cost, big)
@@ -239,7 +275,9 @@ def observed_objects(current_occ: np.ndarray, previous_occ: np.ndarray,
                      ) -> list[CarriedObject]:  # fmt: skip
     """The moving objects of ``current_occ`` (X, Y, Z) uint8 with their velocities from
     ``previous_occ`` (X, Y, Z), the history frame 0.5 s earlier, whose pose is
-    ``previous_pose`` (4, 4) T_ego_now <- ego_prev (module docstring, steps 1-3)."""
+    ``previous_pose`` (4, 4) T_ego_now <- ego_prev (module docstring, steps 1-3).
+    Components are labelled and matched per class (a truck and the car behind it that
+    touch are two objects), gated by their group's speed."""
     current_occ, previous_occ = _check_frame(current_occ, "current_occ"), \
         _check_frame(previous_occ, "previous_occ")  # fmt: skip
     pose = np.asarray(previous_pose, dtype=np.float64)
@@ -247,35 +285,35 @@ def observed_objects(current_occ: np.ndarray, previous_occ: np.ndarray,
         raise DataError(f"observed_objects: previous_pose must be a finite (4, 4) "
                         f"T_ego_now <- ego_prev, got {pose.shape}")  # fmt: skip
     band = band_layers(config)
-    col_now = _group_columns(current_occ, config.groups, band)
-    col_prev = _group_columns(previous_occ, config.groups, band)
+    groups = [(c, g) for g in config.groups for c in MOVING_CLASS_GROUPS[g]]  # <= 8 classes
+    classes = tuple(c for c, _ in groups)
+    col_now = _class_columns(current_occ, classes, band)
+    col_prev = _class_columns(previous_occ, classes, band)
     objects = []
-    for g, group in enumerate(config.groups):
-        lab_now, n_now = _components(col_now, g)
-        if n_now == 0:
+    for b, (_, group) in enumerate(groups):
+        bit = np.uint8(1 << b)
+        if not (col_now & bit).any():
             continue
-        c_now, axis_now, edge_now = _centroids(lab_now, n_now)
-        lab_prev, n_prev = _components(col_prev, g)
-        velocity = np.zeros((n_now, 2))
-        matched = np.zeros(n_now, dtype=bool)
-        if n_prev:
-            c_prev, _, edge_prev = _centroids(lab_prev, n_prev)
-            c_prev = c_prev @ pose[:2, :2].T + pose[:2, 3]  # into the current ego frame
+        now = _components((col_now & bit).astype(bool), np.eye(4))
+        prev = _components((col_prev & bit).astype(bool), pose)
+        velocity = np.zeros((now.n, 2))
+        matched = np.zeros(now.n, dtype=bool)
+        if prev.n:
+            d, valid = displacements(now, prev)
             gate = config.max_speed(group) * KEYFRAME_DT + config.match_margin
             lateral = config.lateral_speed * KEYFRAME_DT + config.match_margin
-            match = match_components(c_now, axis_now, c_prev, gate, lateral)
+            match = match_components(d, now.axis, gate, lateral, valid)
             for a in np.flatnonzero(match >= 0):
-                b = match[a]
-                if edge_now[a] or edge_prev[b]:
-                    continue
-                v = (c_now[a] - c_prev[b]) / KEYFRAME_DT
+                v = d[a, match[a]] / KEYFRAME_DT
                 velocity[a] = v if np.linalg.norm(v) >= config.still_speed else 0.0
                 matched[a] = True
-        sizes = np.bincount(lab_now.reshape(-1), minlength=n_now + 1)[1:]
-        order = np.argsort(lab_now.reshape(-1), kind="stable")[-int(sizes.sum()):]
-        cells = np.stack(np.unravel_index(order, lab_now.shape), axis=1)  # grouped by label
+        flat = now.labels.reshape(-1)
+        sizes = np.bincount(flat, minlength=now.n + 1)[1:]
+        order = np.argsort(flat, kind="stable")[-int(sizes.sum()):]
+        cells = np.stack(np.unravel_index(order, now.labels.shape), axis=1)  # by label
         for a, part in enumerate(np.split(cells, np.cumsum(sizes)[:-1])):
-            objects.append(CarriedObject(group, part, c_now[a], velocity[a], bool(matched[a])))
+            objects.append(CarriedObject(group, part, now.centroid[a], velocity[a],
+                                         bool(matched[a])))  # fmt: skip
     return objects
 
 

@@ -120,7 +120,8 @@ def test_match_components_is_a_unique_assignment():
     never made even when nothing else is left."""
     c_now = np.array([[0.0, 0.0], [1.0, 0.0], [50.0, 0.0]])
     c_prev = np.array([[0.5, 0.0]])
-    m = match_components(c_now, np.zeros((3, 2)), c_prev, gate=3.0, lateral_gate=1.0)
+    d = c_now[:, None] - c_prev[None]
+    m = match_components(d, np.zeros((3, 2)), gate=3.0, lateral_gate=1.0)
     assert sorted(m.tolist()) == [-1, -1, 0]
     assert m[2] == -1
 
