@@ -77,6 +77,9 @@ MOVING_CLASS_GROUPS: dict[str, tuple[int, ...]] = {
 """The moving classes of nuScenes' taxonomy by group: components are labelled and matched
 within a group, each with its own plausible speed."""
 
+BEYOND_VIEW: tuple[str, ...] = ("forecast", "carried")
+"""``DynamicCarryConfig.beyond_view`` values."""
+
 _EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity of ndimage.label
 _ELONGATION = 2.0
 """A component whose long-axis variance is this many times its short one's has an axis
@@ -110,6 +113,11 @@ class DynamicCarryConfig:
     unmatched_hold: float = 3.0
     """[s] how long an unmatched current object is carried where it is (0: dropped;
     3: the whole forecast)."""
+    beyond_view: str = "forecast"
+    """Forecast obstacles where the cost maps reach past the current frame's observed
+    +-40 m (``costmap.x_range`` beyond the grid): "forecast" (the world model's and the
+    carried ones) or "carried" (only the carried objects: the model's far field is a
+    guess, what the ego saw driving into it is not)."""
     z_min: float = -1.0
     """[m] height band of the columns that define objects (ego frame; the cost maps')."""
     z_max: float = 2.0
@@ -129,6 +137,9 @@ class DynamicCarryConfig:
                     or v < 0:  # fmt: skip
                 raise ConfigError(f"DynamicCarryConfig.{name}: expected a finite number >= 0, "
                                   f"got {v!r}")  # fmt: skip
+        if self.beyond_view not in BEYOND_VIEW:
+            raise ConfigError(f"DynamicCarryConfig.beyond_view: {self.beyond_view!r} is not one "
+                              f"of {BEYOND_VIEW}")  # fmt: skip
         if not (np.isfinite(self.z_min) and np.isfinite(self.z_max) and self.z_min < self.z_max):
             raise ConfigError(f"DynamicCarryConfig: height band [{self.z_min}, {self.z_max}] m "
                               f"must be finite with z_min < z_max")  # fmt: skip

@@ -763,7 +763,7 @@ class Planner:
         warp_plan = None if modes is None else modes[default_mode]
         previous = self.previous_frame(occ_hist, disp, yaw_change)
         carried = None
-        if "forecast" in sources and self.config.forecast_gate.enabled:
+        if "forecast" in sources:
             carried = self.carried_obstacles(occ_hist, disp, yaw_change, warp_plan)
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
@@ -930,8 +930,7 @@ class Planner:
         plan, ``config.sampling.threshold``) instead of the maps of ``forecast_occ``.
 
         carried: (6, X, Y, Z) uint8 the carried moving objects alone (:meth:`carried_obstacles`,
-        placed along ``warp_plan_lidar``; ``forecast`` only): the forecast gate keeps their
-        obstacle cells, which move as observed, not at the gate's bound for unknown motion.
+        placed along ``warp_plan_lidar``; ``forecast`` only): :meth:`carried_keep`.
         """
         times = KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1)
         if occupancy == "forecast":
@@ -957,11 +956,8 @@ class Planner:
         keep = None
         if occupancy == "forecast" and self.config.forecast_gate.enabled:
             keep = self.forecast_keep(current_occ, previous, times)
-            if carried is not None:
-                cfg = self.config.costmap
-                codes = padded_bev_codes(np.asarray(carried), cfg)
-                obstacle, _ = warp_bev(codes, poses[1:], cfg)  # (6, H, W) planning frame
-                keep[1:] |= obstacle
+        if occupancy == "forecast" and carried is not None:
+            keep = self.carried_keep(keep, carried, poses[1:])
         if occupancy == "forecast" and samples is not None:
             sample_occ, plans, (r_hard, r_soft) = samples
             k = len(sample_occ)
@@ -1018,6 +1014,28 @@ class Planner:
         observed, _ = warp_bev(codes, np.stack([prev_pose, np.eye(4)]), cfg)  # (2, H, W)
         return reachable_mask(times, observed[1], observed[0], self.config.forecast_gate,
                               cfg.resolution, cfg.observed_cells())  # fmt: skip
+
+    def carried_keep(self, keep: np.ndarray | None, carried: np.ndarray, poses: np.ndarray
+                     ) -> np.ndarray | None:  # fmt: skip
+        """The forecast's obstacle keep mask (7, H, W) bool (the gate's; None: keep all)
+        with the carried objects' cells (``carried`` (6, X, Y, Z) uint8, frame k placed by
+        ``poses[k]`` (4, 4) T_plan <- ego_k) kept: they move as observed, not at the gate's
+        bound for unknown motion. With ``dynamic_carry.beyond_view: carried``, beyond the
+        current frame's observed area (maps reaching past +-40 m) only they are kept: the
+        world model's far field is a guess, what the ego saw driving there is not."""
+        cfg = self.config.costmap
+        obstacle, _ = warp_bev(padded_bev_codes(np.asarray(carried), cfg), poses, cfg)
+        if keep is None:
+            if self.config.dynamic_carry.beyond_view != "carried":
+                return None
+            keep = np.ones((len(poses) + 1, *cfg.shape), dtype=bool)
+        keep[1:] |= obstacle  # (6, H, W) planning frame
+        if self.config.dynamic_carry.beyond_view == "carried":
+            i0, i1, j0, j1 = cfg.observed_cells()
+            outside = np.ones(cfg.shape, dtype=bool)
+            outside[i0:i1, j0:j1] = False
+            keep[1:, outside] = obstacle[:, outside]
+        return keep
 
     def mode_costs(self, modes_lidar: np.ndarray, costmaps: CostMaps) -> np.ndarray:
         """(3,) score of each mode plan on the cost maps (module docstring)."""
