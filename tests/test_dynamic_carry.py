@@ -206,3 +206,33 @@ def test_forecast_gate_keeps_the_carried_cells():
     mi, mj = int((3.0 - cfg.x_range[0]) / cfg.resolution), int(-cfg.y_range[0] / cfg.resolution)
     assert forecast[0, i, j].tolist().count(CAR) > 0
     assert maps[False].obstacle[1, mi, mj] and not maps[True].obstacle[1, mi, mj]
+
+
+@pytest.mark.parametrize("beyond_view", ["forecast", "carried"])
+def test_beyond_the_view_only_the_carried_objects_stay(beyond_view):
+    """Maps 120 m ahead, the ego at 20 m/s: a car at 20 m/s 30 m ahead is carried past
+    the grid's 40 m and stays there; a phantom the forecast puts beyond the view (1 s,
+    42 m ahead, 30 m to the right) stays only with beyond_view 'forecast'."""
+    from occplan.planner import Planner, constant_velocity_lidar, default_planner_config
+
+    base = default_planner_config()
+    config = replace(base, dynamic_carry=replace(ON, beyond_view=beyond_view),
+                     costmap=replace(base.costmap, x_range=(-40.0, 120.0)))  # fmt: skip
+    p = Planner(None, config=config)
+    car = frame((CAR, 30.0, 34.4, -1.2, 0.8))  # as far ahead in both frames: 20 m/s
+    history, disp = np.stack([car] * 5), np.tile([0.0, 10.0], (5, 1))  # lidar y forward
+    plan = constant_velocity_lidar(disp)
+    forecast = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    forecast[1, cell(20.0):cell(24.4), cell(-30.8):cell(-28.8), 2:6] = CAR  # ego 1 at 20 m
+    forecast = p.carry_dynamic(forecast, history, disp, 0.0, plan)
+    maps = p.costmaps_for("forecast", car, forecast, plan, None, None,
+                          p.previous_frame(history, disp, 0.0),
+                          carried=p.carried_obstacles(history, disp, 0.0, plan))  # fmt: skip
+    cfg = config.costmap
+
+    def at(x, y):
+        return (int((x - cfg.x_range[0]) / cfg.resolution),
+                int((y - cfg.y_range[0]) / cfg.resolution))  # fmt: skip
+
+    assert maps.obstacle[(2, *at(52.0, 0.0))]  # the car at 1 s: x 50 .. 54.4 m
+    assert maps.obstacle[(2, *at(42.0, -30.0))] == (beyond_view == "forecast")
