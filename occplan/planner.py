@@ -232,6 +232,11 @@ class PlannerConfig:
     0.58 m left of it against an agent raster reaching past the agent, which exact GT
     occupancy does not show; on a forecast, whose own errors are larger, a wider box cost
     more than it saved on the tuning splits (docs/mpc.md, "Protocol box")."""
+    forecast_x_range: tuple[float, float] | None = None
+    """[m] planning-frame x extent of the ``forecast`` source's cost maps (None:
+    ``costmap.x_range``). Past the observed +-40 m the forecast frames alone fill them,
+    the world model's guess; with ``dynamic_carry.beyond_view: carried`` only the moving
+    objects the ego observed are kept there (docs/costmap.md, "Dynamic carry")."""
     dynamic_carry: DynamicCarryConfig = DynamicCarryConfig()
     """Carry the moving objects of the last two history frames into the forecast at their
     observed velocity, placed by the world model's plan (:mod:`occplan.dynamic_carry`);
@@ -239,9 +244,11 @@ class PlannerConfig:
 
     def costmap_for(self, source: str) -> CostMapConfig:
         """The cost-map configuration of occupancy ``source``: ``costmap``, with
-        ``gt_x_range`` for ``gt`` where set."""
+        ``gt_x_range`` for ``gt`` and ``forecast_x_range`` for ``forecast`` where set."""
         if source == "gt" and self.gt_x_range is not None:
             return dataclasses.replace(self.costmap, x_range=self.gt_x_range)
+        if source == "forecast" and self.forecast_x_range is not None:
+            return dataclasses.replace(self.costmap, x_range=self.forecast_x_range)
         return self.costmap
 
     def __post_init__(self):
@@ -252,6 +259,8 @@ class PlannerConfig:
                               f"[0, {EGO_WIDTH / 2}) m, got {m!r}")  # fmt: skip
         if self.gt_x_range is not None:
             self.costmap_for("gt")  # CostMapConfig validates the range against its cells
+        if self.forecast_x_range is not None:
+            self.costmap_for("forecast")
         if self.trajectory_rule not in TRAJECTORY_RULES:
             raise ConfigError(f"PlannerConfig.trajectory_rule: {self.trajectory_rule!r} is not "
                               f"one of {TRAJECTORY_RULES}")
@@ -965,7 +974,8 @@ class Planner:
                                     np.asarray(sample_occ)], axis=1)  # (K, 7, X, Y, Z)
             poses_k = np.stack([np.concatenate([np.eye(4)[None], poses_from_waypoints(
                 plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
-            return with_road(build_risk_costmaps(occ_k, poses_k, self.config.costmap, times,
+            return with_road(build_risk_costmaps(occ_k, poses_k, self.config.costmap_for(occupancy),
+                                                 times,
                                                  self.config.sampling.threshold, r_hard,
                                                  r_soft, obstacle_keep=keep,
                                                  calibration=self.calibration),
@@ -1009,7 +1019,7 @@ class Planner:
         if prev_pose.shape != (4, 4) or not np.all(np.isfinite(prev_pose)):
             raise DataError(f"costmaps_for: previous pose must be a finite (4, 4) T_now_prev, "
                             f"got {prev_pose.shape}")  # fmt: skip
-        cfg = self.config.costmap
+        cfg = self.config.costmap_for("forecast")
         codes = padded_bev_codes(np.stack([prev_occ, current_occ]), cfg)
         observed, _ = warp_bev(codes, np.stack([prev_pose, np.eye(4)]), cfg)  # (2, H, W)
         return reachable_mask(times, observed[1], observed[0], self.config.forecast_gate,
@@ -1023,7 +1033,7 @@ class Planner:
         bound for unknown motion. With ``dynamic_carry.beyond_view: carried``, beyond the
         current frame's observed area (maps reaching past +-40 m) only they are kept: the
         world model's far field is a guess, what the ego saw driving there is not."""
-        cfg = self.config.costmap
+        cfg = self.config.costmap_for("forecast")
         obstacle, _ = warp_bev(padded_bev_codes(np.asarray(carried), cfg), poses, cfg)
         if keep is None:
             if self.config.dynamic_carry.beyond_view != "carried":

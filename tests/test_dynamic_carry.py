@@ -217,7 +217,7 @@ def test_beyond_the_view_only_the_carried_objects_stay(beyond_view):
 
     base = default_planner_config()
     config = replace(base, dynamic_carry=replace(ON, beyond_view=beyond_view),
-                     costmap=replace(base.costmap, x_range=(-40.0, 120.0)))  # fmt: skip
+                     forecast_x_range=(-40.0, 120.0))  # fmt: skip
     p = Planner(None, config=config)
     car = frame((CAR, 30.0, 34.4, -1.2, 0.8))  # as far ahead in both frames: 20 m/s
     history, disp = np.stack([car] * 5), np.tile([0.0, 10.0], (5, 1))  # lidar y forward
@@ -228,7 +228,10 @@ def test_beyond_the_view_only_the_carried_objects_stay(beyond_view):
     maps = p.costmaps_for("forecast", car, forecast, plan, None, None,
                           p.previous_frame(history, disp, 0.0),
                           carried=p.carried_obstacles(history, disp, 0.0, plan))  # fmt: skip
-    cfg = config.costmap
+    cfg = config.costmap_for("forecast")
+    assert maps.obstacle.shape == (7, 400, 200)
+    copy = p.costmaps_for("copy", car, None, None, None, None)
+    assert copy.obstacle.shape == (7, 200, 200)  # forecast_x_range is the forecast's only
 
     def at(x, y):
         return (int((x - cfg.x_range[0]) / cfg.resolution),

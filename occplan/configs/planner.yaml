@@ -34,6 +34,8 @@ planner:                  # occplan.planner.PlannerConfig
                           # the GT future frames are real and show the oracle what lies
                           # ahead up to 120 m; the forecast's far field is a guess, its maps
                           # keep +-40 m (docs/mpc.md "Beyond the grid")
+  forecast_x_range: null  # [m] x extent of the forecast source's maps (null: costmap.x_range;
+                          # [-40, 120] with dynamic_carry.beyond_view: carried, docs/costmap.md)
   gt_protocol_margin: 0.35  # [m] on gt the MPC's protocol box also covers itself shifted
                           # this much left, where the metric's 0.5 m cells overhang it by up
                           # to 0.58 m; more would conflict with a truck in the next lane
@@ -64,9 +66,11 @@ planner:                  # occplan.planner.PlannerConfig
     vehicle_max_speed: 40.0     # [m/s] matching gate: the fastest plausible vehicle
     pedestrian_max_speed: 4.0   # [m/s] ... pedestrian
     two_wheeler_max_speed: 15.0 # [m/s] ... bicycle / motorcycle
+    lateral_speed: 2.0    # [m/s] ... across an elongated object's long axis (a lane change)
     match_margin: 1.0     # [m] slack on the gate (a centroid moves as the visible part does)
     still_speed: 0.5      # [m/s] slower matched objects are still
     unmatched_hold: 3.0   # [s] unmatched objects stay where they are this long (0: dropped)
+    beyond_view: forecast # past the observed +-40 m keep: forecast (model + carried) | carried
     z_min: -1.0           # [m] height band of the columns that define objects
     z_max: 2.0
 mpc:                      # controllers.MPCConfig
