@@ -115,9 +115,9 @@ class DynamicCarryConfig:
     3: the whole forecast)."""
     beyond_view: str = "forecast"
     """Forecast obstacles where the cost maps reach past the current frame's observed
-    +-40 m (``costmap.x_range`` beyond the grid): "forecast" (the world model's and the
-    carried ones) or "carried" (only the carried objects: the model's far field is a
-    guess, what the ego saw driving into it is not)."""
+    +-40 m (``PlannerConfig.forecast_x_range`` beyond the grid): "forecast" (the model's
+    and the carried ones) or "carried" (only the carried objects: the model's far field
+    is a guess, what the ego saw driving into it is not)."""
     z_min: float = -1.0
     """[m] height band of the columns that define objects (ego frame; the cost maps')."""
     z_max: float = 2.0
