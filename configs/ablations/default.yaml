@@ -38,6 +38,10 @@ variants:
     controllers: [learned, osqp, casadi]
     occupancy: [forecast]
     planner: {static_world: {enabled: false}}
+  - name: no-dynamic-carry      # the forecast without the observed moving objects, +-40 m maps
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {dynamic_carry: {enabled: false}, forecast_x_range: null}
   - name: union-time-rule       # conservative union of neighbouring forecast frames
     controllers: [learned, osqp]
     planner: {costmap: {time_rule: union}}

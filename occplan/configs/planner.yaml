@@ -34,8 +34,9 @@ planner:                  # occplan.planner.PlannerConfig
                           # the GT future frames are real and show the oracle what lies
                           # ahead up to 120 m; the forecast's far field is a guess, its maps
                           # keep +-40 m (docs/mpc.md "Beyond the grid")
-  forecast_x_range: null  # [m] x extent of the forecast source's maps (null: costmap.x_range;
-                          # [-40, 120] with dynamic_carry.beyond_view: carried, docs/costmap.md)
+  forecast_x_range: [-40.0, 120.0]  # [m] x extent of the forecast source's maps (null:
+                          # costmap.x_range): 120 m ahead, where past the observed 40 m only
+                          # the carried objects stand (dynamic_carry.beyond_view, docs/costmap.md)
   gt_protocol_margin: 0.35  # [m] on gt the MPC's protocol box also covers itself shifted
                           # this much left, where the metric's 0.5 m cells overhang it by up
                           # to 0.58 m; more would conflict with a truck in the next lane
@@ -61,7 +62,7 @@ planner:                  # occplan.planner.PlannerConfig
     enabled: true         # carry the current frame's static classes into the forecast
     classes: [1, 8, 15, 16]  # barrier, traffic_cone, manmade, vegetation
   dynamic_carry:          # occplan.dynamic_carry.DynamicCarryConfig (forecast source only)
-    enabled: false        # carry the moving objects of the last two history frames in
+    enabled: true         # carry the moving objects of the last two history frames in
     groups: [vehicle, pedestrian, two_wheeler]  # class groups carried
     vehicle_max_speed: 40.0     # [m/s] matching gate: the fastest plausible vehicle
     pedestrian_max_speed: 4.0   # [m/s] ... pedestrian
@@ -70,7 +71,7 @@ planner:                  # occplan.planner.PlannerConfig
     match_margin: 1.0     # [m] slack on the gate (a centroid moves as the visible part does)
     still_speed: 0.5      # [m/s] slower matched objects are still
     unmatched_hold: 3.0   # [s] unmatched objects stay where they are this long (0: dropped)
-    beyond_view: forecast # past the observed +-40 m keep: forecast (model + carried) | carried
+    beyond_view: carried  # past the observed +-40 m keep: carried (only them) | forecast (+ model's)
     z_min: -1.0           # [m] height band of the columns that define objects
     z_max: 2.0
 mpc:                      # controllers.MPCConfig
