@@ -155,15 +155,16 @@ def micro_planner(tmp_path_factory):
 
 
 def test_disabled_is_the_forecast_without_the_carry(micro_planner, synthetic_data):
-    """Off (the open-loop default): the forecast is the decoded one with the static world
-    carried, bit for bit, and the gate gets nothing to keep; on, it differs only by voxels
-    of the moving classes, and the carried cells alone are exactly those."""
+    """Off: the forecast is the decoded one with the static world carried, bit for bit,
+    and the gate gets nothing to keep; on (the default), it differs only by voxels of the
+    moving classes, and the carried cells alone are exactly those."""
     from occplan.data.dataset import WindowDataset
     from occplan.dynamic_carry import MOVING_CLASS_GROUPS
     from occplan.planner import Planner, history_commands, history_yaw_change, planning_layers
 
-    p = micro_planner
-    assert not p.config.dynamic_carry.enabled
+    assert micro_planner.config.dynamic_carry.enabled
+    off = replace(micro_planner.config.dynamic_carry, enabled=False)
+    p = Planner(micro_planner.forecaster, config=replace(micro_planner.config, dynamic_carry=off))
     s = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
     hist, disp, yaw = np.asarray(s.history_occ), np.asarray(s.history_disp), history_yaw_change(s)
     cmd = history_commands(s.command, s.history_command)
@@ -173,7 +174,7 @@ def test_disabled_is_the_forecast_without_the_carry(micro_planner, synthetic_dat
     np.testing.assert_array_equal(occ, p.carry_static(decoded, hist[-1], modes[mode]))
     assert p.carried_obstacles(hist, disp, yaw, modes[mode]) is None
 
-    on = Planner(p.forecaster, config=replace(p.config, dynamic_carry=ON))
+    on = micro_planner
     occ_on, _ = on.forecast(hist, disp, cmd, yaw)
     moving = np.isin(occ_on, sum(MOVING_CLASS_GROUPS.values(), ()))
     assert np.all(moving[occ_on != occ])
