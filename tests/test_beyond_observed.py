@@ -86,13 +86,17 @@ def test_a_stopped_car_that_only_the_future_gt_frames_show_is_avoided_by_the_mpc
         assert clearance_to_car(res) == 0.0, backend
 
 
-def test_the_gt_source_alone_reaches_120_m_by_default():
-    # the default: +-40 m maps for every source but gt, whose real future frames fill
-    # them to 120 m (PlannerConfig.gt_x_range); the stopped car is avoided on them
+def test_the_gt_and_forecast_sources_reach_120_m_by_default():
+    # the default: +-40 m maps for copy; gt, whose real future frames fill them, and the
+    # forecast, where past the grid only the carried moving objects stand
+    # (PlannerConfig.gt_x_range / forecast_x_range), reach 120 m; the stopped car is
+    # avoided on the gt maps
     config = default_planner_config()
     assert config.costmap.x_range == (-40.0, 40.0) and config.gt_x_range == AHEAD
     assert config.costmap_for("gt").x_range == AHEAD
-    assert config.costmap_for("forecast") == config.costmap == config.costmap_for("copy")
+    assert config.costmap_for("forecast").x_range == AHEAD
+    assert config.dynamic_carry.enabled and config.dynamic_carry.beyond_view == "carried"
+    assert config.costmap == config.costmap_for("copy")
     assert dataclasses.replace(config, gt_x_range=None).costmap_for("gt") == config.costmap
     for backend, res in plan_into_stopped_car((-40.0, 40.0), AHEAD, 0.35).items():
         assert res.costmaps.extent[:2] == AHEAD, backend

@@ -18,6 +18,7 @@ from occplan.constants import (
     PEDESTRIAN,
     VOXEL_SIZE,
 )
+from occplan.dynamic_carry import DynamicCarryConfig
 from occplan.errors import ConfigError, DataError
 from occplan.planner import (
     Planner,
@@ -133,12 +134,14 @@ def micro_checkpoint(tmp_path_factory):
 
 def test_planner_forecast_is_the_decoded_one_with_the_static_world(micro_checkpoint,
                                                                   synthetic_data):  # fmt: skip
-    """Planner.forecast = carry_static_world(decoded, current frame, the rollout mode's
-    poses); with the option off it is the decoded forecast itself."""
+    """Planner.forecast without the dynamic carry = carry_static_world(decoded, current
+    frame, the rollout mode's poses); with the option off it is the decoded forecast
+    itself."""
     from occplan.data.dataset import WindowDataset
 
     s = WindowDataset(synthetic_data.data_root, synthetic_data.infos_path)[0]
-    full = replace(default_planner_config(), forecast_decode="full")  # every layer decoded
+    full = replace(default_planner_config(), forecast_decode="full",  # every layer decoded
+                   dynamic_carry=DynamicCarryConfig())  # the moving objects not carried
     on = Planner.from_pretrained(micro_checkpoint, controller="none", config=full)
     off = Planner(on.forecaster, None, replace(full, static_world=StaticWorldConfig(False)))
     cmd = history_commands(s.command, s.history_command)
