@@ -52,7 +52,7 @@ from worldmodel import SamplingConfig
 
 ROWS = ("world model", "world model, dynamic carry", "world model, decoded only",
         "current frame moved by the plan", "copy & paste")
-ROW_SOURCES = ("forecast, static world carried", "forecast, static world and moving objects "
+ROW_SOURCES = ("forecast the planner uses", "forecast, static world and moving objects "
                "carried", "forecast", "current frame, ego plan", "current frame")
 
 
