@@ -136,12 +136,17 @@ class ResumableDistributedSampler(Sampler[int]):
         self.epoch = epoch
         self.start = start
 
-    def indices(self) -> list[int]:
+    def epoch_order(self) -> list[int]:
+        """The whole epoch's order of sample indices, the same on every rank."""
         if self.shuffle:
             gen = torch.Generator().manual_seed(self.seed + self.epoch)
-            order = torch.randperm(self.num_samples, generator=gen).tolist()
-        else:
-            order = list(range(self.num_samples))
+            return torch.randperm(self.num_samples, generator=gen).tolist()
+        return list(range(self.num_samples))
+
+    def indices(self) -> list[int]:
+        """This rank's share of :meth:`epoch_order`: padded by repetition to a multiple of
+        ``world_size``, dealt round-robin."""
+        order = self.epoch_order()
         total = self.per_rank * self.world_size
         order = (order * (-(-total // len(order))))[:total]
         return order[self.rank::self.world_size]
@@ -173,7 +178,8 @@ class ClassBalancedSampler(ResumableDistributedSampler):
     a rare class is repeated and a common one subsampled (within an epoch every sample of
     a class is drawn k or k + 1 times). The epoch's draws are then shuffled, padded and
     dealt to the ranks exactly as the uniform sampler's (same generator seeding per
-    epoch), so ``set_epoch(e, start=k)`` resumes mid-epoch and the shards are disjoint.
+    epoch; only :meth:`epoch_order` differs), so ``set_epoch(e, start=k)`` resumes
+    mid-epoch and the shards are disjoint.
     """
 
     def __init__(self, labels: list[int], shares: tuple[float, ...], rank: int,
@@ -193,7 +199,7 @@ class ClassBalancedSampler(ResumableDistributedSampler):
         self.members = members
         self.counts = share_counts(tuple(shares), self.num_samples)
 
-    def indices(self) -> list[int]:
+    def epoch_order(self) -> list[int]:
         gen = torch.Generator().manual_seed(self.seed + self.epoch)
         draws: list[int] = []
         for members, count in zip(self.members, self.counts, strict=True):
@@ -201,7 +207,4 @@ class ClassBalancedSampler(ResumableDistributedSampler):
                 perm = torch.randperm(len(members), generator=gen)[:count].tolist()
                 draws.extend(members[j] for j in perm)
                 count -= len(perm)
-        order = [draws[j] for j in torch.randperm(len(draws), generator=gen).tolist()]
-        total = self.per_rank * self.world_size
-        order = (order * (-(-total // len(order))))[:total]
-        return order[self.rank::self.world_size]
+        return [draws[j] for j in torch.randperm(len(draws), generator=gen).tolist()]
