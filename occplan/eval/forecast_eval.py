@@ -106,7 +106,8 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
         yaw = history_yaw_change(s)
         static = planner.carry_static(decoded, history_occ[-1], modes[mode])
         carried = carrier.carry_dynamic(static, history_occ, s.history_disp, yaw, modes[mode])
-        used = planner.carry_dynamic(static, history_occ, s.history_disp, yaw, modes[mode])
+        # the planner's own forecast: the same carry where its default has it on
+        used = carried if planner.config.dynamic_carry == carry_on else static
         preds = (used, carried, decoded, moved, copy_paste_forecast(history_occ[-1]))
         for row, pred in zip(ROWS, preds, strict=True):
             accs[row].add(pred, s.future_occ)
