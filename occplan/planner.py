@@ -223,8 +223,8 @@ class PlannerConfig:
     """[m] planning-frame x extent of the ``gt`` source's cost maps (None: ``costmap.x_range``,
     as every other source). The GT future frames are real, so maps that reach past the
     current frame's grid (120 m: what 40 m/s covers in 3 s) show the oracle what lies ahead
-    of where the ego will be; the forecast's far field is the world model's guess and
-    keeps ``costmap.x_range`` (docs/mpc.md, "Beyond the grid")."""
+    of where the ego will be (docs/mpc.md, "Beyond the grid"); the forecast's far field is
+    the world model's guess, and its own extent is ``forecast_x_range``."""
     gt_protocol_margin: float | None = None
     """[m] on the ``gt`` source the MPC's protocol box also covers itself shifted this much
     to the left (``MPCConfig.protocol_margin`` of a copy of each controller; None: the

@@ -32,8 +32,7 @@ planner:                  # occplan.planner.PlannerConfig
     source_voxel_size: 0.4
   gt_x_range: [-40.0, 120.0]  # [m] x extent of the gt source's maps (null: costmap.x_range):
                           # the GT future frames are real and show the oracle what lies
-                          # ahead up to 120 m; the forecast's far field is a guess, its maps
-                          # keep +-40 m (docs/mpc.md "Beyond the grid")
+                          # ahead up to 120 m (docs/mpc.md "Beyond the grid")
   forecast_x_range: [-40.0, 120.0]  # [m] x extent of the forecast source's maps (null:
                           # costmap.x_range): 120 m ahead, where past the observed 40 m only
                           # the carried objects stand (dynamic_carry.beyond_view, docs/costmap.md)
