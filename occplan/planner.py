@@ -63,7 +63,7 @@ from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_
 from occplan.costmap.build import height_band
 from occplan.costmap.calibration import CalibrationMap, load_calibration
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
-from occplan.costmap.risk import build_risk_costmaps
+from occplan.costmap.risk import build_risk_costmaps, sample_masks
 from occplan.costmap.road import RoadConfig, with_road
 from occplan.dynamic_carry import (
     DynamicCarryConfig,
@@ -631,8 +631,9 @@ class Planner:
         modes = chain_displacements(modes, self.config.trajectory_rule)
         mode = int(out.mode[0])
         current = np.asarray(history_occ)[-1]
+        objects = self.observed_moving(history_occ, history_disp, yaw_change)  # once for all K
         occ = np.stack([self.carry_dynamic(self.carry_static(o, current, m[mode]), history_occ,
-                                           history_disp, yaw_change, m[mode])
+                                           history_disp, yaw_change, m[mode], objects)
                         for o, m in zip(occ, modes, strict=True)])  # fmt: skip
         return occ, modes, mode
 
@@ -649,13 +650,16 @@ class Planner:
 
     def carry_dynamic(self, forecast_occ: np.ndarray, history_occ: np.ndarray,
                       history_disp: np.ndarray, yaw_change: float | None,
-                      plan_lidar: np.ndarray) -> np.ndarray:  # fmt: skip
+                      plan_lidar: np.ndarray, objects: list | None = None
+                      ) -> np.ndarray:  # fmt: skip
         """The forecast (6, X, Y, Z) with the moving objects of the last two history frames
         (history_occ (T, X, Y, Z), history_disp (T, 2) [m], the last step's heading change
         ``yaw_change`` [rad], None: 0) carried in along ``plan_lidar`` (6, 2) [m]
-        (:mod:`occplan.dynamic_carry`); unchanged while ``config.dynamic_carry`` is off."""
+        (:mod:`occplan.dynamic_carry`); unchanged while ``config.dynamic_carry`` is off.
+        ``objects``: those objects (:meth:`observed_moving` of the same history) where the
+        caller has them already (K samples of one window share them); None: found here."""
         return self._dynamic_carry(forecast_occ, history_occ, history_disp, yaw_change,
-                                   plan_lidar)[0]
+                                   plan_lidar, objects)[0]
 
     def carried_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
                           yaw_change: float | None, plan_lidar: np.ndarray
@@ -671,13 +675,26 @@ class Planner:
                                            plan_lidar)  # fmt: skip
         return carried_only(carried, occ)
 
-    def _dynamic_carry(self, forecast_occ, history_occ, history_disp, yaw_change, plan_lidar):
+    def observed_moving(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                        yaw_change: float | None) -> list | None:  # fmt: skip
+        """The moving objects the ego observed in its last two history frames, with their
+        velocities (:func:`occplan.dynamic_carry.observed_objects`; arguments as
+        :meth:`carry_dynamic`'s); None while ``config.dynamic_carry`` is off."""
+        cfg = self.config.dynamic_carry
+        if not cfg.enabled:
+            return None
+        history_occ = np.asarray(history_occ)
+        prev_occ, prev_pose = self.previous_frame(history_occ, history_disp, yaw_change)
+        return observed_objects(history_occ[-1], prev_occ, prev_pose, cfg)
+
+    def _dynamic_carry(self, forecast_occ, history_occ, history_disp, yaw_change, plan_lidar,
+                       objects=None):  # fmt: skip
         cfg = self.config.dynamic_carry
         if not cfg.enabled:
             return forecast_occ, None
         history_occ = np.asarray(history_occ)
-        prev_occ, prev_pose = self.previous_frame(history_occ, history_disp, yaw_change)
-        objects = observed_objects(history_occ[-1], prev_occ, prev_pose, cfg)
+        if objects is None:
+            objects = self.observed_moving(history_occ, history_disp, yaw_change)
         poses = poses_from_waypoints(plan_lidar, self.lidar2ego)
         return carry_dynamic_objects(forecast_occ, history_occ[-1], objects, poses, cfg)
 
@@ -963,17 +980,11 @@ class Planner:
         occ = np.concatenate([current_occ[None], future], axis=0)
         poses = np.concatenate([np.eye(4)[None], poses], axis=0)
         keep = None
-        if occupancy == "forecast" and self.config.forecast_gate.enabled:
-            keep = self.forecast_keep(current_occ, previous, times)
-        if occupancy == "forecast" and carried is not None:
-            keep = self.carried_keep(keep, carried, poses[1:])
+        if occupancy == "forecast":
+            keep = self.forecast_obstacle_keep(current_occ, previous, carried, poses[1:])
         if occupancy == "forecast" and samples is not None:
             sample_occ, plans, (r_hard, r_soft) = samples
-            k = len(sample_occ)
-            occ_k = np.concatenate([np.broadcast_to(current_occ, (k, 1, *current_occ.shape)),
-                                    np.asarray(sample_occ)], axis=1)  # (K, 7, X, Y, Z)
-            poses_k = np.stack([np.concatenate([np.eye(4)[None], poses_from_waypoints(
-                plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
+            occ_k, poses_k = self.sample_frames(current_occ, sample_occ, plans)
             return with_road(build_risk_costmaps(occ_k, poses_k, self.config.costmap_for(occupancy),
                                                  times,
                                                  self.config.sampling.threshold, r_hard,
@@ -982,6 +993,61 @@ class Planner:
                              self.config.road)  # fmt: skip
         return with_road(build_costmaps(occ, poses, self.config.costmap_for(occupancy), times,
                                         obstacle_keep=keep), self.config.road)  # fmt: skip
+
+    def forecast_obstacle_keep(self, current_occ: np.ndarray, previous, carried: np.ndarray | None,
+                               poses: np.ndarray) -> np.ndarray | None:  # fmt: skip
+        """(7, H, W) bool: where the ``forecast`` source's obstacles may stay in the planning
+        frame, the observed frame 0 then the 6 forecast steps (the forecast gate's
+        :meth:`forecast_keep`, the carried objects' cells kept by :meth:`carried_keep`:
+        ``carried`` (6, X, Y, Z) uint8 placed by ``poses`` (6, 4, 4) T_plan <- ego_k); None:
+        keep all (gate off, nothing carried)."""
+        keep = None
+        if self.config.forecast_gate.enabled:
+            keep = self.forecast_keep(current_occ, previous,
+                                      KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1))  # fmt: skip
+        if carried is not None:
+            keep = self.carried_keep(keep, carried, poses)
+        return keep
+
+    def sample_frames(self, current_occ: np.ndarray, sample_occ: np.ndarray, plans: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The risk-aware maps' input of K sampled futures: occupancy (K, 7, X, Y, Z), the
+        observed current frame (X, Y, Z) as frame 0 of every sample, then its forecast
+        ``sample_occ`` (K, 6, X, Y, Z); poses (K, 7, 4, 4) T_plan <- ego_k, each sample
+        along its own plan ``plans`` (K, 6, 2) [m] lidar frame."""
+        k = len(sample_occ)
+        occ_k = np.concatenate([np.broadcast_to(current_occ, (k, 1, *current_occ.shape)),
+                                np.asarray(sample_occ)], axis=1)  # (K, 7, X, Y, Z)
+        poses_k = np.stack([np.concatenate([np.eye(4)[None], poses_from_waypoints(
+            plan, self.lidar2ego)]) for plan in plans])  # (K, 7, 4, 4)
+        return occ_k, poses_k
+
+    def sampled_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                          command: np.ndarray | None = None, *,
+                          history_command: np.ndarray | None = None,
+                          yaw_change: float | None = None,
+                          sampling: SamplingConfig | None = None) -> np.ndarray:  # fmt: skip
+        """(K, 7, H, W) bool: the obstacle masks of K sampled futures (``sampling``;
+        default ``config.sampling``'s) in the planning frame of the ``forecast`` source's
+        maps, exactly as :meth:`plan_sources`' risk-aware maps read them: frame 0 the
+        observed current frame, each sample's steps with the static world and the carried
+        moving objects (:meth:`sampled_forecast`), placed along its own plan of the
+        command's mode (None: straight), cut by the forecast gate with the carried objects
+        kept (:meth:`forecast_obstacle_keep`). Their occupancy probability
+        (:func:`occplan.costmap.calibration.calibrated_probability`) is the one the
+        planner plans on; ``occplan eval-forecast`` scores and ``occplan calibrate`` fits
+        that one. Arguments as :meth:`plan`."""
+        occ_hist, disp, cmd_hist, _ = _check_history(history_occ, history_disp, command,
+                                                     history_command, yaw_change, self.limits)
+        sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist, sampling,
+                                                            yaw_change)  # fmt: skip
+        mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
+        plans = sample_modes[:, mode]  # (K, 6, 2), sample 0's the maps' warp plan
+        carried = self.carried_obstacles(occ_hist, disp, yaw_change, plans[0])
+        keep = self.forecast_obstacle_keep(occ_hist[-1], self.previous_frame(
+            occ_hist, disp, yaw_change), carried, poses_from_waypoints(plans[0], self.lidar2ego))
+        occ_k, poses_k = self.sample_frames(occ_hist[-1], sample_occ, plans)
+        return sample_masks(occ_k, poses_k, self.config.costmap_for("forecast"), keep)[0]
 
     def clearance_radii(self, controllers: tuple = ()) -> tuple[float, float]:
         """[m] (hard, soft) clearance radii of the MPC (disc radius + safety margin, +

@@ -95,8 +95,12 @@ def test_calibration_bins_brier_and_ece_by_hand():
     # bins: p=0 (y=1), p=0.25 (y=0, 1), p=1 (y=1): gaps 1, 0.25, 0 weighted 1, 2, 1
     assert s["calib.ece"] == pytest.approx(100 * (1 + 2 * 0.25) / 4)
     assert s["calib.brier"] == pytest.approx((1 + 0.0625 + 0.5625 + 0) / 4)
+    assert s["calib.missed"] == pytest.approx(25.0) and s["calib.missed_moving"] == 0
     other = CalibrationAccumulator().merge(acc)
     assert other.summary() == s
+    moving = np.array([[[True, False, False, True, False]]])  # the missed cell is a car
+    acc.add(prob, occupied, np.ones((1, 5), bool), moving=moving)
+    assert acc.summary()["calib.missed_moving"] == pytest.approx(100 * 1 / 8)
     with pytest.raises(DataError):
         acc.add(prob * 2, occupied)
 
@@ -156,13 +160,38 @@ def planner_pair(tmp_path_factory):
 
 
 def test_calibrated_sampled_planning_keeps_the_observed_frame_hard(planner_pair, sample):
-    """With the shipped calibration the forecast steps' maps follow the calibrated
-    probability (below 0.5 there: no hard forecast cell), the observed frame stays hard."""
+    """With the shipped calibration the forecast steps' hard cells are those whose
+    calibrated probability of the planner's own sample masks (what eval-forecast scores)
+    reaches the threshold; the observed frame stays hard as in the argmax maps."""
+    from occplan.costmap.calibration import calibrated_probability
+
     argmax, *_, calibrated = planner_pair
     kw = dict(history_command=sample.history_command)
     a = argmax.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
     c = calibrated.plan(sample.history_occ, sample.history_disp, sample.command, **kw)
-    assert calibrated.calibration is not None and max(calibrated.calibration.levels) < 0.5
+    masks = calibrated.sampled_obstacles(sample.history_occ, sample.history_disp,
+                                         sample.command, **kw)  # fmt: skip
+    prob = calibrated_probability(masks, np.arange(masks.shape[1]), calibrated.calibration)
     np.testing.assert_array_equal(c.costmaps.obstacle[0], a.costmaps.obstacle[0])
-    assert not c.costmaps.obstacle[1:].any()
+    np.testing.assert_array_equal(c.costmaps.obstacle[1:], prob[1:] >= 0.5)
     assert np.all(np.isfinite(c.costmaps.sdf)) and np.all(np.isfinite(c.optimized_lidar))
+
+
+def test_planner_truth_is_the_gt_in_the_planning_frame_and_its_view():
+    """eval-forecast's outcome: GT frames placed by their poses in the forecast maps'
+    planning frame; the scored area is the observed +-40 m that each GT frame covers."""
+    from occplan.eval.forecast_eval import planner_truth
+    from occplan.planner import Planner, default_planner_config
+
+    p = Planner(None, config=default_planner_config())
+    future = frames([[(100, 110, 98, 103)]] * 6)
+    shift = np.tile(np.eye(4), (6, 1, 1))
+    shift[:, 0, 3] = 8.0  # every GT frame 8 m ahead of the current one
+    gt, area, moving = planner_truth(p, future, shift)
+    np.testing.assert_array_equal(moving, gt)  # the box is a car
+    cfg = p.config.costmap_for("forecast")
+    i0, i1, j0, j1 = cfg.observed_cells()
+    assert gt.shape == area.shape == (6, *cfg.shape) and not area[:, :i0].any()
+    row = int((8.0 + 0.4 * 105 - 40.0 - cfg.x_range[0]) / cfg.resolution)  # the box's middle
+    assert gt[:, row, int(-cfg.y_range[0] / cfg.resolution)].all() and not gt[:, :row - 10].any()
+    assert area[:, i1 - 1].all() and not area[:, i0].any()  # frame k sees 8 .. 48 m, not -40

@@ -240,3 +240,38 @@ def test_beyond_the_view_only_the_carried_objects_stay(beyond_view):
 
     assert maps.obstacle[(2, *at(52.0, 0.0))]  # the car at 1 s: x 50 .. 54.4 m
     assert maps.obstacle[(2, *at(42.0, -30.0))] == (beyond_view == "forecast")
+
+
+def test_every_sample_carries_the_observed_car_into_the_probability(micro_planner):
+    """Sampled futures (K = 3): the car observed moving at 10.4 m/s is in every sample's
+    planning-frame obstacle mask at its extrapolated place, so the occupancy probability
+    the planner plans on (and eval-forecast scores) is 1 there, and the risk-aware maps
+    make it a hard obstacle."""
+    from occplan.costmap.calibration import calibrated_probability
+    from occplan.costmap.risk import build_risk_costmaps
+    from occplan.planner import Planner
+    from worldmodel import SamplingConfig
+
+    sampling = SamplingConfig(num_samples=3, temperature=1.0, seed=0, include_argmax=True)
+    p = Planner(micro_planner.forecaster, config=replace(
+        micro_planner.config, sampling=replace(micro_planner.config.sampling, calibration=None)))
+    prev = frame((CAR, 7.6, 12.0, -1.2, 0.8))
+    now = frame((CAR, 12.8, 17.2, -1.2, 0.8))
+    history, disp = np.stack([prev] * 4 + [now]), np.zeros((5, 2))
+    masks = p.sampled_obstacles(history, disp, yaw_change=0.0, sampling=sampling)
+    assert masks.shape[:2] == (3, 7) and masks.dtype == np.bool_
+    cfg = p.config.costmap_for("forecast")
+    prob = calibrated_probability(masks, np.arange(7), None)
+    for k, x in ((1, 20.2), (2, 25.4)):  # the car's middle at 0.5 / 1.0 s
+        mi, mj = int((x - cfg.x_range[0]) / cfg.resolution), int(-cfg.y_range[0] / cfg.resolution)
+        assert masks[:, k, mi, mj].all() and prob[k, mi, mj] == 1.0
+    occ, modes, _ = p.sampled_forecast(history, disp, None, sampling, 0.0)
+    occ_k, poses_k = p.sample_frames(now, occ, modes[:, 2])
+    risk = build_risk_costmaps(occ_k, poses_k, cfg, 0.5 * np.arange(7), 0.5, 1.55, 2.0)
+    assert risk.obstacle[1, int((20.2 - cfg.x_range[0]) / cfg.resolution),
+                         int(-cfg.y_range[0] / cfg.resolution)]  # fmt: skip
+    # sample 0 alone: the argmax maps' obstacles (the planner's K = 1 probability)
+    argmax = p.costmaps_for("forecast", now, occ[0], modes[0, 2], None, None,
+                            p.previous_frame(history, disp, 0.0),
+                            carried=p.carried_obstacles(history, disp, 0.0, modes[0, 2]))
+    np.testing.assert_array_equal(masks[0], argmax.obstacle)

@@ -19,6 +19,13 @@ probability that the cell is occupied, with a map fitted on a tuning split:
   probability levels (histogram binning; a merge of adjacent levels keeps the order),
   a step function over z.
 
+The masks are the ones the planner's risk-aware maps read
+(:meth:`occplan.planner.Planner.sampled_obstacles`: the planning frame, every sample with
+the static world and the carried moving objects, placed along its own plan and cut by
+the forecast gate), and the map is fitted against the GT frames placed by their true
+poses in that frame (:func:`occplan.eval.forecast_eval.planner_truth`), so the
+probability ``occplan eval-forecast`` scores is the one the planner plans on.
+
 The probability is therefore monotone in every evidence feature and lies in [0, 1].
 Frame 0 of the planner's maps (the observed current frame, the same in every sample)
 is not a forecast and keeps its share (0 / 1).

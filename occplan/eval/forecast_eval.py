@@ -18,12 +18,15 @@ at 1 / 2 / 3 s (default convention) of both rows goes into the metadata
 forecast keeps.
 
 Calibration (``sampling``, :mod:`occplan.metrics.calibration`): the occupancy
-probability of the argmax forecast (K = 1: 0 / 1) and of K sampled futures (the
-planner's sampled path: sample 0 the argmax, every sample with the static world carried
-along its own plan), against the GT's obstacle columns of each step, over the planning
-area's cells that the GT or a sample marks occupied: Brier score, ECE (10 bins weighted
-by count) in the metadata (``calibration``) and a third table; ``occplan eval-forecast``
-draws the reliability diagram ``reliability.png`` from them. With ``calibration`` (an
+probability the planner plans on, of the argmax forecast (K = 1: 0 / 1) and of K sampled
+futures (sample 0 the argmax): the obstacle masks of the ``forecast`` source's risk-aware
+maps (:meth:`occplan.planner.Planner.sampled_obstacles`: planning frame, every sample
+with the static world and the carried moving objects along its own plan, cut by the
+forecast gate), against the GT frames placed by their true poses in the same frame
+(:func:`planner_truth`), over the cells of the observed +-40 m that each GT frame covers
+and that the GT or a sample marks occupied: Brier score, ECE (10 bins weighted by count)
+in the metadata (``calibration``) and a third table; ``occplan eval-forecast`` draws the
+reliability diagram ``reliability.png`` from them. With ``calibration`` (an
 :class:`occplan.costmap.calibration.OccupancyCalibration`) the calibrated probability of
 the argmax (K = 1) and of the K samples is scored beside the share, on the same cells,
 and once more over the cells the samples mark (the part of the scored set that does not
@@ -39,17 +42,19 @@ from pathlib import Path
 import numpy as np
 
 from occplan.atomic import atomic_write_text
-from occplan.constants import CLASS_NAMES, NUM_SEMANTIC_CLASSES
-from occplan.costmap import CostMapConfig, bev_masks
+from occplan.constants import CAR, CLASS_NAMES, FREE, NUM_FUTURE, NUM_SEMANTIC_CLASSES
 from occplan.costmap.calibration import calibrated_probability
-from occplan.costmap.probability import sample_obstacle_masks
+from occplan.costmap.risk import sample_masks
 from occplan.data.types import warp_occupancy
+from occplan.dynamic_carry import MOVING_CLASS_GROUPS
 from occplan.errors import ConfigError
 from occplan.metrics.calibration import CalibrationAccumulator
 from occplan.metrics.occupancy import OccupancyMetricAccumulator, copy_paste_forecast
 from occplan.metrics.results import HORIZONS, EvalResults, at_frames, format_cell, markdown_table
 from worldmodel import SamplingConfig
 
+MOVING_CLASSES = sum(MOVING_CLASS_GROUPS.values(), ())
+"""The class ids of moving objects (the missed share is split into them and the rest)."""
 ROWS = ("world model", "world model, dynamic carry", "world model, decoded only",
         "current frame moved by the plan", "copy & paste")
 ROW_SOURCES = ("forecast the planner uses", "forecast, static world and moving objects "
@@ -85,7 +90,6 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
     n = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     accs = {row: OccupancyMetricAccumulator() for row in ROWS}
     cost_cfg = planner.config.costmap
-    area = planning_area(cost_cfg, dataset[0].history_occ.shape[1:3]) if sampling else None
     calib = {} if sampling is None else {"argmax (K = 1)": CalibrationAccumulator(),
                                          sampled_label(sampling): CalibrationAccumulator()}
     maps = {}
@@ -112,18 +116,18 @@ def evaluate_forecast(data_root: str, infos: str, checkpoint: str, protocol: str
         for row, pred in zip(ROWS, preds, strict=True):
             accs[row].add(pred, s.future_occ)
         if sampling is not None:
-            gt_occupied, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
-            samples, _, _ = planner.sampled_forecast(history_occ, np.asarray(s.history_disp),
-                                                     hist_cmd, sampling, yaw)  # fmt: skip
-            for name, occ in zip(list(calib)[:2], (preds[0][None], samples), strict=True):
-                masks = sample_obstacle_masks(occ, cost_cfg)  # (K, S, X, Y)
-                share = masks.mean(axis=0)
-                calib[name].add(share, gt_occupied, area)
+            masks = planner.sampled_obstacles(
+                history_occ, np.asarray(s.history_disp), s.command if use_command else None,
+                history_command=hist_cmd, yaw_change=yaw, sampling=sampling)[:, 1:]
+            gt_occupied, area, moving = planner_truth(planner, s.future_occ, s.future_poses)
+            steps = np.arange(1, NUM_FUTURE + 1)
+            for name, m in zip(list(calib)[:2], (masks[:1], masks), strict=True):
+                share = m.mean(axis=0)  # (6, H, W), sample 0 alone: the argmax maps' 0 / 1
+                calib[name].add(share, gt_occupied, area, moving=moving)
                 if name in maps:
-                    steps = np.arange(1, masks.shape[1] + 1)
-                    prob = calibrated_probability(masks, steps, maps[name])
+                    prob = calibrated_probability(m, steps, maps[name])
                     marked = share > 0
-                    calib[f"{name}, calibrated"].add(prob, gt_occupied, area, marked)
+                    calib[f"{name}, calibrated"].add(prob, gt_occupied, area, marked, moving)
                     calib[f"{name}, calibrated, sample-marked cells"].add(
                         prob, gt_occupied & marked, area, marked)
     metadata = {"data_root": str(data_root), "infos": str(infos), "checkpoint": str(checkpoint),
@@ -158,21 +162,37 @@ def sampled_label(sampling: SamplingConfig) -> str:
     return f"sampled (K = {sampling.num_samples}, T = {sampling.temperature:g}{top})"
 
 
-def planning_area(config: CostMapConfig, grid_xy: tuple[int, int]) -> np.ndarray:
-    """(X, Y) bool: the source-grid columns (each step's ego frame) whose centres lie in
-    the cost maps' x / y range (the planning area)."""
-    x = config.source_grid_min[0] + config.source_voxel_size * (np.arange(grid_xy[0]) + 0.5)
-    y = config.source_grid_min[1] + config.source_voxel_size * (np.arange(grid_xy[1]) + 0.5)
-    in_x = (x >= config.x_range[0]) & (x <= config.x_range[1])
-    in_y = (y >= config.y_range[0]) & (y <= config.y_range[1])
-    return in_x[:, None] & in_y[None, :]
+def planner_truth(planner, future_occ: np.ndarray, future_poses: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """What the planner's occupancy probability is scored against: the GT's obstacle
+    masks (6, H, W) bool of the forecast steps in the planning frame of the ``forecast``
+    source's maps (GT frame k, ``future_occ`` (6, X, Y, Z), placed by its true pose
+    ``future_poses`` (6, 4, 4) T_now <- ego_k, as the ``gt`` source's maps place it) and
+    the scored area (6, H, W) bool: the cells of the current frame's observed area
+    (+-40 m) that GT frame k's grid covers (beyond it the GT says nothing); and the GT
+    obstacle cells (6, H, W) bool of moving objects
+    (:data:`occplan.dynamic_carry.MOVING_CLASS_GROUPS`)."""
+    cfg = planner.config.costmap_for("forecast")
+    poses = np.asarray(future_poses, dtype=np.float64)[None]  # (1, 6, 4, 4)
+    future_occ = np.ascontiguousarray(future_occ)
+    gt, _ = sample_masks(future_occ[None], poses, cfg)
+    moving_only = np.where(np.isin(future_occ, MOVING_CLASSES), future_occ, FREE).astype(np.uint8)
+    moving, _ = sample_masks(moving_only[None], poses, cfg)
+    solid = np.full((1, *np.shape(future_occ)), CAR, dtype=np.uint8)  # every column occupied
+    view, _ = sample_masks(solid, poses, cfg)  # (1, 6, H, W): where frame k's grid lands
+    i0, i1, j0, j1 = cfg.observed_cells()
+    observed = np.zeros(cfg.shape, dtype=bool)
+    observed[i0:i1, j0:j1] = True
+    return gt[0], view[0] & observed[None], moving[0] & gt[0]
 
 
 def calibration_markdown(calibration: dict) -> str:
     """ECE [%], Brier score and scored cells of each calibration row."""
-    head = ["probability", "ECE (%)", "Brier", "cells scored", "missed (%)"]
+    head = ["probability", "ECE (%)", "Brier", "cells scored", "missed (%)",
+            "missed moving (%)"]
     body = [[name, format_cell(c["calib.ece"]), f"{c['calib.brier']:.4f}", str(c["calib.cells"]),
-             format_cell(c.get("calib.missed", float("nan")))]
+             format_cell(c.get("calib.missed", float("nan"))),
+             format_cell(c.get("calib.missed_moving", float("nan")))]
             for name, c in calibration.items()]  # fmt: skip
     return markdown_table(head, body)
 
@@ -221,13 +241,15 @@ def fit_calibration(data_root: str, infos: str, checkpoint: str, ks: tuple[int, 
     for each K in ``ks`` on a tuning split: windows 0, every, 2 every, ... (at most
     ``max_samples``), max(ks) futures per window drawn as the planner draws them
     (``sampling``, sample 0 the argmax); the map for K uses samples 0 .. K-1 (samples 1 ..
-    K-1 are draws like any others), fitted on every cell of the planning area of the 6
-    forecast steps against the GT's obstacle columns. Returns an OccupancyCalibration."""
+    K-1 are draws like any others), fitted on every cell of the scored area of the 6
+    forecast steps (the observed +-40 m each GT frame covers, free cells included) on the
+    planner's masks (:meth:`occplan.planner.Planner.sampled_obstacles`) against the GT
+    placed in the same frame (:func:`planner_truth`). Returns an OccupancyCalibration."""
     from tqdm import tqdm
 
     from occplan.costmap.calibration import CalibrationFitter, OccupancyCalibration
     from occplan.data.dataset import WindowDataset
-    from occplan.planner import Planner, history_commands
+    from occplan.planner import Planner, history_commands, history_yaw_change
     from worldmodel import Forecaster, load_checkpoint
     from worldmodel.checkpoint import resolve_checkpoint
 
@@ -241,17 +263,16 @@ def fit_calibration(data_root: str, infos: str, checkpoint: str, ks: tuple[int, 
     cost_cfg = planner.config.costmap
     sampling = dataclasses.replace(sampling, num_samples=max(ks), include_argmax=True)
     indices = list(range(0, len(dataset), every))[:max_samples]
-    area = planning_area(cost_cfg, dataset[0].history_occ.shape[1:3])
     fitters = {k: CalibrationFitter(k) for k in sorted(set(ks))}
+    steps = np.arange(1, NUM_FUTURE + 1)
     for i in tqdm(indices, desc="calibrate", unit="sample", disable=not progress):
         s = dataset[i]
         hist_cmd = history_commands(s.command, s.history_command) if use_command else None
-        samples, _, _ = planner.sampled_forecast(np.asarray(s.history_occ),
-                                                 np.asarray(s.history_disp), hist_cmd,
-                                                 sampling)  # fmt: skip
-        masks = sample_obstacle_masks(samples, cost_cfg)  # (K, S, X, Y)
-        gt, _ = bev_masks(np.ascontiguousarray(s.future_occ), cost_cfg)
-        steps = np.arange(1, masks.shape[1] + 1)
+        masks = planner.sampled_obstacles(
+            np.asarray(s.history_occ), np.asarray(s.history_disp),
+            s.command if use_command else None, history_command=hist_cmd,
+            yaw_change=history_yaw_change(s), sampling=sampling)[:, 1:]  # (K, 6, H, W)
+        gt, area, _ = planner_truth(planner, s.future_occ, s.future_poses)
         for k, fitter in fitters.items():
             fitter.add(masks[:k], steps, gt, area)
     name = Path(str(checkpoint)).name

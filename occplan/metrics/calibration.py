@@ -1,14 +1,15 @@
 """Calibration of a forecast's occupancy probability: reliability bins, Brier score, ECE.
 
-The probability is :func:`occplan.costmap.probability.occupancy_probability`: per forecast
-step and BEV column (each step in its own ego frame), the share of K sampled futures
-whose column holds an obstacle in the ego height band; K = 1 (the argmax forecast) gives
-0 / 1. The outcome is the same column test on the GT frame of that step.
+The probability is the one the planner plans on (:mod:`occplan.eval.forecast_eval`):
+per forecast step and BEV cell of the ``forecast`` source's maps (planning frame), the
+share of K sampled futures whose obstacle mask holds the cell, or its calibrated
+probability; K = 1 (the argmax forecast) gives 0 / 1. The outcome is the GT frame of that
+step placed by its true pose in the same frame.
 
-Where it is scored: the cells of the planning area (the cost maps' x / y range, in each
-step's ego frame) that the GT or at least one sample marks occupied (for a calibrated
-probability, :mod:`occplan.costmap.calibration`, the same cells: ``marked`` is then the
-samples' union, not where the probability is above 0). The cells that every
+Where it is scored: the cells of the area (the observed +-40 m that the GT frame covers)
+that the GT or at least one sample marks occupied (for a calibrated probability,
+:mod:`occplan.costmap.calibration`, the same cells: ``marked`` is then the samples'
+union, not where the probability is above 0). The cells that every
 sample and the GT leave free (about 97 % of a 200 x 200 frame) would each add a perfect
 (0, 0) pair and make any model look calibrated; they are left out.
 
@@ -21,6 +22,9 @@ sample and the GT leave free (about 97 % of a 200 x 200 frame) would each add a 
 * Missed [%]: the share of the scored cells that no sample marks (GT obstacles the
   samples miss). Each is an outcome 1 by how the cells are chosen, so it adds about
   ``missed x (1 - p)`` to the ECE of any probability that does not know where they are.
+  Missed moving [%]: those of them that are GT cells of moving objects (vehicles,
+  pedestrians, two-wheelers: :data:`occplan.dynamic_carry.MOVING_CLASS_GROUPS`); the
+  rest are static obstacles.
 
 The accumulator keeps sums only (per bin: count, sum of p, sum of y; the sum of squared
 errors), so shards merge exactly by addition.
@@ -49,13 +53,17 @@ class CalibrationAccumulator:
         self.sum_y = np.zeros(num_bins, dtype=np.int64)
         self.sum_sq = 0.0
         self.missed = 0
+        self.missed_moving = 0
 
     def add(self, prob: np.ndarray, occupied: np.ndarray, area: np.ndarray | None = None,
-            marked: np.ndarray | None = None) -> None:  # fmt: skip
+            marked: np.ndarray | None = None, moving: np.ndarray | None = None
+            ) -> None:  # fmt: skip
         """One window's probability (S, X, Y) float in [0, 1] against the GT's obstacle
-        columns (S, X, Y) bool; ``area`` (X, Y) bool: the planning area (None: all cells).
+        columns (S, X, Y) bool; ``area`` (X, Y) or (S, X, Y) bool: the scored area (None: all
+        cells).
         Only cells that the GT or some sample marks occupied are scored; ``marked`` (S, X,
-        Y) bool: the cells some sample occupies (None: where p > 0)."""
+        Y) bool: the cells some sample occupies (None: where p > 0); ``moving`` (S, X, Y)
+        bool: the GT cells of moving objects (the missed ones are counted apart)."""
         p = np.asarray(prob, dtype=np.float64)
         y = np.asarray(occupied)
         if y.dtype != np.bool_ or p.shape != y.shape or p.ndim != 3:
@@ -70,12 +78,18 @@ class CalibrationAccumulator:
         scored = marked | y
         if area is not None:
             area = np.asarray(area)
-            if area.dtype != np.bool_ or area.shape != p.shape[1:]:
-                raise DataError(f"calibration: area must be {p.shape[1:]} bool, got "
-                                f"{area.dtype} {area.shape}")  # fmt: skip
-            scored &= area[None]
+            if area.dtype != np.bool_ or area.shape not in (p.shape, p.shape[1:]):
+                raise DataError(f"calibration: area must be {p.shape} or {p.shape[1:]} bool, "
+                                f"got {area.dtype} {area.shape}")  # fmt: skip
+            scored &= area
         ps, ys = p[scored], y[scored]
         self.missed += int(np.count_nonzero(scored & ~marked))
+        if moving is not None:
+            moving = np.asarray(moving)
+            if moving.dtype != np.bool_ or moving.shape != p.shape:
+                raise DataError(f"calibration: moving must be {p.shape} bool, got "
+                                f"{moving.dtype} {moving.shape}")  # fmt: skip
+            self.missed_moving += int(np.count_nonzero(scored & ~marked & moving))
         b = np.minimum((ps * self.num_bins).astype(np.int64), self.num_bins - 1)
         self.count += np.bincount(b, minlength=self.num_bins)
         self.sum_p += np.bincount(b, weights=ps, minlength=self.num_bins)
@@ -91,6 +105,7 @@ class CalibrationAccumulator:
         self.sum_y += other.sum_y
         self.sum_sq += other.sum_sq
         self.missed += other.missed
+        self.missed_moving += other.missed_moving
         return self
 
     @property
@@ -111,17 +126,19 @@ class CalibrationAccumulator:
                              for v, e in zip(observed, empty, strict=True)]}  # fmt: skip
 
     def summary(self) -> dict[str, float]:
-        """``calib.ece`` [%], ``calib.brier`` [1], ``calib.cells`` and ``calib.missed`` [%]
-        (NaN when no cell was scored)."""
+        """``calib.ece`` [%], ``calib.brier`` [1], ``calib.cells``, ``calib.missed`` [%] and
+        ``calib.missed_moving`` [%] (the missed cells of moving objects, of all scored
+        cells; 0 where ``add`` got no ``moving``) (NaN when no cell was scored)."""
         n = self.cells
         if n == 0:
             return {"calib.ece": float("nan"), "calib.brier": float("nan"), "calib.cells": 0,
-                    "calib.missed": float("nan")}  # fmt: skip
+                    "calib.missed": float("nan"), "calib.missed_moving": float("nan")}
         full = self.count > 0
         gap = np.abs(self.sum_p[full] - self.sum_y[full]) / self.count[full]
         ece = float(np.sum(self.count[full] / n * gap))
         return {"calib.ece": 100.0 * ece, "calib.brier": self.sum_sq / n, "calib.cells": n,
-                "calib.missed": 100.0 * self.missed / n}
+                "calib.missed": 100.0 * self.missed / n,
+                "calib.missed_moving": 100.0 * self.missed_moving / n}
 
 
 __all__ = ["NUM_BINS", "CalibrationAccumulator"]
