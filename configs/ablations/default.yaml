@@ -53,6 +53,10 @@ variants:
     controllers: [learned, osqp, casadi]
     occupancy: [forecast]
     planner: {sampling: {enabled: true, num_samples: 4}}
+  - name: sampled-k4-calibrated # K = 4 on the shipped calibrated probability (docs/sampled_planning.md)
+    controllers: [learned, osqp, casadi]
+    occupancy: [forecast]
+    planner: {sampling: {enabled: true, num_samples: 4, calibration: shipped}}
   - name: sampled-k8            # K = 8
     controllers: [learned, osqp, casadi]
     occupancy: [forecast]

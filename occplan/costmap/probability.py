@@ -8,6 +8,11 @@ an obstacle in every sample has probability 1 exactly where the argmax path's ma
 ``worldmodel.Forecaster.forecast(..., sampling=SamplingConfig(...))``, whose
 ``SampledForecast.occ`` is (B, K, S, X, Y, Z); this module takes one window of it as a
 numpy array (the world model is a lower layer and is not imported here).
+
+This is the share in each step's own ego frame, as decoded. The probability the planner
+plans on, and ``occplan eval-forecast`` scores, is that of the planning-frame masks of
+the risk-aware maps (:meth:`occplan.planner.Planner.sampled_obstacles`: every sample
+placed along its own plan, the forecast gate applied).
 """
 
 from __future__ import annotations

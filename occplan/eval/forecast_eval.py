@@ -226,8 +226,9 @@ def forecast_markdown(results: EvalResults) -> str:
     text = (results.to_markdown() + "\nPer-class IoU (default convention):\n\n"
             + class_iou_markdown(results.metadata["class_iou"]))
     if "calibration" in results.metadata:
-        text += ("\nObstacle probability calibration (ego height band, planning area, cells "
-                 "the GT or a sample marks occupied; 10 bins):\n\n"
+        text += ("\nObstacle probability calibration of the planner's maps (planning frame, "
+                 "ego height band, observed +-40 m the GT frame covers, cells the GT or a "
+                 "sample marks occupied; 10 bins):\n\n"
                  + calibration_markdown(results.metadata["calibration"]))
     return text
 
