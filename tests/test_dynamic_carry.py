@@ -275,3 +275,23 @@ def test_every_sample_carries_the_observed_car_into_the_probability(micro_planne
                             p.previous_frame(history, disp, 0.0),
                             carried=p.carried_obstacles(history, disp, 0.0, modes[0, 2]))
     np.testing.assert_array_equal(masks[0], argmax.obstacle)
+
+
+def test_objects_found_once_carry_as_objects_found_per_call():
+    """The K samples of a window share the observed objects (found once): the carry with
+    them given is the carry that finds them itself, and off there are none."""
+    from occplan.planner import Planner, constant_velocity_lidar, default_planner_config
+
+    p = Planner(None, config=replace(default_planner_config(), dynamic_carry=ON))
+    prev = frame((CAR, 7.6, 12.0, -1.2, 0.8), (PEDESTRIAN, -6.0, -5.6, 4.0, 4.4))
+    now = frame((CAR, 12.8, 17.2, -1.2, 0.8), (PEDESTRIAN, -5.6, -5.2, 4.0, 4.4))
+    history, disp = np.stack([prev] * 4 + [now]), np.full((5, 2), [1.0, 0.0])
+    plan = constant_velocity_lidar(disp)
+    empty = np.full((6, *GRID_SHAPE), FREE, dtype=np.uint8)
+    objects = p.observed_moving(history, disp, 0.0)
+    assert len(objects) == 2
+    np.testing.assert_array_equal(p.carry_dynamic(empty, history, disp, 0.0, plan, objects),
+                                  p.carry_dynamic(empty, history, disp, 0.0, plan))
+    off = Planner(None, config=replace(default_planner_config(),
+                                       dynamic_carry=replace(ON, enabled=False)))
+    assert off.observed_moving(history, disp, 0.0) is None
