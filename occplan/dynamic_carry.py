@@ -62,6 +62,7 @@ from occplan.constants import (
     KEYFRAME_DT,
     MOTORCYCLE,
     NUM_CLASSES,
+    NUM_FUTURE,
     PEDESTRIAN,
     TRAILER,
     TRUCK,
@@ -118,6 +119,14 @@ class DynamicCarryConfig:
     +-40 m (``PlannerConfig.forecast_x_range`` beyond the grid): "forecast" (the model's
     and the carried ones) or "carried" (only the carried objects: the model's far field
     is a guess, what the ego saw driving into it is not)."""
+    vacate_decel: float | None = None
+    """[m/s^2] None: the forecast's own version of a carried object stays (the union).
+    A number: in frame k the forecast's obstacles on the columns a matched moving object
+    must have left by t_k, even braking this hard from its observed speed, and cannot
+    reach at that speed either, are dropped (:func:`vacated_columns`): the world model
+    can keep a fast car where it was (in closed loop on a highway the decoded traffic
+    stood still in the ground frame, a wall across the ego's lane, while the carried cars
+    drove on); docs/sim.md, "Phantoms of moving traffic"."""
     z_min: float = -1.0
     """[m] height band of the columns that define objects (ego frame; the cost maps')."""
     z_max: float = 2.0
@@ -137,6 +146,11 @@ class DynamicCarryConfig:
                     or v < 0:  # fmt: skip
                 raise ConfigError(f"DynamicCarryConfig.{name}: expected a finite number >= 0, "
                                   f"got {v!r}")  # fmt: skip
+        d = self.vacate_decel
+        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, float))
+                              or not np.isfinite(d) or d <= 0):  # fmt: skip
+            raise ConfigError(f"DynamicCarryConfig.vacate_decel: expected null or a finite "
+                              f"number > 0, got {self.vacate_decel!r}")  # fmt: skip
         if self.beyond_view not in BEYOND_VIEW:
             raise ConfigError(f"DynamicCarryConfig.beyond_view: {self.beyond_view!r} is not one "
                               f"of {BEYOND_VIEW}")  # fmt: skip
@@ -387,6 +401,58 @@ def carry_dynamic_objects(forecast_occ: np.ndarray, current_occ: np.ndarray,
     return out, carried
 
 
+VACATE_STEP = 0.2
+"""[m] spacing of the positions an object's columns are swept through (half a cell)."""
+VACATE_GROW = 2
+"""[cells] growth of the vacated columns (0.8 m): the decoded copy of a car is blurred
+by a cell or two beyond the observed one's columns."""
+
+
+def vacated_columns(objects: list[CarriedObject], decel: float, frames: int = NUM_FUTURE
+                    ) -> np.ndarray:  # fmt: skip
+    """(frames, X, Y) bool, current ego frame grid: per forecast frame k (t_k = 0.5 (k + 1)
+    s) the columns that some matched moving object of ``objects`` covered on its way from
+    now to the least distance it drives by t_k braking at ``decel`` [m/s^2] from its
+    observed speed (its stopping distance if it stops sooner), grown by
+    :data:`VACATE_GROW` cells, less
+    the columns it covers anywhere from there to where its observed speed takes it: where
+    no braking lets it still be, nor its observed speed put it. Still and unmatched
+    objects vacate nothing."""
+    if not decel > 0:
+        raise ConfigError(f"vacated_columns: decel must be > 0, got {decel}")
+    nx, ny = GRID_SHAPE[:2]
+    out = np.zeros((frames, nx, ny), dtype=bool)
+    for obj in objects:
+        speed = float(np.linalg.norm(obj.velocity))
+        if not obj.matched or speed <= 0.0:
+            continue
+        step = obj.velocity / speed * VACATE_STEP / VOXEL_SIZE  # [cells] per swept position
+        for k in range(frames):
+            t = KEYFRAME_DT * (k + 1)
+            s_min = speed * t - 0.5 * decel * t * t if speed > decel * t else \
+                speed * speed / (2.0 * decel)  # fmt: skip
+            n_min, n_max = int(s_min / VACATE_STEP), int(np.ceil(speed * t / VACATE_STEP))
+            if n_min < 1:
+                continue
+            left = _swept(obj.cells, step, 0, n_min, (nx, ny))
+            left = ndimage.binary_dilation(left, structure=np.ones((3, 3), dtype=bool),
+                                           iterations=VACATE_GROW)  # fmt: skip
+            out[k] |= left & ~_swept(obj.cells, step, n_min, n_max, (nx, ny))
+    return out
+
+
+def _swept(cells: np.ndarray, step: np.ndarray, first: int, last: int,
+           shape: tuple[int, int]) -> np.ndarray:  # fmt: skip
+    """(X, Y) bool: ``cells`` (N, 2) shifted by n * ``step`` (2,) [cells], n = first ..
+    last, rounded to the grid and clipped to it."""
+    n = np.arange(first, last + 1)[:, None, None]
+    idx = np.rint(cells[None] + n * step[None, None]).astype(np.int64).reshape(-1, 2)
+    ok = (idx[:, 0] >= 0) & (idx[:, 0] < shape[0]) & (idx[:, 1] >= 0) & (idx[:, 1] < shape[1])
+    mask = np.zeros(shape, dtype=bool)
+    mask[idx[ok, 0], idx[ok, 1]] = True
+    return mask
+
+
 def _check_frame(occ: np.ndarray, name: str) -> np.ndarray:
     occ = np.asarray(occ)
     if occ.dtype != np.uint8 or occ.shape != GRID_SHAPE:
@@ -404,4 +470,4 @@ def carried_only(carried: np.ndarray, occ: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["MOVING_CLASS_GROUPS", "CarriedObject", "DynamicCarryConfig",
-           "carried_only", "carry_dynamic_objects", "observed_objects"]
+           "carried_only", "carry_dynamic_objects", "observed_objects", "vacated_columns"]

@@ -60,7 +60,7 @@ from occplan.constants import (
     NUM_HISTORY,
 )
 from occplan.costmap import CostMapConfig, CostMaps, build_costmaps, padded_bev_codes, warp_bev
-from occplan.costmap.build import height_band
+from occplan.costmap.build import height_band, padded_mask_codes
 from occplan.costmap.calibration import CalibrationMap, load_calibration
 from occplan.costmap.gating import ForecastGateConfig, reachable_mask
 from occplan.costmap.risk import build_risk_costmaps, sample_masks
@@ -70,6 +70,7 @@ from occplan.dynamic_carry import (
     carried_only,
     carry_dynamic_objects,
     observed_objects,
+    vacated_columns,
 )
 from occplan.errors import ConfigError, DataError, UsageError
 from occplan.geometry import TRAJECTORY_RULES, chain_displacements, lidar2ego_matrix, se2
@@ -687,6 +688,18 @@ class Planner:
         prev_occ, prev_pose = self.previous_frame(history_occ, history_disp, yaw_change)
         return observed_objects(history_occ[-1], prev_occ, prev_pose, cfg)
 
+    def vacated_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
+                          yaw_change: float | None) -> np.ndarray | None:  # fmt: skip
+        """(6, X, Y) bool, current ego frame grid: the columns the observed moving objects
+        have left in each forecast frame (:func:`occplan.dynamic_carry.vacated_columns`),
+        where the forecast's obstacles are dropped (:meth:`carried_keep`); None while
+        ``config.dynamic_carry`` is off or its ``vacate_decel`` is None."""
+        cfg = self.config.dynamic_carry
+        if not cfg.enabled or cfg.vacate_decel is None:
+            return None
+        objects = self.observed_moving(history_occ, history_disp, yaw_change)
+        return vacated_columns(objects, float(cfg.vacate_decel))
+
     def _dynamic_carry(self, forecast_occ, history_occ, history_disp, yaw_change, plan_lidar,
                        objects=None):  # fmt: skip
         cfg = self.config.dynamic_carry
@@ -788,9 +801,10 @@ class Planner:
         default_mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
         warp_plan = None if modes is None else modes[default_mode]
         previous = self.previous_frame(occ_hist, disp, yaw_change)
-        carried = None
+        carried = vacated = None
         if "forecast" in sources:
             carried = self.carried_obstacles(occ_hist, disp, yaw_change, warp_plan)
+            vacated = self.vacated_obstacles(occ_hist, disp, yaw_change)
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
             t1 = time.perf_counter()
@@ -800,7 +814,8 @@ class Planner:
                     controllers))
             costmaps = self.costmaps_for(source, occ_hist[-1], forecast_occ, warp_plan,
                                          future_occ, future_poses, previous=previous,
-                                         samples=risk, carried=carried)  # fmt: skip
+                                         samples=risk, carried=carried,
+                                         vacated=vacated)  # fmt: skip
             t2 = time.perf_counter()
             if reference is not None:
                 mode, selection = None, "given"
@@ -937,7 +952,8 @@ class Planner:
                      future_occ: np.ndarray | None, future_poses: np.ndarray | None,
                      previous: tuple[np.ndarray, np.ndarray] | None = None,
                      samples: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None,
-                     carried: np.ndarray | None = None) -> CostMaps:  # fmt: skip
+                     carried: np.ndarray | None = None,
+                     vacated: np.ndarray | None = None) -> CostMaps:  # fmt: skip
         """Cost maps of one occupancy source in the planning frame: the observed current
         frame at 0 s, then the 6 steps at 0.5 .. 3.0 s.
 
@@ -957,6 +973,10 @@ class Planner:
 
         carried: (6, X, Y, Z) uint8 the carried moving objects alone (:meth:`carried_obstacles`,
         placed along ``warp_plan_lidar``; ``forecast`` only): :meth:`carried_keep`.
+
+        vacated: (6, X, Y) bool, current ego frame grid, the columns observed moving
+        objects have left (:meth:`vacated_obstacles`; ``forecast`` with ``carried`` only):
+        the forecast's obstacles there are dropped (:meth:`carried_keep`).
         """
         times = KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1)
         if occupancy == "forecast":
@@ -981,7 +1001,8 @@ class Planner:
         poses = np.concatenate([np.eye(4)[None], poses], axis=0)
         keep = None
         if occupancy == "forecast":
-            keep = self.forecast_obstacle_keep(current_occ, previous, carried, poses[1:])
+            keep = self.forecast_obstacle_keep(current_occ, previous, carried, poses[1:],
+                                               vacated)  # fmt: skip
         if occupancy == "forecast" and samples is not None:
             sample_occ, plans, (r_hard, r_soft) = samples
             occ_k, poses_k = self.sample_frames(current_occ, sample_occ, plans)
@@ -995,18 +1016,20 @@ class Planner:
                                         obstacle_keep=keep), self.config.road)  # fmt: skip
 
     def forecast_obstacle_keep(self, current_occ: np.ndarray, previous, carried: np.ndarray | None,
-                               poses: np.ndarray) -> np.ndarray | None:  # fmt: skip
+                               poses: np.ndarray, vacated: np.ndarray | None = None
+                               ) -> np.ndarray | None:  # fmt: skip
         """(7, H, W) bool: where the ``forecast`` source's obstacles may stay in the planning
         frame, the observed frame 0 then the 6 forecast steps (the forecast gate's
         :meth:`forecast_keep`, the carried objects' cells kept by :meth:`carried_keep`:
-        ``carried`` (6, X, Y, Z) uint8 placed by ``poses`` (6, 4, 4) T_plan <- ego_k); None:
-        keep all (gate off, nothing carried)."""
+        ``carried`` (6, X, Y, Z) uint8 placed by ``poses`` (6, 4, 4) T_plan <- ego_k, less the
+        columns observed moving objects have left, ``vacated``); None: keep all (gate off,
+        nothing carried)."""
         keep = None
         if self.config.forecast_gate.enabled:
             keep = self.forecast_keep(current_occ, previous,
                                       KEYFRAME_DT * np.arange(0, NUM_FUTURE + 1))  # fmt: skip
         if carried is not None:
-            keep = self.carried_keep(keep, carried, poses)
+            keep = self.carried_keep(keep, carried, poses, vacated)
         return keep
 
     def sample_frames(self, current_occ: np.ndarray, sample_occ: np.ndarray, plans: np.ndarray
@@ -1091,20 +1114,26 @@ class Planner:
         return reachable_mask(times, observed[1], observed[0], self.config.forecast_gate,
                               cfg.resolution, cfg.observed_cells())  # fmt: skip
 
-    def carried_keep(self, keep: np.ndarray | None, carried: np.ndarray, poses: np.ndarray
-                     ) -> np.ndarray | None:  # fmt: skip
+    def carried_keep(self, keep: np.ndarray | None, carried: np.ndarray, poses: np.ndarray,
+                     vacated: np.ndarray | None = None) -> np.ndarray | None:  # fmt: skip
         """The forecast's obstacle keep mask (7, H, W) bool (the gate's; None: keep all)
         with the carried objects' cells (``carried`` (6, X, Y, Z) uint8, frame k placed by
         ``poses[k]`` (4, 4) T_plan <- ego_k) kept: they move as observed, not at the gate's
         bound for unknown motion. With ``dynamic_carry.beyond_view: carried``, beyond the
         current frame's observed area (maps reaching past +-40 m) only they are kept: the
-        world model's far field is a guess, what the ego saw driving there is not."""
+        world model's far field is a guess, what the ego saw driving there is not.
+        ``vacated`` (6, X, Y) bool (current ego frame grid, :meth:`vacated_obstacles`):
+        frame k drops the forecast's obstacles on those columns (the carried ones stay)."""
         cfg = self.config.costmap_for("forecast")
         obstacle, _ = warp_bev(padded_bev_codes(np.asarray(carried), cfg), poses, cfg)
         if keep is None:
-            if self.config.dynamic_carry.beyond_view != "carried":
+            if self.config.dynamic_carry.beyond_view != "carried" and vacated is None:
                 return None
             keep = np.ones((len(poses) + 1, *cfg.shape), dtype=bool)
+        if vacated is not None:
+            left, _ = warp_bev(padded_mask_codes(np.asarray(vacated, dtype=bool)),
+                               np.tile(np.eye(4), (len(poses), 1, 1)), cfg)  # fmt: skip
+            keep[1:] &= ~left  # the current ego frame is the planning frame
         keep[1:] |= obstacle  # (6, H, W) planning frame
         if self.config.dynamic_carry.beyond_view == "carried":
             i0, i1, j0, j1 = cfg.observed_cells()

@@ -295,3 +295,60 @@ def test_objects_found_once_carry_as_objects_found_per_call():
     off = Planner(None, config=replace(default_planner_config(),
                                        dynamic_carry=replace(ON, enabled=False)))
     assert off.observed_moving(history, disp, 0.0) is None
+
+
+def test_a_fast_car_vacates_where_it_was_and_nothing_where_it_may_be():
+    """A car at 17.6 m/s along x: at 0.5 s it has left its current place even braking at
+    6 m/s^2 (at least 8.05 m on), so its current middle is vacated; the place its
+    observed speed takes it to (8.8 m on) is not, nor is anything a still car covers."""
+    from occplan.dynamic_carry import vacated_columns
+
+    prev = frame((CAR, 3.2, 7.6, -1.2, 0.8), (CAR, -20.0, -15.6, 10.0, 12.0))
+    now = frame((CAR, 12.0, 16.4, -1.2, 0.8), (CAR, -20.0, -15.6, 10.0, 12.0))
+    objects = observed_objects(now, prev, np.eye(4), ON)
+    fast = [o for o in objects if np.linalg.norm(o.velocity) > 1.0]
+    assert len(objects) == 2 and len(fast) == 1
+    np.testing.assert_allclose(fast[0].velocity, [17.6, 0.0], atol=1e-9)
+    left = vacated_columns(objects, 6.0)
+    assert left.shape == (6, *GRID_SHAPE[:2])
+    assert left[0, cell(14.2), cell(-0.2)]  # the car's middle now
+    assert not left[0, cell(23.0), cell(-0.2)]  # its middle 8.8 m on: carried there
+    assert not left[:, cell(-17.8), cell(11.0)].any()  # the still car
+    assert not left[0, cell(14.2), cell(-4.0)]  # beside it: a lane over
+    with pytest.raises(ConfigError, match="vacate_decel"):
+        DynamicCarryConfig(enabled=True, vacate_decel=0.0)
+
+
+def test_the_forecasts_frozen_copy_of_a_fast_car_is_dropped():
+    """The world model keeps a car that drives 17.6 m/s where it was seen (a wall ahead of
+    the ego in every frame): with ``vacate_decel`` the cost map at 0.5 s drops that copy
+    and keeps the carried car 8.8 m further on; without it both stay."""
+    from occplan.planner import Planner, constant_velocity_lidar, default_planner_config
+
+    prev = frame((CAR, 3.2, 7.6, -1.2, 0.8))
+    now = frame((CAR, 12.0, 16.4, -1.2, 0.8))
+    history, disp = np.stack([prev] * 4 + [now]), np.zeros((5, 2))
+    plan = constant_velocity_lidar(disp)  # the ego stands
+    frozen = np.stack([now] * 6)  # the forecast: the car stands still
+    cfg = default_planner_config().costmap_for("forecast")
+
+    def at(x, y):
+        return (int((x - cfg.x_range[0]) / cfg.resolution),
+                int((y - cfg.y_range[0]) / cfg.resolution))  # fmt: skip
+
+    maps = {}
+    for decel in (None, 6.0):
+        config = replace(default_planner_config(),
+                         dynamic_carry=replace(ON, vacate_decel=decel))  # fmt: skip
+        p = Planner(None, config=config)
+        forecast = p.carry_dynamic(frozen, history, disp, 0.0, plan)
+        vacated = p.vacated_obstacles(history, disp, 0.0)
+        assert (vacated is None) == (decel is None)
+        maps[decel] = p.costmaps_for("forecast", now, forecast, plan, None, None,
+                                     p.previous_frame(history, disp, 0.0),
+                                     carried=p.carried_obstacles(history, disp, 0.0, plan),
+                                     vacated=vacated)  # fmt: skip
+    here, there = at(14.2, -0.2), at(23.0, -0.2)
+    assert maps[None].obstacle[1][here] and maps[None].obstacle[1][there]
+    assert not maps[6.0].obstacle[1][here] and maps[6.0].obstacle[1][there]
+    assert maps[6.0].obstacle[0][here]  # the observed frame keeps the car where it is

@@ -147,6 +147,20 @@ def padded_bev_codes(occ: np.ndarray, config: CostMapConfig) -> np.ndarray:
     return code
 
 
+def padded_mask_codes(obstacle: np.ndarray) -> np.ndarray:
+    """(K, X + 2, Y + 2) uint8 codes of obstacle column masks (K, X, Y) bool (each frame in
+    its own ego frame) for :func:`warp_bev`, as :func:`padded_bev_codes` makes them from
+    occupancy (no drivable bit inside the grid)."""
+    obstacle = np.asarray(obstacle)
+    if obstacle.dtype != np.bool_ or obstacle.ndim != 3:
+        raise DataError(f"padded_mask_codes: expected (K, X, Y) bool, got {obstacle.dtype} "
+                        f"{obstacle.shape}")  # fmt: skip
+    k, nx, ny = obstacle.shape
+    code = np.full((k, nx + 2, ny + 2), _UNKNOWN_CODE, dtype=np.uint8)
+    code[:, 1:-1, 1:-1] = obstacle.view(np.uint8) * _OBSTACLE_BIT
+    return code
+
+
 def bev_masks_reference(occ: np.ndarray, config: CostMapConfig) -> tuple[np.ndarray, np.ndarray]:
     """Plain numpy formulation of :func:`bev_masks` (class look-up table per voxel)."""
     z_lo, z_hi = height_band(occ.shape[-1], config)

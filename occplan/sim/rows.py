@@ -78,6 +78,13 @@ kept, one that stands behind nothing is replaced), and no candidate's disc centr
 leave the eroded road (the body stays on it)."""
 
 
+CLOSED_LOOP_VACATE_DECEL = 6.0
+"""[m/s^2] ``DynamicCarryConfig.vacate_decel`` in closed loop: the forecast's obstacles
+where an observed moving object cannot still be even braking this hard (0.6 g) are
+dropped; the world model kept fast traffic standing where it was seen, and every
+candidate ran into it (docs/sim.md, "Phantoms of moving traffic")."""
+
+
 def closed_loop_configs(mpc_config: MPCConfig | None = None
                         ) -> tuple[PlannerConfig, MPCConfig]:  # fmt: skip
     """(PlannerConfig, MPCConfig) of the closed-loop MPC rows: the shipped defaults with
@@ -97,8 +104,11 @@ def closed_loop_configs(mpc_config: MPCConfig | None = None
     defaults, and the README's tables, stay as they were measured."""
     from dataclasses import replace
 
-    pcfg = replace(default_planner_config(), road=CLOSED_LOOP_ROAD, reference="candidates",
-                   candidates=CLOSED_LOOP_CANDIDATES, gt_x_range=None, gt_protocol_margin=None)
+    base_pcfg = default_planner_config()
+    pcfg = replace(base_pcfg, road=CLOSED_LOOP_ROAD, reference="candidates",
+                   candidates=CLOSED_LOOP_CANDIDATES, gt_x_range=None, gt_protocol_margin=None,
+                   dynamic_carry=replace(base_pcfg.dynamic_carry,
+                                         vacate_decel=CLOSED_LOOP_VACATE_DECEL))
     if mpc_config is None:
         base = default_mpc_config()
         mpc_config = replace(base, weights=replace(base.weights,
