@@ -468,6 +468,9 @@ class Verdict:
     collision: np.ndarray
     ttc: np.ndarray
     offroad: np.ndarray
+    first_hit: np.ndarray | None = None
+    """(P,) [s] time of each trajectory's first collision (inf: none), where the judge
+    knows it (:class:`CostMapJudge`); what ``CandidateConfig.when_blocked: latest`` ranks."""
 
 
 class Judge:
@@ -578,7 +581,9 @@ class CostMapJudge(Judge):
         t = traj.times
         rear = lidar_to_rear_axle(traj.xy, traj.heading)  # (P, T, 3)
         hit = self._blocked(t, rear)
-        collision = hit[:, 1:].any(1)
+        hit[:, 0] = False  # a disc blocked at 0 s is where the ego stands: not a collision
+        collision = hit.any(1)
+        first_hit = np.where(collision, t[np.argmax(hit, axis=1)], np.inf)
         vel = traj.speed[..., None] * np.stack([np.cos(rear[..., 2]), np.sin(rear[..., 2])], -1)
         moving = traj.speed > 0.05
         ttc = np.zeros(len(traj), bool)
@@ -590,7 +595,7 @@ class CostMapJudge(Judge):
         tt = np.broadcast_to(t[None, :, None], centers.shape[:3])
         off, _ = self.costmaps.offroad_lookup(tt.reshape(-1), centers.reshape(-1, 2))
         offroad = (off.reshape(centers.shape[:3])[:, 1:] > cfg.offroad_tolerance).any((1, 2))
-        return Verdict(collision, ttc, offroad)
+        return Verdict(collision, ttc, offroad, first_hit)
 
 
 def comfort_ok(traj: Trajectories, cfg: ScoreConfig) -> np.ndarray:
@@ -643,6 +648,8 @@ def current_speed(history_disp: np.ndarray) -> float:
 REFERENCE_RULES: tuple[str, ...] = ("learned", "candidates")
 """``PlannerConfig.reference``: the MPC starts from the learned plan, or from the best of a
 candidate set (:func:`choose_reference`)."""
+BLOCKED_RULES: tuple[str, ...] = ("learned", "latest")
+"""``CandidateConfig.when_blocked``: the reference when no candidate is free."""
 CANDIDATE_PATHS: tuple[str, ...] = ("learned", "cv", "route")
 """Paths the candidate proposals follow: the selected learned plan's, the constant-velocity
 one, and the route's centreline where the caller knows the route (closed loop; without
@@ -671,8 +678,18 @@ class CandidateConfig:
     """[m] disc centres this far off the cost maps' drivable area fail a candidate (None:
     :class:`ScoreConfig`'s 0.5 m); 0 with the closed loop's eroded road keeps the car's
     body on the road."""
+    when_blocked: str = "learned"
+    """The reference when every candidate collides: "learned" (the learned plan) or
+    "latest" (of the candidates on the road, where any is, the one whose first collision
+    comes latest, the slowest among equals): the learned plan is then no better than any
+    other, and the MPC, which must keep clear of every obstacle, swerves least from the
+    candidate that meets one last. A set that is free but off the road keeps the
+    learned plan either way."""
 
     def __post_init__(self):
+        if self.when_blocked not in BLOCKED_RULES:
+            raise ConfigError(f"CandidateConfig.when_blocked: expected one of {BLOCKED_RULES}, "
+                              f"got {self.when_blocked!r}")  # fmt: skip
         if self.offroad_tolerance is not None and not self.offroad_tolerance >= 0:
             raise ConfigError(f"CandidateConfig.offroad_tolerance: expected >= 0 or null, got "
                               f"{self.offroad_tolerance}")  # fmt: skip
@@ -694,6 +711,20 @@ CANDIDATE_FAMILIES: tuple[str, ...] = ("learned", "other mode", "cv", "keep", "s
 """How the eval counts the winning reference: the learned plan itself, another learned
 mode, constant velocity, and proposals keeping the speed on the path, slower, braking to a
 stop, or with a lateral offset."""
+
+
+def latest_blocked(traj: Trajectories, verdict: Verdict) -> int:
+    """Index of the trajectory whose first collision (``verdict.first_hit`` [s]) comes
+    latest among those on the road (all, where none is), the slowest on average among
+    equals, then the first: what ``CandidateConfig.when_blocked: latest`` refines when
+    every candidate is blocked."""
+    first = verdict.first_hit
+    if first is None:
+        raise ConfigError("when_blocked 'latest': the judge gives no collision times")
+    pool = np.flatnonzero(~verdict.offroad)
+    pool = pool if pool.size else np.arange(len(traj))
+    key = np.lexsort((traj.speed[pool].mean(1), -first[pool]))  # last key first
+    return int(pool[key[0]])
 
 
 def candidate_family(name: str) -> str:
@@ -754,9 +785,12 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
         parts.append(generate_proposals(path, speed0, target, leaders, cfg.proposals,
                                         f"{which}-path"))  # fmt: skip
     traj = Trajectories.concat(parts)
-    scores = score_trajectories(traj, CostMapJudge(costmaps, footprint)(traj, scoring), scoring)
+    verdict = CostMapJudge(costmaps, footprint)(traj, scoring)
+    scores = score_trajectories(traj, verdict, scoring)
     best = best_trajectory(scores)
     if scores[best] <= scores[0] + cfg.switch_margin:
         best = 0
+    if cfg.when_blocked == "latest" and verdict.collision.all():
+        best = latest_blocked(traj, verdict)
     wp = traj.waypoints()[best] if best >= len(plans) else plans[best]
     return wp, traj.names[best]

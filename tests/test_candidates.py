@@ -131,3 +131,24 @@ def test_route_candidates_change_lanes_past_a_stopped_car_where_the_route_does()
     _, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, blocked, FP,
                                CLOSED_LOOP_CANDIDATES, speed_limit=limit)
     assert not name.startswith("route-path")
+
+
+def test_a_fully_blocked_set_refines_the_candidate_that_collides_last():
+    """A wall across the road 14 m ahead at 12 m/s: even braking at 3 m/s^2 every
+    candidate reaches it. ``when_blocked: latest`` refines the one that meets it last
+    (the slowest: braking to a stop on a path), the default keeps the learned plan."""
+    v = 12.0
+    disp = np.tile([0.0, 0.5 * v], (5, 1))
+    wall = maps([(14.0, 18.0, -8.0, 8.0)])
+    learned = straight(v)
+    _, kept = choose_reference(learned, None, None, straight(v), disp, 0.0, v, wall, FP, CFG)
+    latest = dataclasses.replace(CFG, when_blocked="latest")
+    ref, name = choose_reference(learned, None, None, straight(v), disp, 0.0, v, wall, FP,
+                                 latest)  # fmt: skip
+    assert kept == "learned"
+    assert candidate_family(name) == "stop", name
+    traj = trajectories_from_waypoints(np.stack([learned, ref]), v, ("learned", name))
+    first = CostMapJudge(wall, FP)(traj, ScoreConfig()).first_hit
+    assert np.isfinite(first).all() and first[1] > first[0]
+    with pytest.raises(Exception, match="when_blocked"):
+        dataclasses.replace(CFG, when_blocked="brake")
