@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -741,8 +742,8 @@ class Planner:
                      future_occ: np.ndarray | None = None,
                      future_poses: np.ndarray | None = None, yaw_change: float | None = None,
                      controllers: tuple | None = None, reference_lidar: np.ndarray | None = None,
-                     speed_limit: float | None = None, route_lidar: np.ndarray | None = None
-                     ) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
+                     speed_limit: float | None = None, route_lidar: np.ndarray | None = None,
+                     steer: float | None = None) -> dict[str, dict[str, PlanResult]]:  # fmt: skip
         """One forecast, planned on several occupancy sources with several controllers.
 
         Arguments as :meth:`plan`; ``sources`` are the cost-map sources to plan on and
@@ -768,6 +769,11 @@ class Planner:
         the caller knows it (closed loop): ``reference: candidates`` then adds proposals
         along it (``candidates.paths`` holding "route"), their target speeds fractions of
         ``speed_limit``; None: no route proposals.
+
+        steer: [rad] the front wheels' angle now where the caller knows it better than the
+        mean curvature of the last 0.5 s (closed loop, whose planner knows the steering it
+        commanded: docs/sim.md): the MPC starts from it; None: estimated from the history
+        (:func:`controllers.estimate_initial_state`).
         """
         t0 = time.perf_counter()
         occ_hist, disp, cmd_hist, flags = _check_history(
@@ -847,7 +853,7 @@ class Planner:
                 t4 = time.perf_counter()
                 optimized, poses, mpc = self.refine(
                     ref, disp, costmaps, yaw_change,
-                    controller=self.source_controller(controller, source))  # fmt: skip
+                    controller=self.source_controller(controller, source), steer=steer)  # fmt: skip
                 t_mpc = time.perf_counter() - t4
                 results[controller.backend] = self._flag_grid(PlanResult(
                     optimized_lidar=optimized, optimized_poses_ego=poses, mpc=mpc,
@@ -927,12 +933,13 @@ class Planner:
                                    warnings=(*result.warnings, BEYOND_GRID_WARNING))
 
     def refine(self, learned_lidar: np.ndarray, history_disp: np.ndarray, costmaps: CostMaps,
-               yaw_change: float | None = None, controller=None
+               yaw_change: float | None = None, controller=None, steer: float | None = None
                ) -> tuple[np.ndarray, np.ndarray, MPCResult]:  # fmt: skip
         """MPC refinement of a learned plan (6, 2) on cost maps.
 
         controller: the MPC back end (default: this planner's own); the initial state is
-        estimated within that controller's vehicle limits.
+        estimated within that controller's vehicle limits, its steering ``steer`` [rad]
+        (clipped to them) where given.
         Returns the optimized lidar-origin waypoints (6, 2), its rear-axle poses (6, 3) in
         the ego frame, and the controller's result (never NaN: a failed solve falls back,
         flagged in ``MPCResult.fallback``).
@@ -940,8 +947,14 @@ class Planner:
         controller = self.controller if controller is None else controller
         if controller is None:
             raise UsageError("refine: this Planner has no controller")
-        state = estimate_initial_state(history_disp, controller.config.limits,
-                                       yaw_change=yaw_change, lidar2ego=self.lidar2ego)
+        limits = controller.config.limits
+        state = estimate_initial_state(history_disp, limits, yaw_change=yaw_change,
+                                       lidar2ego=self.lidar2ego)  # fmt: skip
+        if steer is not None:
+            if not math.isfinite(steer):
+                raise DataError(f"refine: steer must be finite, got {steer}")
+            state = dataclasses.replace(state, steer=min(max(float(steer), -limits.max_steer),
+                                                         limits.max_steer))  # fmt: skip
         reference = lidar_waypoints_to_rear_axle(learned_lidar, self.lidar2ego)
         mpc = controller.solve(state, reference, costmaps)
         optimized = rear_axle_to_lidar_waypoints(mpc.waypoints, self.lidar2ego)

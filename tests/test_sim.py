@@ -379,3 +379,30 @@ def test_replan_obstacles_are_validated():
                 {"first": np.full((2, 4, 4), 3, np.uint8)}, {"resolution": 0.0}):
         with pytest.raises(DataError, match="ReplanObstacles"):
             ReplanObstacles(**{**good, **bad})
+
+
+def test_the_mpc_rows_start_from_the_steering_their_plan_drove():
+    """A plan made from a steering estimate 0.1 rad off, driven for 0.5 s from the true
+    angle by its steering-rate controls: the angle recovered from the observed heading
+    change is the true one (to 1 mrad), not the plan's; another episode's plan is never
+    used."""
+    from controllers import VehicleLimits
+    from occplan.sim.rows import _follows, driven_steer
+    from occplan.sim.tracking import drive
+
+    limits = VehicleLimits()
+    controls = np.array([[0.5, 0.2], [0.5, 0.2], [0.0, -0.1], [0.0, -0.1], [-0.5, 0.0]])
+
+    def roll(steer):
+        states = [np.array([0.0, 0.0, 0.0, 8.0, steer])]
+        for c in controls:
+            states.append(drive(states[-1], c, limits, 0.1))
+        return np.stack(states)
+
+    plan, driven = roll(0.0), roll(0.1)  # the MPC's estimate, the true angle
+    yaw_change = float(driven[-1, 2] - driven[0, 2])
+    steer = driven_steer(plan, yaw_change, limits.wheelbase)
+    assert abs(plan[-1, 4] - driven[-1, 4]) > 0.09
+    assert abs(steer - driven[-1, 4]) < 1e-3
+    assert _follows("ep-a/25", "ep-a/30") and not _follows("ep-a/25", "ep-b/30")
+    assert not _follows(None, "ep-a/30") and not _follows("ep-a/30", "ep-a/30")

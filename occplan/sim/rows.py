@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import MPCConfig
-from occplan.constants import NUM_FUTURE
+from occplan.constants import KEYFRAME_DT, NUM_FUTURE
 from occplan.costmap.road import RoadConfig
 from occplan.data.types import Trajectory
 from occplan.errors import ConfigError
@@ -117,22 +117,87 @@ def closed_loop_configs(mpc_config: MPCConfig | None = None
     return pcfg, mpc_config
 
 
+def driven_steer(states: np.ndarray, yaw_change: float, wheelbase: float,
+                 interval: float = KEYFRAME_DT, dt: float = 0.1) -> float:  # fmt: skip
+    """[rad] the front wheels' angle now, after the MPC plan ``states`` (N+1, 5) ``(x, y,
+    yaw, v, steer)`` at ``dt`` [s] was driven for ``interval`` [s] and turned the car by
+    ``yaw_change`` [rad]: its controls change the steering by what they planned, from a
+    start angle the MPC only estimated, so the angle driven is the planned one plus a
+    constant offset, the one whose turn over the interval (midpoint rule of the bicycle
+    model, the plan's speeds) equals the observed heading change (a few Newton steps).
+
+    Why: the estimate from the last 0.5 s's mean curvature
+    (:func:`controllers.estimate_initial_state`) lags a steering wheel that moved within
+    it by up to 0.15 rad in closed loop, and the MPC's steering-rate controls, applied
+    from the true angle, then turn the car where no plan meant it to (docs/sim.md)."""
+    n = int(round(interval / dt))
+    st = np.asarray(states, dtype=np.float64)[: n + 1]
+    vm = 0.5 * (st[:-1, 3] + st[1:, 3])
+    sm = 0.5 * (st[:-1, 4] + st[1:, 4])
+    offset = 0.0
+    for _ in range(4):
+        t = np.tan(sm + offset)
+        f = dt * float(np.sum(vm * t)) / wheelbase - yaw_change
+        df = dt * float(np.sum(vm * (1.0 + t * t))) / wheelbase
+        if not df > 1e-6:
+            break
+        offset -= f / df
+    return float(st[n, 4] + offset)
+
+
+def _follows(previous: str | None, token: str) -> bool:
+    """Whether observation ``token`` ("episode/step") comes later in the episode of
+    ``previous``."""
+    if previous is None:
+        return False
+    a, _, i = previous.rpartition("/")
+    b, _, j = token.rpartition("/")
+    return bool(a) and a == b and i.isdigit() and j.isdigit() and int(j) > int(i)
+
+
 class ForecastPlanner(AbstractPlanner):
     """The world model's plan, refined by ``controller`` (None: the learned plan alone) on
-    the forecast's cost maps. ``last`` keeps the latest ``PlanResult`` (for plots)."""
+    the forecast's cost maps. ``last`` keeps the latest ``PlanResult`` (for plots).
+
+    The MPC rows start each solve from the steering their previous plan drove
+    (:func:`driven_steer`) where the last 0.5 s were driven by it: the observed step
+    matches the plan's first 0.5 s (within 0.3 m + 10 % of its length) and both
+    observations are of one episode (tokens ``episode/step``, the step later); otherwise,
+    as at an episode's first replan, the history's estimate."""
 
     def __init__(self, name: str, planner: Planner, controller=None) -> None:
         self.name, self.planner, self.controller = name, planner, controller
         self.control_dt = None if controller is None else controller.config.dt
         self.last = None
         self.last_fallback = False
+        self._last_token: str | None = None
+
+    def _steer(self, o: EgoObservation) -> float | None:
+        """[rad] the steering the previous plan drove (:func:`driven_steer`), or None."""
+        r, prev = self.last, self._last_token
+        if self.controller is None or r is None or r.mpc is None or o.yaw_change is None \
+                or not _follows(prev, o.token):  # fmt: skip
+            return None
+        dt = self.controller.config.dt
+        n = int(round(KEYFRAME_DT / dt))
+        states = r.mpc.states
+        if len(states) <= n:
+            return None
+        planned = float(np.hypot(*r.plan_lidar[0]))
+        driven = float(np.hypot(*np.asarray(o.history_disp)[-1]))
+        if abs(driven - planned) > 0.3 + 0.1 * planned:
+            return None
+        return driven_steer(states, float(o.yaw_change),
+                            self.controller.config.limits.wheelbase, KEYFRAME_DT, dt)
 
     def _result(self, o: EgoObservation, source: str, **kw):
+        steer = self._steer(o)
+        self._last_token = o.token
         plans = self.planner.plan_sources(
             o.history_occ, o.history_disp, o.command, history_command=o.history_command,
             sources=(source,), yaw_change=o.yaw_change, speed_limit=o.speed_limit,
             controllers=() if self.controller is None else (self.controller,),
-            route_lidar=o.route, **kw)
+            route_lidar=o.route, steer=steer, **kw)
         key = LEARNED if self.controller is None else self.controller.backend
         return plans[source][key]
 
