@@ -414,10 +414,9 @@ def vacated_columns(objects: list[CarriedObject], decel: float, frames: int = NU
     s) the columns that some matched moving object of ``objects`` covered on its way from
     now to the least distance it drives by t_k braking at ``decel`` [m/s^2] from its
     observed speed (its stopping distance if it stops sooner), grown by
-    :data:`VACATE_GROW` cells, less
-    the columns it covers anywhere from there to where its observed speed takes it: where
-    no braking lets it still be, nor its observed speed put it. Still and unmatched
-    objects vacate nothing."""
+    :data:`VACATE_GROW` cells, less the columns it covers anywhere from there to where its
+    observed speed takes it: where no braking lets it still be, nor its observed speed put
+    it. Still and unmatched objects vacate nothing."""
     if not decel > 0:
         raise ConfigError(f"vacated_columns: decel must be > 0, got {decel}")
     nx, ny = GRID_SHAPE[:2]

@@ -649,7 +649,7 @@ REFERENCE_RULES: tuple[str, ...] = ("learned", "candidates")
 """``PlannerConfig.reference``: the MPC starts from the learned plan, or from the best of a
 candidate set (:func:`choose_reference`)."""
 BLOCKED_RULES: tuple[str, ...] = ("learned", "latest")
-"""``CandidateConfig.when_blocked``: the reference when no candidate is free."""
+"""``CandidateConfig.when_blocked``: the reference when every candidate collides."""
 CANDIDATE_PATHS: tuple[str, ...] = ("learned", "cv", "route")
 """Paths the candidate proposals follow: the selected learned plan's, the constant-velocity
 one, and the route's centreline where the caller knows the route (closed loop; without
