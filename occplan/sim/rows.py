@@ -78,11 +78,15 @@ kept, one that stands behind nothing is replaced), and no candidate's disc centr
 leave the eroded road (the body stays on it)."""
 
 
-CLOSED_LOOP_VACATE_DECEL = 6.0
-"""[m/s^2] ``DynamicCarryConfig.vacate_decel`` in closed loop: the forecast's obstacles
-where an observed moving object cannot still be even braking this hard (0.6 g) are
-dropped; the world model kept fast traffic standing where it was seen, and every
-candidate ran into it (docs/sim.md, "Phantoms of moving traffic")."""
+CLOSED_LOOP_VACATE_DECEL: float | None = None
+"""[m/s^2] ``DynamicCarryConfig.vacate_decel`` in closed loop (None: off, the union). 6
+(0.6 g) drops the forecast's obstacles where an observed moving object cannot still be:
+the world model kept fast traffic standing where it was seen, and every candidate ran
+into it. Measured with :data:`CLOSED_LOOP_DRIVEN_STEER` on seed 4400 and not adopted by
+the rule registered before that run (docs/sim.md, "Phantoms of moving traffic")."""
+CLOSED_LOOP_DRIVEN_STEER = False
+"""Whether the MPC rows start each solve from the steering their previous plan drove
+(:func:`driven_steer`) instead of the history's estimate; off by the same rule."""
 
 
 def closed_loop_configs(mpc_config: MPCConfig | None = None
@@ -159,14 +163,17 @@ class ForecastPlanner(AbstractPlanner):
     """The world model's plan, refined by ``controller`` (None: the learned plan alone) on
     the forecast's cost maps. ``last`` keeps the latest ``PlanResult`` (for plots).
 
-    The MPC rows start each solve from the steering their previous plan drove
-    (:func:`driven_steer`) where the last 0.5 s were driven by it: the observed step
+    With ``driven_steer`` (:data:`CLOSED_LOOP_DRIVEN_STEER`) the MPC rows start each solve
+    from the steering their previous plan drove (:func:`driven_steer`) where the last
+    0.5 s were driven by it: the observed step
     matches the plan's first 0.5 s (within 0.3 m + 10 % of its length) and both
     observations are of one episode (tokens ``episode/step``, the step later); otherwise,
     as at an episode's first replan, the history's estimate."""
 
-    def __init__(self, name: str, planner: Planner, controller=None) -> None:
+    def __init__(self, name: str, planner: Planner, controller=None,
+                 driven_steer: bool = False) -> None:  # fmt: skip
         self.name, self.planner, self.controller = name, planner, controller
+        self.driven_steer = bool(driven_steer)
         self.control_dt = None if controller is None else controller.config.dt
         self.last = None
         self.last_fallback = False
@@ -175,8 +182,8 @@ class ForecastPlanner(AbstractPlanner):
     def _steer(self, o: EgoObservation) -> float | None:
         """[rad] the steering the previous plan drove (:func:`driven_steer`), or None."""
         r, prev = self.last, self._last_token
-        if self.controller is None or r is None or r.mpc is None or o.yaw_change is None \
-                or not _follows(prev, o.token):  # fmt: skip
+        if not self.driven_steer or self.controller is None or r is None or r.mpc is None \
+                or o.yaw_change is None or not _follows(prev, o.token):  # fmt: skip
             return None
         dt = self.controller.config.dt
         n = int(round(KEYFRAME_DT / dt))
@@ -264,10 +271,12 @@ def build_rows(names: tuple[str, ...], checkpoint: str | Path = "occworld-tiny-s
             out[n] = ForecastPlanner(n, Planner(forecaster, None, pcfg))
         elif n in ("learned+osqp", "learned+casadi"):
             ctrl = make_controller(n.split("+")[1], mpc_config)
-            out[n] = ForecastPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl)
+            out[n] = ForecastPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl,
+                                     CLOSED_LOOP_DRIVEN_STEER)  # fmt: skip
         elif n == "oracle-mpc":
             ctrl = make_controller("osqp", mpc_config)
-            out[n] = OracleMPCPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl)
+            out[n] = OracleMPCPlanner(n, Planner(forecaster, ctrl, pcfg), ctrl,
+                                      CLOSED_LOOP_DRIVEN_STEER)  # fmt: skip
         else:
             out[n] = _rule_planner(n)
     return out
@@ -284,6 +293,7 @@ def row_configs(names: tuple[str, ...]) -> dict[str, dict]:
     if any(n in LEARNED_ROWS for n in names):
         pcfg, mcfg = closed_loop_configs()
         out["planner"], out["mpc"] = to_dict(pcfg), to_dict(mcfg)
+        out["driven_steer"] = {"enabled": CLOSED_LOOP_DRIVEN_STEER}
     for n in names:
         if n in RULE_ROWS and rule_planners_available():
             planner = _rule_planner(n)
