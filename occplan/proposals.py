@@ -678,6 +678,13 @@ class CandidateConfig:
     """[m] disc centres this far off the cost maps' drivable area fail a candidate (None:
     :class:`ScoreConfig`'s 0.5 m); 0 with the closed loop's eroded road keeps the car's
     body on the road."""
+    route_corridor: float | None = None
+    """[m] a candidate whose box centre strays farther than this from the route centreline
+    (left or right), and farther than the ego already is, fails like one off the road
+    (None: no limit; only where a route is given). The route runs along the ego's own
+    lanes in its driving direction, so this keeps the reference out of the neighbouring
+    lanes the cost maps call drivable, the oncoming one among them, which a judge of
+    obstacles and road alone cannot tell from the ego's (:func:`off_route`)."""
     when_blocked: str = "learned"
     """The reference when every candidate collides: "learned" (the learned plan) or
     "latest" (of the candidates on the road, where any is, the one whose first collision
@@ -690,6 +697,9 @@ class CandidateConfig:
         if self.when_blocked not in BLOCKED_RULES:
             raise ConfigError(f"CandidateConfig.when_blocked: expected one of {BLOCKED_RULES}, "
                               f"got {self.when_blocked!r}")  # fmt: skip
+        if self.route_corridor is not None and not self.route_corridor > 0:
+            raise ConfigError(f"CandidateConfig.route_corridor: expected > 0 or null, got "
+                              f"{self.route_corridor}")  # fmt: skip
         if self.offroad_tolerance is not None and not self.offroad_tolerance >= 0:
             raise ConfigError(f"CandidateConfig.offroad_tolerance: expected >= 0 or null, got "
                               f"{self.offroad_tolerance}")  # fmt: skip
@@ -727,6 +737,18 @@ def latest_blocked(traj: Trajectories, verdict: Verdict) -> int:
     return int(pool[key[0]])
 
 
+def off_route(traj: Trajectories, route: Path, corridor: float) -> np.ndarray:
+    """(P,) whether a trajectory's box centre leaves the corridor of ``corridor`` [m] either
+    side of ``route`` (current lidar frame) at any step, where the ego's box centre now is
+    inside it, or moves farther from the route than it is now where it is already outside
+    (a candidate leading back to the route passes)."""
+    centers = traj.centers()  # (P, T, 2)
+    _, d = route.project(centers.reshape(-1, 2))
+    d = np.abs(d.reshape(centers.shape[:2]))  # (P, T)
+    limit = max(corridor, float(d[:, 0].min()) + 1e-6)  # every candidate starts at the ego
+    return (d[:, 1:] > limit).any(1)
+
+
 def candidate_family(name: str) -> str:
     """The :data:`CANDIDATE_FAMILIES` entry of a candidate name (:func:`choose_reference`)."""
     if name in ("learned", "cv"):
@@ -757,7 +779,9 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
     route_lidar: (M, 2) [m] the route centreline ahead (current lidar frame) for the
     ``"route"`` path (``"route-path v1 y+0"``, ...), whose target speeds are fractions of
     ``speed_limit`` [m/s] (of speed0 where None); the learned and constant-velocity paths
-    keep speed0 as their target. Without a route the ``"route"`` path is skipped."""
+    keep speed0 as their target. Without a route the ``"route"`` path is skipped. With a
+    route and ``cfg.route_corridor``, a candidate leaving the route's corridor
+    (:func:`off_route`) fails as one off the road does."""
     scoring = scoring or ScoreConfig()
     if cfg.offroad_tolerance is not None:
         scoring = replace(scoring, offroad_tolerance=cfg.offroad_tolerance)
@@ -786,6 +810,10 @@ def choose_reference(learned_lidar: np.ndarray, modes_lidar: np.ndarray | None,
                                         f"{which}-path"))  # fmt: skip
     traj = Trajectories.concat(parts)
     verdict = CostMapJudge(costmaps, footprint)(traj, scoring)
+    if cfg.route_corridor is not None and route_lidar is not None:
+        route = Path.from_points(np.asarray(route_lidar, np.float64), np.zeros(2))
+        outside = off_route(traj, route, cfg.route_corridor)
+        verdict = replace(verdict, offroad=verdict.offroad | outside)
     scores = score_trajectories(traj, verdict, scoring)
     best = best_trajectory(scores)
     if scores[best] <= scores[0] + cfg.switch_margin:

@@ -152,3 +152,34 @@ def test_a_fully_blocked_set_refines_the_candidate_that_collides_last():
     assert np.isfinite(first).all() and first[1] > first[0]
     with pytest.raises(Exception, match="when_blocked"):
         dataclasses.replace(CFG, when_blocked="brake")
+
+
+def test_a_learned_plan_drifting_out_of_the_route_corridor_is_replaced():
+    """A 16 m wide empty road, the route straight on along the ego's lane (lidar x = 0);
+    the learned plan drifts 4 m left, into the next (for all the cost maps know, oncoming)
+    lane. Without a corridor nothing fails it and it stays the reference; with a 2 m
+    corridor it fails and a route proposal, in the lane, replaces it. A candidate leading
+    back to the route from outside the corridor passes."""
+    from occplan.proposals import Path, off_route
+    from occplan.sim.rows import CLOSED_LOOP_CANDIDATES
+
+    v = 8.0
+    disp = np.tile([0.0, 0.5 * v], (5, 1))
+    route = np.stack([np.zeros(80), np.arange(80.0)], -1)  # lidar frame: x right, y forward
+    u = np.arange(1, 7) / 6.0
+    drift = np.stack([-4.0 * u * u, v * 0.5 * np.arange(1, 7)], -1)
+    args = (drift, None, None, straight(v), disp, 0.0, v, maps(), FP)
+    _, name = choose_reference(*args, CLOSED_LOOP_CANDIDATES, route_lidar=route,
+                               speed_limit=v)  # fmt: skip
+    assert name == "learned"
+    lanes = dataclasses.replace(CLOSED_LOOP_CANDIDATES, route_corridor=2.0)
+    ref, name = choose_reference(*args, lanes, route_lidar=route, speed_limit=v)
+    assert name.startswith("route-path") and np.abs(ref[:, 0]).max() < 2.0
+    # the ego already 3 m left of the route: back towards it passes, farther out fails
+    path = Path.from_points(route + [3.0, 0.0], np.zeros(2))
+    back = np.stack([3.0 * u, v * 0.5 * np.arange(1, 7)], -1)
+    away = np.stack([-2.0 * u, v * 0.5 * np.arange(1, 7)], -1)
+    traj = trajectories_from_waypoints(np.stack([back, away]), v, ("back", "away"))
+    assert off_route(traj, path, 2.0).tolist() == [False, True]
+    with pytest.raises(Exception, match="route_corridor"):
+        dataclasses.replace(CFG, route_corridor=0.0)

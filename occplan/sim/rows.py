@@ -89,6 +89,14 @@ CLOSED_LOOP_DRIVEN_STEER = False
 (:func:`driven_steer`) instead of the history's estimate; off by the same rule."""
 
 
+CLOSED_LOOP_ROUTE_CORRIDOR: float | None = None
+"""[m] ``CandidateConfig.route_corridor`` in closed loop (None: off). 2 fails a candidate
+whose box centre strays more than 2 m from the route centreline (its body then more than
+about 1 m into the next lane; lanes are 3.5 m): with the steering start fixed the car
+followed learned plans into the empty oncoming lane, which the cost maps call drivable
+(docs/sim.md, "Keeping to the route's lanes")."""
+
+
 def closed_loop_configs(mpc_config: MPCConfig | None = None
                         ) -> tuple[PlannerConfig, MPCConfig]:  # fmt: skip
     """(PlannerConfig, MPCConfig) of the closed-loop MPC rows: the shipped defaults with
@@ -110,7 +118,9 @@ def closed_loop_configs(mpc_config: MPCConfig | None = None
 
     base_pcfg = default_planner_config()
     pcfg = replace(base_pcfg, road=CLOSED_LOOP_ROAD, reference="candidates",
-                   candidates=CLOSED_LOOP_CANDIDATES, gt_x_range=None, gt_protocol_margin=None,
+                   candidates=replace(CLOSED_LOOP_CANDIDATES,
+                                      route_corridor=CLOSED_LOOP_ROUTE_CORRIDOR),
+                   gt_x_range=None, gt_protocol_margin=None,
                    dynamic_carry=replace(base_pcfg.dynamic_carry,
                                          vacate_decel=CLOSED_LOOP_VACATE_DECEL))
     if mpc_config is None:
