@@ -350,14 +350,22 @@ def test_closed_loop_rows_keep_the_observed_road_the_open_loop_default_does_not(
     assert not default_planner_config().road.observed
     assert default_mpc_config().weights.offroad != CLOSED_LOOP_OFFROAD_WEIGHT
     # the route candidates and the split tracking are closed-loop settings too
-    from occplan.sim.rows import CLOSED_LOOP_ALONG_SCALE, CLOSED_LOOP_CANDIDATES
+    from dataclasses import replace
+
+    from occplan.sim.rows import (
+        CLOSED_LOOP_ALONG_SCALE,
+        CLOSED_LOOP_CANDIDATES,
+        CLOSED_LOOP_ROUTE_CORRIDOR,
+    )
 
     for name in ("learned+osqp", "oracle-mpc"):
         assert rows[name].planner.config.reference == "candidates"
-        assert rows[name].planner.config.candidates == CLOSED_LOOP_CANDIDATES
+        assert rows[name].planner.config.candidates == replace(
+            CLOSED_LOOP_CANDIDATES, route_corridor=CLOSED_LOOP_ROUTE_CORRIDOR)
         assert "route" in CLOSED_LOOP_CANDIDATES.paths
         assert rows[name].controller.config.weights.along_scale == CLOSED_LOOP_ALONG_SCALE
     assert default_planner_config().reference == "learned"
+    assert default_planner_config().candidates.route_corridor is None
     assert default_mpc_config().weights.along_scale == 1.0
     # the gt source's open-loop settings (120 m maps, the protocol box's left row) answer
     # the published metric's raster; the closed-loop oracle plans without them

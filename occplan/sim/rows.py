@@ -78,23 +78,22 @@ kept, one that stands behind nothing is replaced), and no candidate's disc centr
 leave the eroded road (the body stays on it)."""
 
 
-CLOSED_LOOP_VACATE_DECEL: float | None = None
+CLOSED_LOOP_VACATE_DECEL: float | None = 6.0
 """[m/s^2] ``DynamicCarryConfig.vacate_decel`` in closed loop (None: off, the union). 6
 (0.6 g) drops the forecast's obstacles where an observed moving object cannot still be:
 the world model kept fast traffic standing where it was seen, and every candidate ran
-into it. Measured with :data:`CLOSED_LOOP_DRIVEN_STEER` on seed 4400 and not adopted by
-the rule registered before that run (docs/sim.md, "Phantoms of moving traffic")."""
-CLOSED_LOOP_DRIVEN_STEER = False
+into it. Adopted with :data:`CLOSED_LOOP_DRIVEN_STEER` and
+:data:`CLOSED_LOOP_ROUTE_CORRIDOR` by the rule registered before the seed-4500 check
+(docs/sim.md, "Keeping to the route's lanes")."""
+CLOSED_LOOP_DRIVEN_STEER = True
 """Whether the MPC rows start each solve from the steering their previous plan drove
-(:func:`driven_steer`) instead of the history's estimate; off by the same rule."""
-
-
-CLOSED_LOOP_ROUTE_CORRIDOR: float | None = None
+(:func:`driven_steer`) instead of the history's estimate; adopted by the same rule."""
+CLOSED_LOOP_ROUTE_CORRIDOR: float | None = 2.0
 """[m] ``CandidateConfig.route_corridor`` in closed loop (None: off). 2 fails a candidate
 whose box centre strays more than 2 m from the route centreline (its body then more than
 about 1 m into the next lane; lanes are 3.5 m): with the steering start fixed the car
 followed learned plans into the empty oncoming lane, which the cost maps call drivable
-(docs/sim.md, "Keeping to the route's lanes")."""
+(docs/sim.md, "Keeping to the route's lanes"); adopted by the same rule."""
 
 
 def closed_loop_configs(mpc_config: MPCConfig | None = None
