@@ -550,19 +550,20 @@ class Planner:
 
     # --- planning ---------------------------------------------------------------------
     def forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                 history_command: np.ndarray | None, yaw_change: float | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                 history_command: np.ndarray | None, yaw_change: float | None = None,
+                 objects: list | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Batch-of-one forecast: occupancy (6, X, Y, Z) uint8 (the decoded forecast with
         the static world carried in, unless ``config.static_world`` is off, and the observed
         moving objects, if ``config.dynamic_carry`` is on: ``yaw_change`` [rad] is the last
-        history step's heading change, None: 0) and mode plans (3, 6, 2), current lidar
-        frame [m]."""
+        history step's heading change, None: 0; ``objects`` as :meth:`carry_dynamic`'s) and
+        mode plans (3, 6, 2), current lidar frame [m]."""
         layers = planning_layers(self.config.costmap) if self.config.forecast_decode == "band" \
             else None  # fmt: skip
         occ, modes, mode = self.decoded_forecast(history_occ, history_disp, history_command,
                                                  layers)  # fmt: skip
         occ = self.carry_static(occ, np.asarray(history_occ)[-1], modes[mode])
-        return self.carry_dynamic(occ, history_occ, history_disp, yaw_change, modes[mode]), modes
+        return self.carry_dynamic(occ, history_occ, history_disp, yaw_change, modes[mode],
+                                  objects), modes
 
     def decoded_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
@@ -608,14 +609,14 @@ class Planner:
     def sampled_forecast(self, history_occ: np.ndarray, history_disp: np.ndarray,
                          history_command: np.ndarray | None,
                          sampling: SamplingConfig | None = None,
-                         yaw_change: float | None = None
+                         yaw_change: float | None = None, objects: list | None = None
                          ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
         """K sampled futures of one window (``sampling``; default: ``config.sampling``'s,
         sample 0 the argmax rollout): occupancy (K, 6, X, Y, Z) uint8, each sample with
         the static world (unless ``config.static_world`` is off) and the observed moving
-        objects (if ``config.dynamic_carry`` is on; ``yaw_change`` as :meth:`forecast`'s)
-        carried along its own plan, mode plans (K, 3, 6, 2) [m] current lidar frame, and
-        the mode fed back.
+        objects (if ``config.dynamic_carry`` is on; ``yaw_change`` and ``objects`` as
+        :meth:`forecast`'s) carried along its own plan, mode plans (K, 3, 6, 2) [m] current
+        lidar frame, and the mode fed back.
         Decoded as :meth:`forecast` decodes (``config.forecast_decode``)."""
         if self.forecaster is None:
             raise UsageError("occupancy='forecast' needs a world model: this Planner has none")
@@ -633,7 +634,8 @@ class Planner:
         modes = chain_displacements(modes, self.config.trajectory_rule)
         mode = int(out.mode[0])
         current = np.asarray(history_occ)[-1]
-        objects = self.observed_moving(history_occ, history_disp, yaw_change)  # once for all K
+        if objects is None:  # found once for all K
+            objects = self.observed_moving(history_occ, history_disp, yaw_change)
         occ = np.stack([self.carry_dynamic(self.carry_static(o, current, m[mode]), history_occ,
                                            history_disp, yaw_change, m[mode], objects)
                         for o, m in zip(occ, modes, strict=True)])  # fmt: skip
@@ -664,17 +666,17 @@ class Planner:
                                    plan_lidar, objects)[0]
 
     def carried_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                          yaw_change: float | None, plan_lidar: np.ndarray
-                          ) -> np.ndarray | None:  # fmt: skip
+                          yaw_change: float | None, plan_lidar: np.ndarray,
+                          objects: list | None = None) -> np.ndarray | None:  # fmt: skip
         """(6, X, Y, Z) uint8: the carried moving objects alone (FREE elsewhere), placed
-        along ``plan_lidar`` (6, 2) [m] as :meth:`carry_dynamic` places them: the cells the
-        forecast gate keeps (:meth:`costmaps_for`); None while ``config.dynamic_carry`` is
-        off."""
+        along ``plan_lidar`` (6, 2) [m] as :meth:`carry_dynamic` places them (``objects``
+        as its): the cells the forecast gate keeps (:meth:`costmaps_for`); None while
+        ``config.dynamic_carry`` is off."""
         if not self.config.dynamic_carry.enabled:
             return None
         empty = np.full((NUM_FUTURE, *GRID_SHAPE), FREE, dtype=np.uint8)
         occ, carried = self._dynamic_carry(empty, history_occ, history_disp, yaw_change,
-                                           plan_lidar)  # fmt: skip
+                                           plan_lidar, objects)  # fmt: skip
         return carried_only(carried, occ)
 
     def observed_moving(self, history_occ: np.ndarray, history_disp: np.ndarray,
@@ -690,15 +692,18 @@ class Planner:
         return observed_objects(history_occ[-1], prev_occ, prev_pose, cfg)
 
     def vacated_obstacles(self, history_occ: np.ndarray, history_disp: np.ndarray,
-                          yaw_change: float | None) -> np.ndarray | None:  # fmt: skip
+                          yaw_change: float | None, objects: list | None = None
+                          ) -> np.ndarray | None:  # fmt: skip
         """(6, X, Y) bool, current ego frame grid: the columns the observed moving objects
-        have left in each forecast frame (:func:`occplan.dynamic_carry.vacated_columns`),
-        where the forecast's obstacles are dropped (:meth:`carried_keep`); None while
-        ``config.dynamic_carry`` is off or its ``vacate_decel`` is None."""
+        (``objects`` as :meth:`carry_dynamic`'s) have left in each forecast frame
+        (:func:`occplan.dynamic_carry.vacated_columns`), where the forecast's obstacles
+        are dropped (:meth:`carried_keep`); None while ``config.dynamic_carry`` is off or
+        its ``vacate_decel`` is None."""
         cfg = self.config.dynamic_carry
         if not cfg.enabled or cfg.vacate_decel is None:
             return None
-        objects = self.observed_moving(history_occ, history_disp, yaw_change)
+        if objects is None:
+            objects = self.observed_moving(history_occ, history_disp, yaw_change)
         return vacated_columns(objects, float(cfg.vacate_decel))
 
     def _dynamic_carry(self, forecast_occ, history_occ, history_disp, yaw_change, plan_lidar,
@@ -791,14 +796,17 @@ class Planner:
             route_lidar = polyline("route_lidar", route_lidar)
         reference = None if reference_lidar is None else check_plan(reference_lidar,
                                                                      "reference_lidar")
-        forecast_occ = modes = samples = None
+        forecast_occ = modes = samples = objects = None
+        if "forecast" in sources:  # the observed moving objects, once for every use below
+            objects = self.observed_moving(occ_hist, disp, yaw_change)
         if "forecast" in sources and self.config.sampling.enabled:
             sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist,
-                                                                yaw_change=yaw_change)
+                                                                yaw_change=yaw_change,
+                                                                objects=objects)  # fmt: skip
             forecast_occ, modes = sample_occ[0], sample_modes[0]  # sample 0: the argmax
             samples = (sample_occ, sample_modes)
         elif "forecast" in sources:
-            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist, yaw_change)
+            forecast_occ, modes = self.forecast(occ_hist, disp, cmd_hist, yaw_change, objects)
         elif reference is None:  # the other sources need the learned plans, not the occupancy
             _, modes, _ = self.decoded_forecast(occ_hist, disp, cmd_hist, decode=False)
         t_forecast = time.perf_counter() - t0
@@ -809,8 +817,8 @@ class Planner:
         previous = self.previous_frame(occ_hist, disp, yaw_change)
         carried = vacated = None
         if "forecast" in sources:
-            carried = self.carried_obstacles(occ_hist, disp, yaw_change, warp_plan)
-            vacated = self.vacated_obstacles(occ_hist, disp, yaw_change)
+            carried = self.carried_obstacles(occ_hist, disp, yaw_change, warp_plan, objects)
+            vacated = self.vacated_obstacles(occ_hist, disp, yaw_change, objects)
         plans: dict[str, dict[str, PlanResult]] = {}
         for source in sources:
             t1 = time.perf_counter()
@@ -1075,11 +1083,12 @@ class Planner:
         that one. Arguments as :meth:`plan`."""
         occ_hist, disp, cmd_hist, _ = _check_history(history_occ, history_disp, command,
                                                      history_command, yaw_change, self.limits)
+        objects = self.observed_moving(occ_hist, disp, yaw_change)
         sample_occ, sample_modes, _ = self.sampled_forecast(occ_hist, disp, cmd_hist, sampling,
-                                                            yaw_change)  # fmt: skip
+                                                            yaw_change, objects)  # fmt: skip
         mode = int(np.argmax(command)) if command is not None else CMD_STRAIGHT
         plans = sample_modes[:, mode]  # (K, 6, 2), sample 0's the maps' warp plan
-        carried = self.carried_obstacles(occ_hist, disp, yaw_change, plans[0])
+        carried = self.carried_obstacles(occ_hist, disp, yaw_change, plans[0], objects)
         keep = self.forecast_obstacle_keep(occ_hist[-1], self.previous_frame(
             occ_hist, disp, yaw_change), carried, poses_from_waypoints(plans[0], self.lidar2ego))
         occ_k, poses_k = self.sample_frames(occ_hist[-1], sample_occ, plans)
